@@ -1,0 +1,1 @@
+"""Subcommands of `agrl` (see agrl_ros.cli)."""
