@@ -1,0 +1,149 @@
+"""Attribution-sensitivity-guided exploration (paper §3.2.3, Algorithm 1, eq. 19–24).
+
+On an exploratory step (probability ε) the agent takes the action whose LRP-KAN attribution moves most
+when the state is perturbed a little, instead of a random one. ``metric`` chooses how "moves most" is
+measured: ``euclidean`` is AGRL's D_a (eq. 21); ``cosine``, ``signflip`` and ``topk`` are the §5.4.2
+ablations; ``random`` is ordinary ε-greedy (KAN-IDRL, the DQN family, AGRL without ASE).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+from torch import Tensor
+
+from agrl_ros.attribution import lrp_from_trace
+from agrl_ros.models import PAEKAN
+
+# Table 1: standard deviation of the Gaussian perturbation per feature type, in normalised units.
+# Eq. 19 (additive N(0, σ_i²)) is used, not Algorithm 1's N(0, σ² s²): eq. 19–20 and Table 1 are explicit.
+PERTURBATION_SIGMA = {"presence": 0.0, "x": 0.03, "y": 0.03, "vx": 0.02, "vy": 0.02, "ax": 0.01}
+METRICS = ("euclidean", "cosine", "signflip", "topk", "random")
+TOP_K = 5  # §5.5 compares top-5 feature sets
+
+
+def perturbation_scales(feature_names: Sequence[str]) -> np.ndarray:
+    """σ_i for each feature from its name's suffix (``left_leader.vx`` → 0.02)."""
+    try:
+        return np.array([PERTURBATION_SIGMA[name.rsplit(".", 1)[-1]] for name in feature_names], dtype=np.float32)
+    except KeyError as err:
+        raise ValueError(f"no perturbation scale for feature type {err.args[0]!r}; known: {list(PERTURBATION_SIGMA)}")
+
+
+def perturb(states: np.ndarray, sigma: np.ndarray, rng: np.random.Generator) -> np.ndarray:
+    """Eq. 19–20: s̃ = clip(s + N(0, σ²), −1, 1); features with σ = 0 (presence) are returned unchanged."""
+    noise = rng.standard_normal(states.shape, dtype=np.float32) * sigma
+    return np.clip(states + noise, -1.0, 1.0)
+
+
+def attribution_change(r: Tensor, r_tilde: Tensor, metric: str = "euclidean", k: int = TOP_K) -> Tensor:
+    """D_a for every action from attributions ``[B, A, F]`` at s and s̃ → ``[B, A]`` (larger = more sensitive).
+
+    euclidean: ‖r − r̃‖₂ (eq. 21). cosine: 1 − cos(r, r̃). signflip: share of features whose relevance
+    changes sign. topk: share of the k most relevant features (by |r|) that leave the top-k set.
+    """
+    if metric == "euclidean":
+        return (r - r_tilde).norm(dim=-1)
+    if metric == "cosine":
+        return 1.0 - torch.nn.functional.cosine_similarity(r, r_tilde, dim=-1, eps=1e-12)
+    if metric == "signflip":
+        return (torch.sign(r) != torch.sign(r_tilde)).float().mean(-1)
+    if metric == "topk":
+        k = min(k, r.shape[-1])
+        top = r.abs().topk(k, dim=-1).indices
+        top_tilde = r_tilde.abs().topk(k, dim=-1).indices
+        kept = (top.unsqueeze(-1) == top_tilde.unsqueeze(-2)).any(-1).float().sum(-1)
+        return 1.0 - kept / k
+    raise ValueError(f"unknown attribution-change metric {metric!r}; choose from {METRICS[:-1]}")
+
+
+@dataclass(frozen=True)
+class EpsilonSchedule:
+    """ε_t = end + (start − end)·exp(−decay·t), t counting decisions (Table 2's exploration decay rate)."""
+
+    start: float = 1.0
+    end: float = 0.05
+    decay: float = 5e-4
+
+    def __call__(self, step: int) -> float:
+        return self.end + (self.start - self.end) * math.exp(-self.decay * step)
+
+
+def argmax_random_ties(values: np.ndarray, rng: np.random.Generator) -> int:
+    """argmax with ties broken uniformly: the discrete metrics (signflip, topk) tie often, and always taking
+    the first would bias exploration towards action 0."""
+    best = np.flatnonzero(values >= values.max() - 1e-12)
+    return int(best[0] if best.size == 1 else rng.choice(best))
+
+
+@dataclass
+class Decision:
+    """One decision and everything behind it (what the decision node publishes)."""
+
+    action: int
+    explored: bool
+    epsilon: float
+    q: np.ndarray  # [A]
+    relevance: np.ndarray | None  # [A, F] at s (None when not computed)
+    relevance_perturbed: np.ndarray | None  # [A, F] at s̃
+    sensitivity: np.ndarray | None  # D_a, [A]
+
+
+class AttributionGuidedPolicy:
+    """Algorithm 1's action selection for a PAE-KAN (or KAN-IDRL) Q-network.
+
+    ``decide`` does one batched pass: the forward pass and LRP-KAN for s and s̃ together (batch 2), then
+    D_a for all actions at once. Seeded: the same seed and the same states give the same decisions.
+    """
+
+    def __init__(
+        self,
+        model: PAEKAN,
+        feature_names: Sequence[str],
+        metric: str = "euclidean",
+        seed: int = 0,
+    ) -> None:
+        if metric not in METRICS:
+            raise ValueError(f"unknown exploration metric {metric!r}; choose from {METRICS}")
+        self.model, self.metric = model, metric
+        self.sigma = perturbation_scales(feature_names)
+        if len(self.sigma) != model.n_features:
+            raise ValueError(f"{len(self.sigma)} feature names for a model of {model.n_features} inputs")
+        self.rng = np.random.default_rng(seed)
+
+    @torch.inference_mode()
+    def sensitivity(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For states ``[B, F]``: Q ``[B, A]``, r(s) and r(s̃) ``[B, A, F]``, D ``[B, A]`` (euclidean unless
+        the policy's metric is one of the other attribution metrics)."""
+        batch = states.shape[0]
+        both = np.concatenate([states, perturb(states, self.sigma, self.rng)]).astype(np.float32, copy=False)
+        trace = self.model.trace(torch.from_numpy(both))
+        relevance = lrp_from_trace(trace)
+        r, r_tilde = relevance[:batch], relevance[batch:]
+        change = attribution_change(r, r_tilde, "euclidean" if self.metric == "random" else self.metric)
+        return trace.q[:batch].numpy(), r.numpy(), r_tilde.numpy(), change.numpy()
+
+    def decide(self, state: np.ndarray, epsilon: float, attribution: bool = True) -> Decision:
+        """Eq. 24: greedy with probability 1 − ε, else argmax_a D_a (or a uniform action for ``random``).
+
+        ``attribution=False`` skips LRP for the ``random`` metric when no one needs the relevances.
+        """
+        explore = bool(self.rng.random() < epsilon)
+        if not attribution and self.metric == "random":
+            with torch.inference_mode():
+                q = self.model(torch.as_tensor(state, dtype=torch.float32).unsqueeze(0))[0].numpy()
+            r = r_tilde = change = None
+        else:
+            q4, r4, rt4, d4 = self.sensitivity(np.asarray(state, dtype=np.float32).reshape(1, -1))
+            q, r, r_tilde, change = q4[0], r4[0], rt4[0], d4[0]
+        if not explore:
+            action = int(q.argmax())
+        elif self.metric == "random":
+            action = int(self.rng.integers(len(q)))
+        else:
+            action = argmax_random_ties(change, self.rng)
+        return Decision(action, explore, float(epsilon), q, r, r_tilde, change)
