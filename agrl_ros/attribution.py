@@ -67,7 +67,8 @@ def lrp_reference(model: PAEKAN, state: Tensor, eps: float = EPSILON) -> Tensor:
         xc = min(max(x, lo), hi)
         knots = layer.knots.tolist()
         n_basis = layer.spline_weight.shape[-1]
-        spline = sum(float(layer.spline_weight[j, i, c]) * bspline(xc, knots, c, layer.spline_order) for c in range(n_basis))
+        order = layer.spline_order
+        spline = sum(float(layer.spline_weight[j, i, c]) * bspline(xc, knots, c, order) for c in range(n_basis))
         silu = x / (1.0 + math.exp(-x))
         return float(layer.base_weight[j, i]) * silu + float(layer.spline_scale[j, i]) * spline
 

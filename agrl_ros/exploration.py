@@ -31,7 +31,8 @@ def perturbation_scales(feature_names: Sequence[str]) -> np.ndarray:
     try:
         return np.array([PERTURBATION_SIGMA[name.rsplit(".", 1)[-1]] for name in feature_names], dtype=np.float32)
     except KeyError as err:
-        raise ValueError(f"no perturbation scale for feature type {err.args[0]!r}; known: {list(PERTURBATION_SIGMA)}")
+        known = list(PERTURBATION_SIGMA)
+        raise ValueError(f"no perturbation scale for feature type {err.args[0]!r}; known: {known}") from None
 
 
 def perturb(states: np.ndarray, sigma: np.ndarray, rng: np.random.Generator) -> np.ndarray:
