@@ -38,7 +38,7 @@ def lrp_from_trace(trace: KANTrace, eps: float = EPSILON) -> Tensor:
         trace.value_edges + trace.advantage_edges - trace.advantage_edges.mean(1, keepdim=True)
     )  # [B, A, H]: relevance of each hidden node for each Q_a; Σ_k equals Q_a exactly
     weights = hidden_relevance / stabilise(trace.hidden, eps).unsqueeze(1)  # R_k / a_k
-    return torch.einsum("bah,bhf->baf", weights, trace.shared_edges)
+    return torch.bmm(weights, trace.shared_edges)  # Σ_k (R_k / a_k)·phi_ki
 
 
 def lrp(model: PAEKAN, states: Tensor, eps: float = EPSILON) -> Tensor:

@@ -98,7 +98,8 @@ class KANLayer(nn.Module):
 
     def edges(self, x: Tensor) -> Tensor:
         """Per-edge outputs phi ``[B, out, in]`` (what LRP-KAN redistributes)."""
-        spline = torch.einsum("bic,oic->boi", self.basis(x), self.spline_weight)
+        # Σ_c B_c(x_i)·c_jic as one batched matmul over inputs (einsum costs ~3x more at batch 1).
+        spline = torch.bmm(self.basis(x).transpose(0, 1), self.spline_weight.permute(1, 2, 0)).permute(1, 2, 0)
         return F.silu(x).unsqueeze(1) * self.base_weight + spline * self.spline_scale
 
     def forward(self, x: Tensor) -> Tensor:

@@ -1,0 +1,122 @@
+"""LRP-KAN (eq. 12–15): conservation, the slow explicit reference, a network computed by hand, the gate."""
+
+import math
+
+import pytest
+import torch
+
+from agrl_ros.attribution import (
+    global_importance,
+    global_importance_of_policy,
+    lrp,
+    lrp_from_trace,
+    lrp_reference,
+    stabilise,
+)
+from agrl_ros.models import PAEKAN
+
+
+def trained_looking_model(n_features: int = 36, n_actions: int = 3, seed: int = 0) -> PAEKAN:
+    """Random weights of a realistic scale and a non-uniform gate, so no part of the rule is trivial."""
+    torch.manual_seed(seed)
+    model = PAEKAN(n_features, n_actions)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    return model
+
+
+def random_states(n: int, n_features: int = 36) -> torch.Tensor:
+    s = torch.rand(n, n_features) * 2 - 1
+    s[:, ::6] = (s[:, ::6] > 0).float()  # presence features are 0/1
+    return s
+
+
+def test_relevances_have_batch_action_feature_shape():
+    model = trained_looking_model(42, 5)
+    assert lrp(model, random_states(7, 42)).shape == (7, 5, 42)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_conservation_relevances_sum_to_q_values(dtype):
+    model = trained_looking_model().to(dtype)
+    s = random_states(512).to(dtype)
+    trace = model.trace(s)
+    eps = 1e-6 if dtype == torch.float32 else 1e-12  # in float64 the stabiliser is the only gap left
+    relevance = lrp_from_trace(trace, eps).detach()
+    # Where no denominator is near zero; float32 sums of 36 edge outputs carry ~1e-6 absolute error.
+    clear = trace.hidden.abs().min(-1).values > 1e-2
+    assert clear.sum() > 300
+    tol = 1e-4 if dtype == torch.float32 else 1e-9
+    torch.testing.assert_close(relevance.sum(-1)[clear], trace.q.detach()[clear], atol=tol, rtol=tol)
+
+
+def test_fast_lrp_equals_slow_explicit_loop():
+    model = trained_looking_model(12, 5, seed=3)
+    s = random_states(4, 12)
+    fast = lrp(model, s).double()
+    for b in range(4):
+        torch.testing.assert_close(fast[b], lrp_reference(model, s[b]), atol=2e-5, rtol=1e-4)
+
+
+def test_tiny_network_by_hand():
+    # Two inputs, one hidden node, two actions; splines off so that every edge is w·silu(x).
+    model = PAEKAN(2, 2, gate=False, hidden=1)
+    with torch.no_grad():
+        for layer in (model.shared, model.heads):
+            layer.spline_scale.zero_()
+        model.shared.base_weight.copy_(torch.tensor([[1.0, 2.0]]))
+        model.heads.base_weight.copy_(torch.tensor([[0.5], [1.0], [-1.0]]))  # V, A_0, A_1
+
+    def silu(v: float) -> float:
+        return v / (1 + math.exp(-v))
+
+    x = [0.5, 0.3]
+    phi = [1.0 * silu(x[0]), 2.0 * silu(x[1])]
+    h = sum(phi)
+    v, a0, a1 = 0.5 * silu(h), 1.0 * silu(h), -1.0 * silu(h)
+    q = [v + a0 - (a0 + a1) / 2, v + a1 - (a0 + a1) / 2]
+    expected = torch.tensor([[phi[0] / h * q[a], phi[1] / h * q[a]] for a in range(2)])
+
+    relevance = lrp(model, torch.tensor([x]))[0]
+    torch.testing.assert_close(relevance, expected, atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(model(torch.tensor([x]))[0], torch.tensor(q), atol=1e-6, rtol=1e-5)
+
+
+def test_dueling_relevance_is_the_same_combination_of_head_relevances():
+    model = trained_looking_model(10, 4, seed=5)
+    trace = model.trace(random_states(6, 10))
+    # LRP-KAN on each head alone: a single layer hands node k exactly its edge output phi_k.
+    share = trace.shared_edges / stabilise(trace.hidden).unsqueeze(-1)  # [B, H, F]
+    r_value = torch.einsum("bh,bhf->bf", trace.value_edges[:, 0], share)
+    r_adv = torch.einsum("bah,bhf->baf", trace.advantage_edges, share)
+    combined = r_value.unsqueeze(1) + r_adv - r_adv.mean(1, keepdim=True)
+    torch.testing.assert_close(lrp_from_trace(trace), combined, atol=1e-5, rtol=1e-5)
+
+
+def test_relevance_passes_through_the_gate_to_the_raw_feature():
+    gated = trained_looking_model(8, 3, seed=7)
+    with torch.no_grad():
+        gated.gate.logits.copy_(torch.linspace(-2, 2, 8))
+    plain = PAEKAN(8, 3, gate=False)
+    plain.load_state_dict({k: v for k, v in gated.state_dict().items() if not k.startswith("gate")})
+    s = random_states(5, 8)
+    torch.testing.assert_close(lrp(gated, s), lrp(plain, s * gated.gate.gate().detach()))
+
+
+def test_stabilised_denominator_never_zero_and_keeps_sign():
+    z = torch.tensor([0.0, -0.0, 1e-9, -1e-9, 2.0, -2.0])
+    out = stabilise(z, 1e-6)
+    assert torch.all(out != 0)
+    assert out[0] > 0 and out[3] < 0 and out[5] == pytest.approx(-2.0 - 1e-6)
+
+
+def test_global_importance_is_mean_absolute_greedy_relevance():
+    model = trained_looking_model(seed=9)
+    s = random_states(300)
+    u = global_importance_of_policy(model, s, batch_size=64)
+    trace = model.trace(s)
+    greedy = trace.q.argmax(-1)
+    r = lrp_from_trace(trace)[torch.arange(300), greedy].detach()
+    torch.testing.assert_close(u, r.abs().mean(0), atol=1e-6, rtol=1e-5)
+    torch.testing.assert_close(global_importance(torch.tensor([[1.0, -2.0], [-3.0, 0.0]])), torch.tensor([2.0, 1.0]))

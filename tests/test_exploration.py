@@ -1,0 +1,161 @@
+"""Attribution-sensitivity exploration (Algorithm 1, eq. 19–24, Table 1)."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from agrl_ros.attribution import lrp
+from agrl_ros.exploration import (
+    PERTURBATION_SIGMA,
+    AttributionGuidedPolicy,
+    EpsilonSchedule,
+    argmax_random_ties,
+    attribution_change,
+    perturb,
+    perturbation_scales,
+)
+from agrl_ros.models import PAEKAN
+
+FEATURES = ("presence", "x", "y", "vx", "vy", "ax")
+SLOTS = ("ego", "leader", "left_leader", "left_follower", "right_leader", "right_follower")
+NAMES = [f"{slot}.{feature}" for slot in SLOTS for feature in FEATURES]
+
+
+def model_and_states(seed: int = 0) -> tuple[PAEKAN, np.ndarray]:
+    torch.manual_seed(seed)
+    model = PAEKAN(36, 3)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    rng = np.random.default_rng(seed)
+    states = rng.uniform(-1, 1, (64, 36)).astype(np.float32)
+    states[:, ::6] = (states[:, ::6] > 0).astype(np.float32)
+    return model, states
+
+
+def test_perturbation_scales_follow_table_1():
+    sigma = perturbation_scales(NAMES)
+    assert sigma.shape == (36,)
+    assert list(sigma[:6]) == pytest.approx([0.0, 0.03, 0.03, 0.02, 0.02, 0.01])
+    assert np.array_equal(sigma[6:12], sigma[:6])
+    with pytest.raises(ValueError, match="no perturbation scale"):
+        perturbation_scales(["ego.heading"])
+
+
+def test_perturbation_keeps_presence_stays_in_range_and_has_table_1_spread():
+    sigma = perturbation_scales(NAMES)
+    rng = np.random.default_rng(0)
+    states = np.zeros((20000, 36), dtype=np.float32)
+    states[:, ::6] = 1.0
+    out = perturb(states, sigma, rng)
+    assert np.array_equal(out[:, ::6], states[:, ::6]), "presence is binary and is kept"
+    measured = out.std(0)
+    for i, name in enumerate(NAMES):
+        expected = PERTURBATION_SIGMA[name.split(".")[1]]
+        if expected:
+            assert measured[i] == pytest.approx(expected, rel=0.05)
+    edge = np.full((1000, 36), 0.995, dtype=np.float32)
+    clipped = perturb(edge, sigma, rng)
+    assert clipped.max() <= 1.0 and clipped.min() >= -1.0 and (clipped == 1.0).any()
+
+
+def test_attribution_change_metrics_on_constructed_vectors():
+    r = torch.tensor([[[1.0, 2.0, -3.0, 0.5, 0.1, 0.2], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]]])
+    r_tilde = torch.tensor([[[1.0, 2.0, 3.0, 0.5, 0.1, 0.2], [-2.0, 0.0, 0.0, 0.0, 0.0, 0.0]]])
+    torch.testing.assert_close(attribution_change(r, r_tilde, "euclidean"), torch.tensor([[6.0, 3.0]]))
+    cosine = attribution_change(r, r_tilde, "cosine")
+    assert float(cosine[0, 1]) == pytest.approx(2.0)  # opposite directions
+    assert float(cosine[0, 0]) == pytest.approx(1 - (1 + 4 - 9 + 0.25 + 0.01 + 0.04) / (1 + 4 + 9 + 0.25 + 0.01 + 0.04))
+    torch.testing.assert_close(attribution_change(r, r_tilde, "signflip"), torch.tensor([[1 / 6, 1 / 6]]))
+    # top-2 by |r|: {2, 1} and {2, 1} → nothing leaves; second action: {0, ·} ties resolved by topk either way
+    assert float(attribution_change(r, r_tilde, "topk", k=2)[0, 0]) == 0.0
+    moved = torch.tensor([[[0.0, 0.0, 0.0, 5.0, 4.0, 0.0]]])
+    assert float(attribution_change(r[:, :1], moved, "topk", k=2)[0, 0]) == 1.0
+    with pytest.raises(ValueError):
+        attribution_change(r, r_tilde, "manhattan")
+
+
+def test_epsilon_schedule_is_exponential_decay():
+    schedule = EpsilonSchedule(1.0, 0.05, 5e-4)
+    assert schedule(0) == pytest.approx(1.0)
+    assert schedule(2000) == pytest.approx(0.05 + 0.95 * math.exp(-1.0))
+    values = [schedule(t) for t in range(0, 50000, 1000)]
+    assert all(a > b for a, b in zip(values, values[1:], strict=False))
+    assert values[-1] == pytest.approx(0.05, abs=1e-6)
+
+
+def test_greedy_and_exploratory_choices():
+    model, states = model_and_states()
+    policy = AttributionGuidedPolicy(model, NAMES, seed=1)
+    for s in states[:16]:
+        greedy = policy.decide(s, epsilon=0.0)
+        assert not greedy.explored and greedy.action == int(greedy.q.argmax())
+        explored = policy.decide(s, epsilon=1.0)
+        assert explored.explored and explored.action == int(explored.sensitivity.argmax())
+        assert explored.relevance.shape == (3, 36) and explored.sensitivity.shape == (3,)
+
+
+def test_batched_sensitivity_equals_a_loop_over_actions():
+    model, states = model_and_states(2)
+    policy = AttributionGuidedPolicy(model, NAMES, seed=5)
+    q, r, r_tilde, d = policy.sensitivity(states[:8])
+    replay = np.random.default_rng(5)  # the same noise the policy drew
+    perturbed = perturb(states[:8], policy.sigma, replay)
+    for b in range(8):
+        for a in range(3):
+            ra = lrp(model, torch.from_numpy(states[b : b + 1]))[0, a]
+            rta = lrp(model, torch.from_numpy(perturbed[b : b + 1]))[0, a]
+            assert d[b, a] == pytest.approx(float((ra - rta).norm()), rel=1e-3, abs=1e-4)
+            np.testing.assert_allclose(r[b, a], ra.numpy(), rtol=1e-4, atol=1e-4)
+
+
+def test_one_decision_is_one_forward_pass(monkeypatch):
+    model, states = model_and_states()
+    calls = []
+    original = model.trace
+    monkeypatch.setattr(model, "trace", lambda s: calls.append(s.shape) or original(s))
+    AttributionGuidedPolicy(model, NAMES).decide(states[0], epsilon=1.0)
+    assert calls == [torch.Size([2, 36])], "s and s̃ in one batch, all actions at once"
+
+
+def test_decisions_are_reproducible_for_a_seed():
+    model, states = model_and_states()
+    runs = []
+    for _ in range(2):
+        policy = AttributionGuidedPolicy(model, NAMES, metric="euclidean", seed=42)
+        runs.append([policy.decide(s, epsilon=0.5).action for s in states])
+    assert runs[0] == runs[1]
+    other = AttributionGuidedPolicy(model, NAMES, seed=43)
+    assert [other.decide(s, epsilon=0.5).action for s in states] != runs[0]
+
+
+@pytest.mark.parametrize("metric", ["cosine", "signflip", "topk"])
+def test_ablation_metrics_drive_exploration(metric):
+    model, states = model_and_states(3)
+    policy = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=0)
+    for s in states[:8]:
+        decision = policy.decide(s, epsilon=1.0)
+        assert decision.sensitivity[decision.action] == pytest.approx(decision.sensitivity.max())
+
+
+def test_random_metric_is_uniform_epsilon_greedy():
+    model, states = model_and_states()
+    policy = AttributionGuidedPolicy(model, NAMES, metric="random", seed=0)
+    actions = [policy.decide(states[0], epsilon=1.0, attribution=False).action for _ in range(3000)]
+    counts = np.bincount(actions, minlength=3) / 3000
+    assert np.all(np.abs(counts - 1 / 3) < 0.04)
+
+
+def test_ties_are_broken_uniformly():
+    rng = np.random.default_rng(0)
+    picks = [argmax_random_ties(np.array([0.5, 0.5, 0.1]), rng) for _ in range(400)]
+    assert set(picks) == {0, 1} and 150 < picks.count(0) < 250
+    assert argmax_random_ties(np.array([0.1, 0.9, 0.5]), rng) == 1
+
+
+def test_feature_count_must_match_model():
+    model, _ = model_and_states()
+    with pytest.raises(ValueError, match="feature names"):
+        AttributionGuidedPolicy(model, NAMES[:30])
