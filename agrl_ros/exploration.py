@@ -14,9 +14,8 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from torch import Tensor
 
-from agrl_ros.attribution import lrp_from_trace
+from agrl_ros.inference import NumpyPAEKAN
 from agrl_ros.models import PAEKAN
 
 # Table 1: standard deviation of the Gaussian perturbation per feature type, in normalised units.
@@ -41,23 +40,24 @@ def perturb(states: np.ndarray, sigma: np.ndarray, rng: np.random.Generator) -> 
     return np.clip(states + noise, -1.0, 1.0)
 
 
-def attribution_change(r: Tensor, r_tilde: Tensor, metric: str = "euclidean", k: int = TOP_K) -> Tensor:
+def attribution_change(r: np.ndarray, r_tilde: np.ndarray, metric: str = "euclidean", k: int = TOP_K) -> np.ndarray:
     """D_a for every action from attributions ``[B, A, F]`` at s and s̃ → ``[B, A]`` (larger = more sensitive).
 
     euclidean: ‖r − r̃‖₂ (eq. 21). cosine: 1 − cos(r, r̃). signflip: share of features whose relevance
     changes sign. topk: share of the k most relevant features (by |r|) that leave the top-k set.
     """
     if metric == "euclidean":
-        return (r - r_tilde).norm(dim=-1)
+        return np.sqrt(np.square(r - r_tilde).sum(-1))
     if metric == "cosine":
-        return 1.0 - torch.nn.functional.cosine_similarity(r, r_tilde, dim=-1, eps=1e-12)
+        norms = np.sqrt(np.square(r).sum(-1) * np.square(r_tilde).sum(-1))
+        return 1.0 - (r * r_tilde).sum(-1) / np.maximum(norms, 1e-12)
     if metric == "signflip":
-        return (torch.sign(r) != torch.sign(r_tilde)).float().mean(-1)
+        return (np.sign(r) != np.sign(r_tilde)).mean(-1)
     if metric == "topk":
         k = min(k, r.shape[-1])
-        top = r.abs().topk(k, dim=-1).indices
-        top_tilde = r_tilde.abs().topk(k, dim=-1).indices
-        kept = (top.unsqueeze(-1) == top_tilde.unsqueeze(-2)).any(-1).float().sum(-1)
+        top = np.argsort(-np.abs(r), -1, kind="stable")[..., :k]
+        top_tilde = np.argsort(-np.abs(r_tilde), -1, kind="stable")[..., :k]
+        kept = (top[..., :, None] == top_tilde[..., None, :]).any(-1).sum(-1)
         return 1.0 - kept / k
     raise ValueError(f"unknown attribution-change metric {metric!r}; choose from {METRICS[:-1]}")
 
@@ -97,8 +97,10 @@ class Decision:
 class AttributionGuidedPolicy:
     """Algorithm 1's action selection for a PAE-KAN (or KAN-IDRL) Q-network.
 
-    ``decide`` does one batched pass: the forward pass and LRP-KAN for s and s̃ together (batch 2), then
-    D_a for all actions at once. Seeded: the same seed and the same states give the same decisions.
+    ``decide`` does one batched pass: the forward pass and LRP-KAN for s and s̃ together (batch 2, on the
+    NumPy inference path), then D_a for all actions at once. Seeded: the same seed and the same states give
+    the same decisions. Any Q-network with ``n_features`` works with ``metric="random"`` and
+    ``attribution=False`` (the MLP baselines).
     """
 
     def __init__(
@@ -115,18 +117,19 @@ class AttributionGuidedPolicy:
         if len(self.sigma) != model.n_features:
             raise ValueError(f"{len(self.sigma)} feature names for a model of {model.n_features} inputs")
         self.rng = np.random.default_rng(seed)
+        self.engine = NumpyPAEKAN(model) if isinstance(model, PAEKAN) else None
 
-    @torch.inference_mode()
     def sensitivity(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For states ``[B, F]``: Q ``[B, A]``, r(s) and r(s̃) ``[B, A, F]``, D ``[B, A]`` (euclidean unless
         the policy's metric is one of the other attribution metrics)."""
+        if self.engine is None:
+            raise TypeError(f"attribution needs a PAE-KAN / KAN-IDRL model, not {type(self.model).__name__}")
         batch = states.shape[0]
         both = np.concatenate([states, perturb(states, self.sigma, self.rng)]).astype(np.float32, copy=False)
-        trace = self.model.trace(torch.from_numpy(both))
-        relevance = lrp_from_trace(trace)
-        r, r_tilde = relevance[:batch], relevance[batch:]
+        out = self.engine(both)
+        r, r_tilde = out.relevance[:batch], out.relevance[batch:]
         change = attribution_change(r, r_tilde, "euclidean" if self.metric == "random" else self.metric)
-        return trace.q[:batch].numpy(), r.numpy(), r_tilde.numpy(), change.numpy()
+        return out.q[:batch], r, r_tilde, change
 
     def decide(self, state: np.ndarray, epsilon: float, attribution: bool = True) -> Decision:
         """Eq. 24: greedy with probability 1 − ε, else argmax_a D_a (or a uniform action for ``random``).
@@ -135,8 +138,12 @@ class AttributionGuidedPolicy:
         """
         explore = bool(self.rng.random() < epsilon)
         if not attribution and self.metric == "random":
-            with torch.inference_mode():
-                q = self.model(torch.as_tensor(state, dtype=torch.float32).unsqueeze(0))[0].numpy()
+            state = np.asarray(state, dtype=np.float32).reshape(1, -1)
+            if self.engine is not None:
+                q = self.engine(state).q[0]
+            else:
+                with torch.inference_mode():
+                    q = self.model(torch.from_numpy(state))[0].numpy()
             r = r_tilde = change = None
         else:
             q4, r4, rt4, d4 = self.sensitivity(np.asarray(state, dtype=np.float32).reshape(1, -1))

@@ -62,16 +62,16 @@ def test_perturbation_keeps_presence_stays_in_range_and_has_table_1_spread():
 
 
 def test_attribution_change_metrics_on_constructed_vectors():
-    r = torch.tensor([[[1.0, 2.0, -3.0, 0.5, 0.1, 0.2], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]]])
-    r_tilde = torch.tensor([[[1.0, 2.0, 3.0, 0.5, 0.1, 0.2], [-2.0, 0.0, 0.0, 0.0, 0.0, 0.0]]])
-    torch.testing.assert_close(attribution_change(r, r_tilde, "euclidean"), torch.tensor([[6.0, 3.0]]))
+    r = np.array([[[1.0, 2.0, -3.0, 0.5, 0.1, 0.2], [1.0, 0.0, 0.0, 0.0, 0.0, 0.0]]])
+    r_tilde = np.array([[[1.0, 2.0, 3.0, 0.5, 0.1, 0.2], [-2.0, 0.0, 0.0, 0.0, 0.0, 0.0]]])
+    np.testing.assert_allclose(attribution_change(r, r_tilde, "euclidean"), [[6.0, 3.0]])
     cosine = attribution_change(r, r_tilde, "cosine")
     assert float(cosine[0, 1]) == pytest.approx(2.0)  # opposite directions
     assert float(cosine[0, 0]) == pytest.approx(1 - (1 + 4 - 9 + 0.25 + 0.01 + 0.04) / (1 + 4 + 9 + 0.25 + 0.01 + 0.04))
-    torch.testing.assert_close(attribution_change(r, r_tilde, "signflip"), torch.tensor([[1 / 6, 1 / 6]]))
+    np.testing.assert_allclose(attribution_change(r, r_tilde, "signflip"), [[1 / 6, 1 / 6]])
     # top-2 by |r|: {2, 1} and {2, 1} → nothing leaves; second action: {0, ·} ties resolved by topk either way
     assert float(attribution_change(r, r_tilde, "topk", k=2)[0, 0]) == 0.0
-    moved = torch.tensor([[[0.0, 0.0, 0.0, 5.0, 4.0, 0.0]]])
+    moved = np.array([[[0.0, 0.0, 0.0, 5.0, 4.0, 0.0]]])
     assert float(attribution_change(r[:, :1], moved, "topk", k=2)[0, 0]) == 1.0
     with pytest.raises(ValueError):
         attribution_change(r, r_tilde, "manhattan")
@@ -103,7 +103,8 @@ def test_batched_sensitivity_equals_a_loop_over_actions():
     q, r, r_tilde, d = policy.sensitivity(states[:8])
     replay = np.random.default_rng(5)  # the same noise the policy drew
     perturbed = perturb(states[:8], policy.sigma, replay)
-    for b in range(8):
+    clear = model.trace(torch.from_numpy(states[:8])).hidden.abs().min(-1).values > 1e-2
+    for b in np.flatnonzero(clear.numpy()):  # near-zero denominators amplify float32 rounding
         for a in range(3):
             ra = lrp(model, torch.from_numpy(states[b : b + 1]))[0, a]
             rta = lrp(model, torch.from_numpy(perturbed[b : b + 1]))[0, a]
@@ -114,10 +115,11 @@ def test_batched_sensitivity_equals_a_loop_over_actions():
 def test_one_decision_is_one_forward_pass(monkeypatch):
     model, states = model_and_states()
     calls = []
-    original = model.trace
-    monkeypatch.setattr(model, "trace", lambda s: calls.append(s.shape) or original(s))
-    AttributionGuidedPolicy(model, NAMES).decide(states[0], epsilon=1.0)
-    assert calls == [torch.Size([2, 36])], "s and s̃ in one batch, all actions at once"
+    policy = AttributionGuidedPolicy(model, NAMES)
+    engine = policy.engine
+    monkeypatch.setattr(policy, "engine", lambda s: calls.append(s.shape) or engine(s))
+    policy.decide(states[0], epsilon=1.0)
+    assert calls == [(2, 36)], "s and s̃ in one batch, all actions at once"
 
 
 def test_decisions_are_reproducible_for_a_seed():

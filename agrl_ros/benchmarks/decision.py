@@ -56,10 +56,12 @@ def main(args: argparse.Namespace) -> int:
     actions = range(model.n_actions)
 
     def greedy() -> None:
-        with torch.inference_mode():
-            model(state_t).argmax()
+        policy.engine(state[None]).q.argmax()
 
-    def lrp_all_actions() -> None:
+    def lrp_all_actions() -> None:  # what the decision path runs: NumPy forward + relevance, all actions
+        policy.engine(state[None])
+
+    def lrp_torch() -> None:
         lrp(model, state_t)
 
     ixg, ig = InputXGradient(model), IntegratedGradients(model)
@@ -76,13 +78,15 @@ def main(args: argparse.Namespace) -> int:
         "decision": time_call(lambda: policy.decide(state, epsilon=1.0), args.repeats),
         "greedy_q": time_call(greedy, args.repeats),
         "attribution": time_call(lrp_all_actions, args.repeats),
+        "attribution_torch": time_call(lrp_torch, args.repeats),
         "baseline_attribution": time_call(input_x_gradient, args.baseline_repeats, warmup=50),
         "integrated_gradients": time_call(integrated_gradients, max(100, args.baseline_repeats // 5), warmup=20),
     }
     labels = {
         "decision": "AGRL decision (Q, LRP at s and s~, D_a, choice)",
-        "greedy_q": "greedy Q only (forward pass)",
+        "greedy_q": "greedy Q (forward pass, relevance included)",
         "attribution": "LRP-KAN, all actions (forward + relevance)",
+        "attribution_torch": "LRP-KAN in torch (training path), all actions",
         "baseline_attribution": "captum InputXGradient, all actions",
         "integrated_gradients": "captum IntegratedGradients (32 steps), all actions",
     }

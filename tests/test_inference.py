@@ -1,0 +1,44 @@
+"""The NumPy inference path equals the torch model and LRP-KAN, and follows the weights as they train."""
+
+import numpy as np
+import torch
+
+from agrl_ros.attribution import lrp
+from agrl_ros.inference import NumpyPAEKAN
+from agrl_ros.models import PAEKAN
+
+
+def test_numpy_path_equals_torch_forward_and_lrp():
+    torch.manual_seed(0)
+    for model in (PAEKAN(36, 3), PAEKAN(42, 5, gate=False)):
+        with torch.no_grad():
+            for p in model.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+        engine = NumpyPAEKAN(model)
+        states = (torch.rand(64, model.n_features) * 2.4 - 1.2).numpy()  # some beyond the grid
+        states[0] = 1.0  # the upper knot
+        out = engine(states)
+        with torch.no_grad():
+            q = model(torch.from_numpy(states)).numpy()
+        np.testing.assert_allclose(out.q, q, rtol=1e-5, atol=1e-5)
+        # LRP divides by the hidden activations: compare where none is near zero (float32 rounding is amplified)
+        clear = model.trace(torch.from_numpy(states)).hidden.abs().min(-1).values.detach().numpy() > 1e-2
+        reference = lrp(model, torch.from_numpy(states)).numpy()
+        np.testing.assert_allclose(out.relevance[clear], reference[clear], rtol=1e-4, atol=1e-4)
+        assert clear.sum() > 40
+
+
+def test_numpy_path_sees_optimiser_steps_and_loaded_weights():
+    torch.manual_seed(1)
+    model = PAEKAN(36, 3)
+    engine = NumpyPAEKAN(model)
+    s = np.random.default_rng(0).uniform(-1, 1, (4, 36)).astype(np.float32)
+    before = engine(s).q.copy()
+    optimiser = torch.optim.Adam(model.parameters(), lr=0.05)
+    model(torch.from_numpy(s)).sum().backward()
+    optimiser.step()
+    after = engine(s).q
+    assert not np.allclose(before, after)
+    np.testing.assert_allclose(after, model(torch.from_numpy(s)).detach().numpy(), rtol=1e-5, atol=1e-5)
+    model.load_state_dict(PAEKAN(36, 3).state_dict())
+    np.testing.assert_allclose(engine(s).q, model(torch.from_numpy(s)).detach().numpy(), rtol=1e-5, atol=1e-5)
