@@ -27,7 +27,8 @@ def scalar_bspline(x: float, knots: list[float], c: int, order: int) -> float:
     if order == 0:
         return 1.0 if knots[c] <= x < knots[c + 1] else 0.0
     left = (x - knots[c]) / (knots[c + order] - knots[c]) * scalar_bspline(x, knots, c, order - 1)
-    right = (knots[c + order + 1] - x) / (knots[c + order + 1] - knots[c + 1]) * scalar_bspline(x, knots, c + 1, order - 1)
+    right_width = knots[c + order + 1] - knots[c + 1]
+    right = (knots[c + order + 1] - x) / right_width * scalar_bspline(x, knots, c + 1, order - 1)
     return left + right
 
 
@@ -40,7 +41,8 @@ def test_fast_basis_equals_recursion_and_scalar_reference():
     for row in (0, 7, 20, 33):
         value = float(x[row, 0])
         reference = [scalar_bspline(value, knots, c, 3) for c in range(8)]
-        torch.testing.assert_close(fast[row, 0].double(), torch.tensor(reference, dtype=torch.float64), atol=1e-6, rtol=0)
+        expected = torch.tensor(reference, dtype=torch.float64)
+        torch.testing.assert_close(fast[row, 0].double(), expected, atol=1e-6, rtol=0)
 
 
 @pytest.mark.parametrize("value", [-1.0, 1.0, 1.5, -3.0, 2.2, 1e6])
