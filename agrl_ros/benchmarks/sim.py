@@ -1,0 +1,136 @@
+"""Simulation speed: decisions/s of each scenario, the fast road core against stock, and vectorised workers.
+
+All with random actions, in one run, as medians over repeats (resets are not timed):
+
+- each scenario (lane-change, yielding, merging) with its default config, and stock ``highway-v0`` (4 lanes,
+  50 vehicles, 15 Hz) as the baseline;
+- lane change with ``road_engine`` "fast" and "stock" at 20, 50 and 100 vehicles (the traffic window is
+  stretched so that that many vehicles fit at the paper's ~30 m spacing), with the ratio; fast and stock
+  alternate within each repeat so that they see the same machine load;
+- lane change (fast) in ``sim_bridge.vector.make_vector_env`` with 1 and 2 workers: total decisions/s.
+
+The JSON line has one key per scenario, ``stock_highway_v0``, ``fast_vs_stock_50`` (lane change, 50 vehicles)
+and the details under ``engines`` and ``vector``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import gymnasium as gym
+import numpy as np
+from tqdm import tqdm
+
+SCENARIOS = ("lane-change", "yielding", "merging")
+STOCK_HIGHWAY = {"lanes_count": 4, "vehicles_count": 50, "simulation_frequency": 15, "policy_frequency": 1}
+SPACING = 30.0  # [m] the paper's initial spacing; lane change has 4 lanes
+LANE_CHANGE_LANES = 4
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--decisions", type=int, default=20, help="timed decisions per repeat and figure")
+    parser.add_argument("--repeats", type=int, default=3, help="repeats per figure (the median is reported)")
+    parser.add_argument("--vehicles", type=int, nargs="+", default=[20, 50, 100], help="traffic sizes for fast/stock")
+    parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="vector env sizes")
+    parser.add_argument("--json", action="store_true", help="end with one JSON line")
+
+
+def lane_change_traffic(vehicles: int) -> dict[str, Any]:
+    """Lane-change config with about ``vehicles`` vehicles alive: the window holds them at SPACING."""
+    length = vehicles * SPACING / LANE_CHANGE_LANES
+    behind = length * 110.0 / 270.0  # keep the scenario's default 110:160 split around the ego
+    return {"vehicles_count": vehicles, "traffic_window": [behind, length - behind]}
+
+
+def run_env(env: gym.Env, decisions: int, seed: int) -> tuple[float, float]:
+    """(decisions/s, mean number of vehicles) over ``decisions`` random-action steps; resets are not timed."""
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    env.step(env.action_space.sample())  # warm-up: first-step allocations
+    elapsed, counts, episode = 0.0, [], 0
+    for _ in range(decisions):
+        action = env.action_space.sample()
+        start = time.perf_counter()
+        _, _, terminated, truncated, _ = env.step(action)
+        elapsed += time.perf_counter() - start
+        counts.append(len(env.unwrapped.road.vehicles))
+        if terminated or truncated:
+            episode += 1
+            env.reset(seed=seed + 1000 * episode)
+    env.close()
+    return decisions / elapsed, float(np.mean(counts))
+
+
+def run_vector(workers: int, decisions: int, seed: int) -> float:
+    """Total decisions/s of lane change in ``workers`` parallel envs (process start-up not timed)."""
+    from sim_bridge.vector import make_vector_env
+
+    envs = make_vector_env("lane-change", workers, seed=seed, road_engine="fast")
+    try:
+        envs.reset()
+        envs.step(envs.action_space.sample())
+        steps = max(1, decisions)  # per env: every worker makes as many decisions as a single env does
+        start = time.perf_counter()
+        for _ in range(steps):
+            envs.step(envs.action_space.sample())
+        return steps * workers / (time.perf_counter() - start)
+    finally:
+        envs.close()
+
+
+def main(args: argparse.Namespace) -> int:
+    import highway_env  # noqa: F401  (registers highway-v0)
+
+    import sim_bridge
+
+    jobs: list[tuple[str, Callable[[int], tuple[float, float]]]] = []
+    for name in SCENARIOS:
+        jobs.append((name, lambda seed, name=name: run_env(sim_bridge.make(name), args.decisions, seed)))
+    jobs.append(("stock_highway_v0", lambda seed: run_env(gym.make("highway-v0", config=STOCK_HIGHWAY),
+                                                          args.decisions, seed)))
+    for n in args.vehicles:
+        for engine in ("fast", "stock"):
+            config = {**lane_change_traffic(n), "road_engine": engine}
+            jobs.append((f"{engine}@{n}", lambda seed, config=config: run_env(sim_bridge.make("lane-change", **config),
+                                                                               args.decisions, seed)))
+    for k in args.workers:
+        jobs.append((f"vector@{k}", lambda seed, k=k: (run_vector(k, args.decisions, seed), float("nan"))))
+
+    samples: dict[str, list[tuple[float, float]]] = {key: [] for key, _ in jobs}
+    with tqdm(total=len(jobs) * args.repeats, desc="bench sim", unit="figure") as bar:
+        for repeat in range(args.repeats):  # interleaved, so every figure sees the same mix of load
+            for key, job in jobs:
+                bar.set_postfix_str(key)
+                samples[key].append(job(repeat))
+                bar.update()
+    rate = {key: statistics.median(r for r, _ in values) for key, values in samples.items()}
+    count = {key: statistics.median(c for _, c in values) for key, values in samples.items()}
+
+    engines = {
+        str(n): {"fast": rate[f"fast@{n}"], "stock": rate[f"stock@{n}"],
+                 "ratio": rate[f"fast@{n}"] / rate[f"stock@{n}"], "vehicles": count[f"fast@{n}"]}
+        for n in args.vehicles
+    }
+    vector = {str(k): rate[f"vector@{k}"] for k in args.workers}
+    print(f"decisions/s, random actions, median of {args.repeats} x {args.decisions} decisions")
+    for key in (*SCENARIOS, "stock_highway_v0"):
+        print(f"  {key:<18} {rate[key]:8.1f}   ({count[key]:.0f} vehicles)")
+    print("lane change, fast vs stock road core:")
+    for n, row in engines.items():
+        print(f"  {n:>4} vehicles (~{row['vehicles']:.0f} alive)  fast {row['fast']:7.1f}  stock {row['stock']:7.1f}"
+              f"  ratio {row['ratio']:5.2f}")
+    print("lane change (fast) vectorised, total decisions/s:")
+    for k, value in vector.items():
+        print(f"  {k} worker(s)  {value:7.1f}")
+    if args.json:
+        result: dict[str, Any] = {key: rate[key] for key in (*SCENARIOS, "stock_highway_v0")}
+        if "50" in engines:
+            result["fast_vs_stock_50"] = engines["50"]["ratio"]
+        result.update(engines=engines, vector=vector, decisions=args.decisions, repeats=args.repeats)
+        print(json.dumps(result))
+    return 0
