@@ -1,0 +1,46 @@
+"""The AGRL driving scenarios (paper §4) as Gymnasium environments on highway-env 1.12.
+
+``import sim_bridge`` registers ``agrl/LaneChange-v0``, ``agrl/Yielding-v0`` and ``agrl/Merging-v0``. Observation
+layout, action indices and step info follow docs/CONVENTIONS.md; docs/scenarios.md documents the config.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import gymnasium as gym
+
+from sim_bridge.base import ACTION_NAMES
+from sim_bridge.observation import FEATURES, SLOTS, feature_names
+
+FEATURES_PER_VEHICLE = FEATURES
+SAFE_ACTION = 1  # lane keep
+SCENARIOS = {"lane-change": "agrl/LaneChange-v0", "yielding": "agrl/Yielding-v0", "merging": "agrl/Merging-v0"}
+_ENTRY_POINTS = {
+    "agrl/LaneChange-v0": "sim_bridge.scenarios:LaneChangeEnv",
+    "agrl/Yielding-v0": "sim_bridge.scenarios:YieldingEnv",
+    "agrl/Merging-v0": "sim_bridge.scenarios:MergingEnv",
+}
+
+for _id, _entry in _ENTRY_POINTS.items():
+    if _id not in gym.registry:
+        # No TimeLimit/order-enforcing wrappers beyond gymnasium's defaults: the envs truncate themselves.
+        gym.register(id=_id, entry_point=_entry)
+
+
+def scenario_id(scenario: str) -> str:
+    """Gymnasium id of a scenario given by short name (``lane-change``) or id."""
+    if scenario in SCENARIOS:
+        return SCENARIOS[scenario]
+    if scenario in _ENTRY_POINTS:
+        return scenario
+    raise ValueError(f"unknown scenario {scenario!r}; choose from {sorted(SCENARIOS)}")
+
+
+def make(scenario: str, render_mode: str | None = None, **config: Any) -> gym.Env:
+    """``make("lane-change", simulation_frequency=10)``: the env with config overrides (nested dicts merge)."""
+    return gym.make(scenario_id(scenario), config=config, render_mode=render_mode)
+
+
+__all__ = ["ACTION_NAMES", "FEATURES_PER_VEHICLE", "SAFE_ACTION", "SCENARIOS", "SLOTS", "feature_names", "make",
+           "scenario_id"]

@@ -1,0 +1,148 @@
+"""Default configuration of the three scenarios, and the one place a road is built.
+
+Every key can be overridden through ``gymnasium.make(id, config={...})`` or ``sim_bridge.make(name, **overrides)``;
+nested dicts (``observation``, ``reward``) are merged key by key. docs/scenarios.md explains each choice.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+import numpy as np
+from highway_env.road.road import Road, RoadNetwork
+
+# Observation normalisation (all values end up in [-1, 1] after division and clipping).
+OBSERVATION: dict[str, float] = {
+    "perception_range": 100.0,  # [m] longitudinal reach of the sensors; beyond it a vehicle is absent
+    "x_range": 100.0,  # [m] relative longitudinal position of others
+    "y_range": 20.0,  # [m] relative lateral position of others (ramp vehicle can be ~15 m to the side)
+    "boundary_range": 24.0,  # [m] ego's distances to the left/right road boundaries
+    "ego_speed_range": 40.0,  # [m/s] ego's own vx (highway-env MAX_SPEED)
+    "speed_range": 20.0,  # [m/s] relative vx of others
+    "vy_range": 5.0,  # [m/s] vy (ego's own, others' relative)
+    "acc_range": 6.0,  # [m/s2] longitudinal acceleration (IDM ACC_MAX)
+}
+
+# Reward weights of eq. 27-32 (lane-change values; the merge scenarios override a few below). One step's speed
+# term is in [0, alpha1]; alpha1 is sized so that a good episode returns about the paper's converged return
+# (Table 3's R_th is ~90 % of it: 24 / 9.0 / 7.5). See docs/scenarios.md.
+REWARD: dict[str, float] = {
+    "alpha1": 0.15,  # speed reward weight (eq. 28): 200 steps -> at most 30
+    "alpha2": 0.01,  # |acceleration| weight [per m/s2] (eq. 29)
+    "alpha3": 0.05,  # lane-change weight (eq. 29)
+    "alpha4": 1.0,  # collision penalty (eq. 31 uses 1), also charged on task failure
+    "alpha5": 0.2,  # safe-distance weight (eq. 30)
+    "alpha6": 0.1,  # merge-speed weight (eq. 32), yielding only
+    "v_min": 10.0,  # [m/s] desired speed interval of eq. 28; IDM traffic at 30 m spacing settles near 17 m/s
+    "v_max": 20.0,
+}
+
+_COMMON: dict[str, Any] = {
+    "simulation_frequency": 5,  # [Hz] 5 sub-steps per decision; highway-env's own "fast" variants use 5
+    "policy_frequency": 1,  # [Hz] one decision per second (paper §4.1)
+    "road_engine": "fast",   # "stock" highway-env Road, or "fast" sim_bridge.fast_road.FastRoad
+    "neighbour_vehicles_connected_lanes": True,  # see across segment joints, or IDM cars rear-end at joints
+    "traffic_speed": [20.0, 25.0],  # [m/s] initial and desired speed of other vehicles
+    "spacing_min": 15.0,  # [m] smallest initial gap (centre to centre) between two vehicles in a lane
+    "traffic_window": [110.0, 160.0],  # [m] traffic is kept only this far behind/ahead of the ego
+    "vehicles_count": 60,  # upper bound of other vehicles alive at once
+    "traffic_collisions": False,  # also collide traffic with traffic (ego and ramp vehicle always collide)
+    "ego_target_speeds": [10.0, 30.0],  # [m/s] range that accelerate/decelerate move the ego's target speed in
+    "ego_speed_step": 5.0,  # [m/s] change of target speed per accelerate/decelerate
+    "observation": OBSERVATION,
+    "reward": REWARD,
+    # highway-env viewer
+    "screen_width": 900,
+    "screen_height": 200,
+    "centering_position": [0.4, 0.5],
+    "scaling": 4.0,
+    "show_trajectories": False,
+    "offscreen_rendering": None,  # None: from render_mode (highway-env's rule)
+    "real_time_rendering": False,
+    "render_agent": True,
+    "manual_control": False,
+}
+
+SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
+    "lane-change": {
+        "lanes_count": 4,
+        "duration": 200,  # [s] = 200 decisions
+        "spacing_mean": 30.0,  # [m] paper: initial spacing 30 m (~133 veh/km on 4 lanes)
+        "spacing_min": 25.0,  # about 30 m: jitter only
+        "ego_longitudinal": "idm",  # 3 lateral actions, IDM follows traffic
+        "ego_speed": 25.0,
+        "ego_target_speed": 30.0,
+    },
+    "yielding": {
+        "lanes_count": 2,
+        "before_length": 200.0,  # [m] main road before the ramp joins
+        "ramp_length": 80.0,
+        "merge_length": 80.0,  # acceleration lane
+        "after_length": 150.0,
+        "duration": 40,  # [s] the ego passes the merge area in ~15 s
+        "spacing_mean": 40.0,
+        "ego_longitudinal": "idm",
+        "ego_speed": 25.0,
+        "ego_target_speed": 25.0,
+        "ramp_speed": [18.0, 22.0],  # [m/s] initial speed of the ramp vehicle
+        "ramp_target_speed": 30.0,
+        "ramp_max_braking_imposed": 4.0,  # [m/s2] MOBIL safety of the ramp vehicle (stock 2): it merges boldly
+        "conflict_offset": [-20.0, 20.0],  # [m] ego start relative to where it meets the ramp vehicle
+        # ~20 decisions per episode: 0.6 * 20 = 12 at most (paper R_th 9.0)
+        "reward": {"alpha1": 0.6, "alpha5": 0.5, "alpha6": 0.3, "v_max": 25.0},
+    },
+    "merging": {
+        "lanes_count": 2,
+        "before_length": 200.0,
+        "ramp_length": 80.0,
+        "merge_length": 150.0,
+        "after_length": 150.0,
+        "duration": 40,
+        "spacing_mean": 25.0,
+        "ego_longitudinal": "idm",
+        "ego_speed": 20.0,
+        "ego_target_speed": 20.0,
+        # ~25 decisions per successful episode: 0.4 * 25 = 10 at most (paper R_th 7.5)
+        "reward": {"alpha1": 0.4, "alpha5": 0.4, "v_max": 25.0},
+    },
+}
+
+
+def default_config(scenario: str) -> dict[str, Any]:
+    """Full default config of one scenario (a fresh deep copy)."""
+    return merge_config(copy.deepcopy(_COMMON), copy.deepcopy(SCENARIO_DEFAULTS[scenario]))
+
+
+def merge_config(base: dict[str, Any], overrides: dict[str, Any] | None) -> dict[str, Any]:
+    """Override ``base`` in place; dict values (observation, reward) are merged key by key."""
+    for key, value in (overrides or {}).items():
+        if isinstance(value, dict) and isinstance(base.get(key), dict):
+            base[key] = {**base[key], **value}
+        else:
+            base[key] = value
+    return base
+
+
+def make_road(
+    network: RoadNetwork,
+    np_random: np.random.Generator,
+    record_history: bool = False,
+    engine: str = "stock",
+    neighbour_vehicles_connected_lanes: bool = True,
+) -> Road:
+    """Every scenario's road comes from here, so the engine switch is in one place."""
+    if engine == "fast":
+        from sim_bridge.fast_road import FastRoad  # lazy: the stock path must not need it
+
+        road_class: type[Road] = FastRoad
+    elif engine == "stock":
+        road_class = Road
+    else:
+        raise ValueError(f"road_engine must be 'fast' or 'stock', not {engine!r}")
+    return road_class(
+        network=network,
+        np_random=np_random,
+        record_history=record_history,
+        neighbour_vehicles_connected_lanes=neighbour_vehicles_connected_lanes,
+    )
