@@ -1,0 +1,102 @@
+"""Run the closed loop over ROS 2: sim bridge and decision node as separate processes, the shipped policy.
+
+``agrl demo --episodes 3`` starts ``sim_bridge_node`` (lane change) and ``decision_node`` (the shipped
+PAE-KAN policy, greedy, attribution on) as two processes talking over loopback DDS, prints each episode's
+metrics and the decision latency (observation published → maneuver received, measured by the bridge),
+and with ``--json`` a summary object as the last line. ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE
+are set for this run (LOCALHOST, a per-run domain) unless already set.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from typing import Any
+
+import numpy as np
+
+DEFAULT_ENV = {"road_engine": "fast"}  # sim_bridge's vectorised road: same scenario, several times faster
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--episodes", type=int, default=3)
+    parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    parser.add_argument("--scenario", default="lane-change", choices=("lane-change", "yielding", "merging"))
+    parser.add_argument("--checkpoint", default="", help="policy checkpoint (default: the shipped policy)")
+    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--explore", action="store_true", help="attribution-guided exploration instead of greedy")
+    parser.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
+                        help=f"scenario config overrides (defaults {DEFAULT_ENV})")  # fmt: skip
+    parser.add_argument("--decision-timeout", type=float, default=1.0, help="bridge's wait per maneuver [s]")
+    parser.add_argument("--timeout", type=float, default=900.0, help="give up after this long [s]")
+
+
+def _fmt(e: dict[str, Any]) -> str:
+    p50, p99 = e.get("decision_latency_p50_ms"), e.get("decision_latency_p99_ms")
+    lat = f"{p50:.2f} / {p99:.2f} ms" if p50 is not None else "n/a"
+    return (f"episode {e['episode']}: return {e['return']:7.2f}  success {'yes' if e['success'] else 'no ':3}  "
+            f"collision {'yes' if e['collision'] else 'no ':3}  avg speed {e['avg_speed']:5.1f} m/s  "
+            f"steps {e['steps']:4d}  {e['steps_per_s']:5.1f} steps/s  decision latency p50/p99 {lat}  "
+            f"timeouts {e['decision_timeouts']}")  # fmt: skip
+
+
+def summarise(ends: list[dict[str, Any]]) -> dict[str, Any]:
+    lat = np.concatenate([np.asarray(e.get("decision_latency_ms", []), dtype=float) for e in ends]) if ends else \
+        np.zeros(0)  # fmt: skip
+    steps = sum(int(e["steps"]) for e in ends)
+    wall = sum(float(e["wall_s"]) for e in ends)
+    return {
+        "episodes": len(ends),
+        "success_rate": float(np.mean([bool(e["success"]) for e in ends])) if ends else 0.0,
+        "collision_rate": float(np.mean([bool(e["collision"]) for e in ends])) if ends else 0.0,
+        "mean_return": float(np.mean([float(e["return"]) for e in ends])) if ends else 0.0,
+        "mean_avg_speed": float(np.mean([float(e["avg_speed"]) for e in ends])) if ends else 0.0,
+        "steps": steps,
+        "decisions_per_s": steps / wall if wall > 0 else 0.0,
+        "decision_latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
+        "decision_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+        "decision_timeouts": sum(int(e["decision_timeouts"]) for e in ends),
+    }
+
+
+def main(args: argparse.Namespace) -> int:
+    from agrl_ros.commands.train import parse_assignments
+    from agrl_ros.nodes.processes import NodeProcesses, ensure_ros_env
+
+    ros_env = ensure_ros_env()
+    env_config = {**DEFAULT_ENV, **parse_assignments(args.env)}
+    from agrl_ros.nodes.client import AgrlClient
+
+    started = time.perf_counter()
+    ends: list[dict[str, Any]] = []
+    with AgrlClient(name="agrl_demo") as client, NodeProcesses() as procs:
+        client.on_event = lambda e: print(_fmt(e), flush=True) if e["event"] == "end" else None
+        procs.start("decision_node", {"checkpoint": args.checkpoint, "exploration": args.explore,
+                                      "seed": args.seed})  # fmt: skip
+        bridge = procs.start("sim_bridge_node", {
+            "scenario": args.scenario, "episodes": args.episodes, "seed": args.seed,
+            "scenario_config": json.dumps(env_config), "decision_timeout_s": args.decision_timeout,
+            "wait_for_subscribers": ["episode"],  # this process prints the episodes: do not start without it
+        })  # fmt: skip
+        print(f"agrl demo: {args.episodes} {args.scenario} episodes over ROS 2 (ROS_DOMAIN_ID "
+              f"{ros_env['ROS_DOMAIN_ID']}, logs in {procs.log_dir})", file=sys.stderr, flush=True)  # fmt: skip
+        ends = client.wait_done(args.timeout, alive=lambda: bridge.poll() is None)
+        if bridge.poll() is None:
+            procs.wait("sim_bridge_node", 5.0)
+        code = bridge.poll()
+        if len(ends) < args.episodes:
+            print(f"agrl demo: only {len(ends)} of {args.episodes} episodes completed (bridge exit {code}); "
+                  f"bridge log tail:\n{procs.log('sim_bridge_node')[-2000:]}\ndecision node log tail:\n"
+                  f"{procs.log('decision_node')[-2000:]}", file=sys.stderr)  # fmt: skip
+    summary = summarise(ends)
+    summary["wall_s"] = time.perf_counter() - started
+    p50 = summary["decision_latency_p50_ms"]
+    print(f"{summary['episodes']} episodes: success rate {summary['success_rate']:.2f}, collision rate "
+          f"{summary['collision_rate']:.2f}, mean return {summary['mean_return']:.2f}, "
+          f"{summary['decisions_per_s']:.1f} decisions/s, decision latency p50 "
+          f"{p50 if p50 is None else round(p50, 3)} ms")  # fmt: skip
+    if args.json:
+        print(json.dumps(summary))
+    return 0 if summary["episodes"] == args.episodes else 1

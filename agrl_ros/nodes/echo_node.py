@@ -1,0 +1,37 @@
+"""echo_node: the bare rclpy baseline for ``agrl bench ros``: republishes every request unchanged.
+
+No decoding, no validation, no policy: the round trip through it is what ROS itself costs between two
+processes for a message of the observation's size, measured in the same run as the decision round trip.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+from rclpy.node import Node
+from std_msgs.msg import Float64MultiArray
+
+from agrl_ros.nodes.common import declare, run_node
+from msg_spec import DEFAULT_NAMESPACE, TOPICS, qos_profile
+
+ECHO_REQUEST, ECHO_REPLY = "echo/request", "echo/reply"
+
+
+class EchoNode(Node):
+    def __init__(self) -> None:
+        super().__init__("echo_node")
+        ns = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of the echo topics").rstrip("/")
+        qos = qos_profile(TOPICS["observation"].qos)  # the same QoS as the lock-step topics
+        self.pub = self.create_publisher(Float64MultiArray, f"{ns}/{ECHO_REPLY}", qos)
+        self.create_subscription(Float64MultiArray, f"{ns}/{ECHO_REQUEST}", self.on_request, qos)
+
+    def on_request(self, msg: Any) -> None:
+        self.pub.publish(msg)
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(EchoNode, args)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

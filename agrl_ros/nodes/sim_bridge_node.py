@@ -1,0 +1,268 @@
+"""sim_bridge_node: runs an AGRL scenario and exchanges observations and maneuvers over ROS 2.
+
+Lock-step mode (the default, like carla-ros-bridge's synchronous mode): publish the observation, wait for
+the maneuver that answers it (same episode, step and stamp) up to ``decision_timeout_s``; on timeout log it,
+apply lane keep and go on. A stale or mismatched maneuver is logged and not applied. Free-running mode steps
+at ``rate_hz`` and applies the answer that arrived in time, lane keep otherwise.
+
+Publishes observations, per-step rewards and info, episode events with the paper's metrics, ``/clock`` in
+sim time, the spec of its layout (latched), and transitions on the replay topic for the trainer.
+
+    ros2 run agrl_ros sim_bridge_node --ros-args -p scenario:=lane-change -p episodes:=3
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from typing import Any
+
+import numpy as np
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+from rosgraph_msgs.msg import Clock
+
+from agrl_ros.nodes.common import StartupError, declare, publisher, run_node, subscription
+from msg_spec import (
+    DEFAULT_NAMESPACE,
+    SAFE_ACTION,
+    SCENARIOS,
+    ManeuverCodec,
+    ObservationCodec,
+    SpecError,
+    StepCodec,
+    StepKey,
+    TransitionCodec,
+    check_answer,
+    decode_header,
+    encode_json,
+    spec_payload,
+)
+
+
+class SimBridgeNode(Node):
+    def __init__(self) -> None:
+        super().__init__("sim_bridge_node")
+        self.namespace = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of every agrl topic")
+        self.scenario = declare(self, "scenario", "lane-change", "scenario to run", choices=SCENARIOS)
+        config = declare(self, "scenario_config", "{}", "JSON object of scenario config overrides "
+                         '(e.g. {"duration": 30, "road_engine": "fast"})')  # fmt: skip
+        self.seed = declare(self, "seed", 0, "seed of the first episode; episode i uses seed + i", minimum=0)
+        self.episodes = declare(self, "episodes", 0, "episodes to run, then exit (0 = run until stopped)",
+                                minimum=0)  # fmt: skip
+        self.mode = declare(self, "mode", "lockstep", "wait for each maneuver, or step at rate_hz",
+                            choices=("lockstep", "free"))  # fmt: skip
+        self.rate_hz = declare(self, "rate_hz", 10.0, "free-running mode: steps per second", minimum=0.01)
+        self.timeout_s = declare(self, "decision_timeout_s", 1.0,
+                                 "lock-step mode: wait this long for the maneuver, then apply lane keep",
+                                 minimum=0.0)  # fmt: skip
+        self.wait_for_decider_s = declare(self, "wait_for_decider_s", 30.0,
+                                          "before the first step, wait this long for a decision node to connect",
+                                          minimum=0.0)  # fmt: skip
+        self.max_steps = declare(
+            self,
+            "max_steps",
+            0,
+            "stop after the episode in which the run reaches this many steps (0 = no limit)",
+            minimum=0,
+        )
+        self.wait_for = declare(
+            self, "wait_for_subscribers", [""],
+            'before the first step, also wait for matched subscribers: topic keys, "key" or "key:count" '
+            '(e.g. ["episode", "replay:2"]); bounded by wait_for_decider_s',
+        )  # fmt: skip
+        self.publish_replay = declare(self, "publish_replay", True, "publish transitions on the replay topic")
+        try:
+            overrides = json.loads(config)
+            if not isinstance(overrides, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as err:
+            raise StartupError(f"sim_bridge_node: scenario_config {config!r}: {err}") from None
+
+        import sim_bridge  # lazy: highway-env is slow to import, and parameters are checked first
+
+        try:
+            self.env = sim_bridge.make(self.scenario, **overrides)
+        except Exception as err:  # noqa: BLE001 - a bad override is a start-up error, not a traceback
+            raise StartupError(f"sim_bridge_node: cannot build {self.scenario} with {overrides}: {err}") from None
+        from sim_bridge.metrics import EpisodeMetrics
+
+        self.metrics_class = EpisodeMetrics
+        env = self.env.unwrapped
+        self.feature_names, self.action_names = tuple(env.feature_names), tuple(env.action_names)
+        n_f, n_a = len(self.feature_names), len(self.action_names)
+        self.obs_codec, self.maneuver_codec = ObservationCodec(n_f), ManeuverCodec(n_a)
+        self.step_codec, self.transition_codec = StepCodec(), TransitionCodec(n_f, n_a)
+        ns = self.namespace
+        self.pub_obs = publisher(self, "observation", ns)
+        self.pub_step = publisher(self, "step", ns)
+        self.pub_replay = publisher(self, "replay", ns)
+        self.pub_episode = publisher(self, "episode", ns)
+        self.pub_spec = publisher(self, "spec", ns)
+        self.pub_clock = publisher(self, "clock", ns)
+        self.sub_maneuver = subscription(self, "maneuver", ns, self.on_maneuver)
+        self.pub_spec.publish(encode_json(spec_payload(self.scenario, self.feature_names, self.action_names)))
+        self.clock_msg = Clock()
+        self.pending: StepKey | None = None
+        self.answer: tuple[int, bool] | None = None
+        self.rejected = 0
+
+    # ------------------------------------------------------------------------------------------------
+    def on_maneuver(self, msg: Any) -> None:
+        try:
+            key, action, explored = self.maneuver_codec.decode(msg)
+        except SpecError as err:
+            # A malformed answer to the pending step is still an answer: apply lane keep rather than wait.
+            self.rejected += 1
+            try:
+                answered = decode_header(msg) == self.pending
+            except SpecError:
+                answered = False
+            self.get_logger().error(f"malformed maneuver: {err}; " + ("applying lane keep" if answered else "ignored"))
+            if answered:
+                self.answer = (SAFE_ACTION, False)
+            return
+        reason = check_answer(self.pending, key)
+        if reason is not None:
+            self.rejected += 1
+            self.get_logger().warning(f"not applied: {reason}")
+            return
+        if self.answer is None:
+            self.answer = (action, explored)
+
+    def publish_clock(self, sim_time: float) -> None:
+        sec = int(sim_time)
+        self.clock_msg.clock.sec, self.clock_msg.clock.nanosec = sec, min(int(round((sim_time - sec) * 1e9)),
+                                                                          999_999_999)  # fmt: skip
+        self.pub_clock.publish(self.clock_msg)
+
+    def wait_for_decider(self, executor: SingleThreadedExecutor) -> None:
+        """Wait until a decision node's subscription and publisher are matched: a reliable, volatile topic
+        drops what is published before the match, which would cost the first step a timeout."""
+        publishers = {"observation": self.pub_obs, "step": self.pub_step, "replay": self.pub_replay,
+                      "episode": self.pub_episode, "spec": self.pub_spec, "clock": self.pub_clock}  # fmt: skip
+        wanted = []
+        for item in (w for w in self.wait_for if w):
+            key, _, count = item.partition(":")
+            if key not in publishers:
+                self.get_logger().error(f"wait_for_subscribers: {key!r} is not one of {sorted(publishers)}")
+                continue
+            wanted.append((publishers[key], int(count or 1)))
+        deadline = time.monotonic() + self.wait_for_decider_s
+        while time.monotonic() < deadline:
+            others = all(pub.get_subscription_count() >= n for pub, n in wanted)
+            if others and self.pub_obs.get_subscription_count() > 0 and self.sub_maneuver.get_publisher_count() > 0:
+                executor.spin_once(timeout_sec=0.2)  # let the other side see the match too
+                return
+            executor.spin_once(timeout_sec=0.05)
+        self.get_logger().warning(f"no decision node after {self.wait_for_decider_s} s; starting anyway")
+
+    def await_answer(self, executor: SingleThreadedExecutor, deadline: float) -> None:
+        while self.answer is None:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0:
+                return
+            executor.spin_once(timeout_sec=remaining)
+
+    def send_observation(self, episode: int, step: int, obs: np.ndarray) -> tuple[StepKey, float]:
+        """Publish the observation of ``step`` and make it the one a maneuver must answer."""
+        key = StepKey.at(episode, step, float(self.env.unwrapped.time))
+        self.pending, self.answer = key, None
+        sent = time.perf_counter()
+        self.pub_obs.publish(self.obs_codec.encode(key, obs))
+        return key, sent
+
+    # ------------------------------------------------------------------------------------------------
+    def run(self, executor: SingleThreadedExecutor) -> int:
+        if self.mode == "lockstep" or self.wait_for_decider_s > 0:
+            self.wait_for_decider(executor)
+        period = 1.0 / self.rate_hz
+        episode = 0
+        total = 0
+        while (self.episodes == 0 or episode < self.episodes) and (self.max_steps == 0 or total < self.max_steps):
+            total += self.run_episode(executor, episode, period)
+            episode += 1
+        self.pub_episode.publish(encode_json({"event": "done", "episodes": episode, "scenario": self.scenario}))
+        end = time.monotonic() + 0.3  # reliable delivery of the last messages before the node goes away
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        return 0
+
+    def run_episode(self, executor: SingleThreadedExecutor, episode: int, period: float) -> int:
+        env, log = self.env, self.get_logger()
+        obs, _ = env.reset(seed=self.seed + episode)
+        metrics = self.metrics_class()
+        latencies: list[float] = []
+        timeouts, rejected_before = 0, self.rejected
+        env_time = 0.0  # wall time inside env.step: the rest of wall_s is ROS and waiting
+        started = time.perf_counter()
+        self.pub_episode.publish(encode_json({"event": "start", "episode": episode, "scenario": self.scenario,
+                                              "seed": self.seed + episode}))  # fmt: skip
+        step, done = 0, False
+        next_tick = time.monotonic()
+        key, sent = self.send_observation(episode, step, obs)
+        self.publish_clock(float(env.unwrapped.time))
+        while not done:
+            if self.mode == "lockstep":
+                self.await_answer(executor, time.monotonic() + self.timeout_s)
+            else:
+                next_tick += period
+                self.await_answer(executor, next_tick)
+                while time.monotonic() < next_tick:  # free-running: keep the rate even after an early answer
+                    executor.spin_once(timeout_sec=max(0.0, next_tick - time.monotonic()))
+            if self.answer is None:
+                timeouts += 1
+                action = SAFE_ACTION
+                log.warning(
+                    f"episode {episode} step {step}: no maneuver within "
+                    f"{self.timeout_s if self.mode == 'lockstep' else period:.3f} s; applying lane keep"
+                )
+            else:
+                latencies.append(time.perf_counter() - sent)
+                action = self.answer[0]
+            self.pending = None
+            stepped = time.perf_counter()
+            next_obs, reward, terminated, truncated, info = env.step(action)
+            env_time += time.perf_counter() - stepped
+            done = bool(terminated or truncated)
+            acted = key
+            if not done:
+                # The next observation goes out before this step's bookkeeping: the decision node starts
+                # on it while the step, replay and clock messages are encoded and published.
+                key, sent = self.send_observation(episode, step + 1, next_obs)
+            metrics.add(reward, info)
+            self.pub_step.publish(self.step_codec.encode_step(acted, reward, info, terminated, truncated, action))
+            if self.publish_replay:
+                self.pub_replay.publish(self.transition_codec.encode_transition(
+                    acted, obs, action, reward, next_obs, terminated, truncated))  # fmt: skip
+            self.publish_clock(float(env.unwrapped.time))
+            obs, step = next_obs, step + 1
+        wall = time.perf_counter() - started
+        lat = np.asarray(latencies) * 1e3
+        summary = {
+            "event": "end", "episode": episode, "scenario": self.scenario, **metrics.summary(),
+            "terminated": bool(terminated), "truncated": bool(truncated), "wall_s": wall,
+            "steps_per_s": step / wall if wall > 0 else 0.0, "env_step_s": env_time, "decision_timeouts": timeouts,
+            "rejected_maneuvers": self.rejected - rejected_before,
+            "decision_latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
+            "decision_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
+            "decision_latency_ms": [round(float(x), 4) for x in lat],
+        }  # fmt: skip
+        self.pub_episode.publish(encode_json(summary))
+        log.info(
+            f"episode {episode}: return {summary['return']:.2f}, success {summary['success']}, collision "
+            f"{summary['collision']}, {step} steps, {summary['steps_per_s']:.1f} steps/s, decision latency "
+            f"p50 {summary['decision_latency_p50_ms'] or float('nan'):.2f} ms, {timeouts} timeouts"
+        )
+        return step
+
+    def close(self) -> None:
+        self.env.close()
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(SimBridgeNode, args, body=lambda node, executor: node.run(executor))
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,172 @@
+"""trainer_node: learns from transitions with the same ``Agent`` as ``agrl train``, and announces checkpoints.
+
+Online mode subscribes to ``<ns>/replay``: every transition goes to ``agent.observe`` then ``agent.learn``
+(the agent decides when a batch is due), and every ``checkpoint_every`` transitions a checkpoint is written
+atomically (``checkpoint_dir/<method>_<scenario>_<step>.pt``, never overwritten) and announced on
+``<ns>/checkpoint`` (latched), where the decision node picks it up. Offline mode reads the replay topic of a
+recording (``bag``), trains ``offline_epochs`` passes over it, writes and announces the final checkpoint and
+exits. A recording cut short by a crash trains on what it holds, with a warning.
+
+    ros2 run agrl_ros trainer_node --ros-args -p checkpoint_dir:=/tmp/agrl -p checkpoint_every:=500
+    ros2 run agrl_ros trainer_node --ros-args -p mode:=offline -p bag:=runs/bag1
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+from rclpy.executors import SingleThreadedExecutor
+from rclpy.node import Node
+
+from agrl_ros.checkpoint import shipped_prior_path
+from agrl_ros.nodes.common import StartupError, declare, limit_torch_threads, publisher, run_node, subscription
+from msg_spec import (
+    DEFAULT_NAMESPACE,
+    SCENARIOS,
+    SpecError,
+    TransitionCodec,
+    action_names,
+    checkpoint_payload,
+    encode_json,
+    feature_names,
+)
+
+
+class TrainerNode(Node):
+    def __init__(self) -> None:
+        super().__init__("trainer_node")
+        self.namespace = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of every agrl topic")
+        self.scenario = declare(self, "scenario", "lane-change", "scenario the transitions come from",
+                                choices=SCENARIOS)  # fmt: skip
+        self.method = declare(self, "method", "agrl", "learning method (agrl_ros.hyperparams.METHODS)")
+        self.seed = declare(self, "seed", 0, "seed of the agent", minimum=0)
+        self.mode = declare(self, "mode", "online", "learn from the replay topic, or from a recording",
+                            choices=("online", "offline"))  # fmt: skip
+        self.bag = declare(self, "bag", "", "offline mode: rosbag2 directory to train on")
+        self.offline_epochs = declare(self, "offline_epochs", 1, "offline mode: passes over the recording",
+                                      minimum=1)  # fmt: skip
+        self.checkpoint_dir = Path(declare(self, "checkpoint_dir", "agrl_checkpoints",
+                                           "directory the checkpoints are written to"))  # fmt: skip
+        self.checkpoint_every = declare(self, "checkpoint_every", 1000,
+                                        "online mode: write and announce a checkpoint every N transitions",
+                                        minimum=1)  # fmt: skip
+        prior = declare(self, "prior", "", "global prior for the gate (eq. 15-17); empty = the shipped "
+                        "lane-change prior for the methods that need one")  # fmt: skip
+        overrides = declare(self, "agent_overrides", "{}", "JSON object of TrainConfig overrides "
+                            '(e.g. {"buffer_size": 100000, "learning_starts": 512})')  # fmt: skip
+        limit_torch_threads()
+        try:
+            self.overrides = json.loads(overrides)
+            if not isinstance(self.overrides, dict):
+                raise ValueError("not a JSON object")
+        except ValueError as err:
+            raise StartupError(f"trainer_node: agent_overrides {overrides!r}: {err}") from None
+        from agrl_ros.agents import build_agent
+        from agrl_ros.hyperparams import method_spec
+
+        self.features, self.actions = feature_names(self.scenario), action_names(self.scenario)
+        try:
+            spec = method_spec(self.method)
+            prior_arg = (prior or str(shipped_prior_path())) if spec.prior else None
+            self.agent = build_agent(self.method, self.features, self.actions, self.scenario, self.seed,
+                                     prior=prior_arg, **self.overrides)  # fmt: skip
+        except Exception as err:  # noqa: BLE001 - unknown method, bad prior or override: explain and stop
+            raise StartupError(f"trainer_node: cannot build a {self.method} agent: {err}") from None
+        self.codec = TransitionCodec(len(self.features), len(self.actions))
+        self.pub_checkpoint = publisher(self, "checkpoint", self.namespace)
+        self.rejected = 0
+        self.updates = 0
+        self.last_saved_step = 0
+        self.last_loss: float | None = None
+        if self.mode == "online":
+            subscription(self, "replay", self.namespace, self.on_transition)
+        elif not self.bag:
+            raise StartupError("trainer_node: mode offline needs the bag parameter")
+        self.get_logger().info(f"{self.mode} {self.method} trainer for {self.scenario}; checkpoints in "
+                               f"{self.checkpoint_dir}")  # fmt: skip
+
+    # ------------------------------------------------------------------------------------------------
+    def learn_from(self, msg: Any) -> bool:
+        """Decode one transition and learn from it; False (with an error log) if it is malformed."""
+        try:
+            t = self.codec.decode_transition(msg)
+        except SpecError as err:
+            self.rejected += 1
+            self.get_logger().error(f"ignoring malformed transition: {err}")
+            return False
+        self.agent.observe(t.obs, t.action, t.reward, t.next_obs, t.terminated, t.truncated)
+        stats = self.agent.learn()
+        if stats is not None:
+            self.updates += 1
+            self.last_loss = stats.get("loss")
+        return True
+
+    def on_transition(self, msg: Any) -> None:
+        if self.learn_from(msg) and self.agent.step_count - self.last_saved_step >= self.checkpoint_every:
+            self.save_and_announce()
+
+    def save_and_announce(self) -> Path:
+        """Atomic write (agent.save → save_checkpoint: temp file + rename), then the announcement."""
+        step = self.agent.step_count
+        path = self.checkpoint_dir / f"{self.method}_{self.scenario}_{step:08d}.pt"
+        self.agent.save(path, replay=False, extra={"trained_by": f"trainer_node ({self.mode})"})
+        self.last_saved_step = step
+        try:
+            self.pub_checkpoint.publish(encode_json(checkpoint_payload(str(path.resolve()), step, self.scenario,
+                                                                       self.method)))  # fmt: skip
+        except Exception as err:  # noqa: BLE001 - after shutdown the file is written but nobody can be told
+            self.get_logger().warning(f"checkpoint {path} written but not announced: {err}")
+        loss = f", loss {self.last_loss:.4f}" if self.last_loss is not None else ""
+        self.get_logger().info(f"checkpoint {path} after {step} transitions, {self.updates} updates{loss}")
+        return path
+
+    def run_offline(self, executor: SingleThreadedExecutor) -> int:
+        from agrl_ros.recording import RecordingError, read_bag
+        from msg_spec import TOPICS
+
+        topic = TOPICS["replay"].name(self.namespace)
+        started = time.perf_counter()
+        try:
+            for epoch in range(self.offline_epochs):
+                count = sum(self.learn_from(m.decode()) for m in read_bag(self.bag, [topic]))
+                self.get_logger().info(f"epoch {epoch + 1}/{self.offline_epochs}: {count} transitions from "
+                                       f"{self.bag}")  # fmt: skip
+                if count == 0:
+                    self.get_logger().error(f"{self.bag} holds no {topic} messages: nothing to train on")
+                    return 1
+        except (RecordingError, OSError) as err:
+            self.get_logger().error(f"cannot read the recording: {err}")
+            return 1
+        self.get_logger().info(f"trained offline in {time.perf_counter() - started:.1f} s")
+        self.save_and_announce()
+        end = time.monotonic() + 0.5  # let a listening decision node receive the announcement
+        while time.monotonic() < end:
+            executor.spin_once(timeout_sec=0.05)
+        return 0
+
+    def close(self) -> None:
+        # Checkpoints already written stay (each is a complete file under its own name); a final one keeps
+        # what was learned since the last, unless nothing new was observed.
+        if self.mode == "online" and self.agent.step_count > self.last_saved_step:
+            try:
+                self.save_and_announce()
+            except Exception as err:  # noqa: BLE001 - shutting down: report, do not mask the exit
+                self.get_logger().error(f"final checkpoint not written: {err}")
+
+
+def _body(node: TrainerNode, executor: SingleThreadedExecutor) -> int:
+    if node.mode == "offline":
+        return node.run_offline(executor)
+    executor.spin()
+    return 0
+
+
+def main(args: list[str] | None = None) -> int:
+    return run_node(TrainerNode, args, body=_body)
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,322 @@
+"""Encoding, decoding and validation of every agrl message: the only place that knows the byte layouts.
+
+Array messages are ``std_msgs/Float64MultiArray`` (``Int64MultiArray`` for the maneuver). Their leading
+``layout.data_offset = 4`` elements are the header ``episode, step, stamp_sec, stamp_nanosec`` (float64 holds
+these integers exactly), then the body, described by labelled ``layout.dim`` entries (ROS convention:
+``stride`` of dim i is the product of the sizes of dims i..end). Float64 rather than Float32: a float32
+cannot hold a nanosecond field exactly, and the header must round-trip bit for bit so that a maneuver can be
+matched to the observation it answers.
+
+Decoders are duck-typed on ``.layout.data_offset``, ``.layout.dim[i].label/size`` and ``.data``, so they read
+rclpy messages and rosbags-deserialised messages (offline training from a bag) alike. Every decoder raises
+:class:`SpecError` with a human-readable reason; nothing here logs or decides what to do about it.
+"""
+
+from __future__ import annotations
+
+import array
+import json
+import math
+from collections.abc import Sequence
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from msg_spec.topics import HEADER_FIELDS, HEADER_SIZE, SPEC_VERSION, STEP_FIELDS, transition_fields
+
+RANGE_TOLERANCE = 1e-6  # observations are clipped to [-1, 1] in float32; allow rounding, nothing more
+
+
+class SpecError(ValueError):
+    """A message does not follow the agrl topic contract; ``str(err)`` says why."""
+
+
+class StepKey(NamedTuple):
+    """Which step a message belongs to: a maneuver answers exactly the observation with the same key."""
+
+    episode: int
+    step: int
+    sec: int
+    nanosec: int
+
+    @classmethod
+    def at(cls, episode: int, step: int, sim_time: float) -> StepKey:
+        sec = int(math.floor(sim_time))
+        nanosec = min(int(round((sim_time - sec) * 1e9)), 999_999_999)
+        return cls(int(episode), int(step), sec, nanosec)
+
+    @property
+    def time(self) -> float:
+        return self.sec + self.nanosec * 1e-9
+
+
+NO_KEY = StepKey(-1, -1, 0, 0)  # a maneuver answering an observation whose header could not be read
+
+
+# --------------------------------------------------------------------------------------------------------
+# layouts
+
+
+def _layout(dims: Sequence[tuple[str, int]]) -> Any:
+    """A MultiArrayLayout with the header in the padding and the labelled body dims."""
+    from std_msgs.msg import MultiArrayDimension, MultiArrayLayout
+
+    sizes = [size for _, size in dims]
+    strides = [int(np.prod(sizes[i:])) for i in range(len(sizes))]
+    return MultiArrayLayout(
+        dim=[MultiArrayDimension(label=label, size=size, stride=stride) for (label, size), stride in
+             zip(dims, strides, strict=True)],
+        data_offset=HEADER_SIZE,
+    )  # fmt: skip
+
+
+class ArrayCodec:
+    """Encoder/decoder of one array topic's layout: fixed body dims, header in the padding.
+
+    Encoding reuses one message object and one layout (the nodes publish at every step; the message is
+    serialised synchronously by ``publish``, so reusing it is safe).
+    """
+
+    def __init__(self, dims: Sequence[tuple[str, int]], integer: bool = False) -> None:
+        self.dims = tuple((str(label), int(size)) for label, size in dims)
+        self.size = int(np.prod([s for _, s in self.dims])) if self.dims else 0
+        self.integer = integer
+        self._msg: Any = None
+
+    def message(self) -> Any:
+        if self._msg is None:
+            from std_msgs.msg import Float64MultiArray, Int64MultiArray
+
+            self._msg = (Int64MultiArray if self.integer else Float64MultiArray)()
+            self._msg.layout = _layout(self.dims)
+        return self._msg
+
+    def encode(self, key: StepKey, body: np.ndarray | Sequence[float], fresh: bool = False) -> Any:
+        """The message for ``body`` (any shape with ``self.size`` elements) at ``key``."""
+        flat = np.asarray(body).reshape(-1)
+        if flat.size != self.size:
+            raise SpecError(f"body has {flat.size} values, layout {self.dims} needs {self.size}")
+        if fresh:
+            saved, self._msg = self._msg, None
+            msg = self.message()
+            self._msg = saved
+        else:
+            msg = self.message()
+        if self.integer:
+            msg.data = array.array("q", (*key, *flat.astype(np.int64).tolist()))
+        else:
+            msg.data = array.array("d", (*key, *flat.astype(np.float64).tolist()))
+        return msg
+
+    def decode(self, msg: Any) -> tuple[StepKey, np.ndarray]:
+        """``(key, body)``, body shaped by the dims; raises SpecError on any layout mismatch."""
+        key = decode_header(msg)
+        dims = [(d.label, int(d.size)) for d in msg.layout.dim]
+        if tuple(dims) != self.dims:
+            raise SpecError(f"unknown layout: dims {dims}, expected {list(self.dims)}")
+        data = np.asarray(msg.data)
+        if data.size != HEADER_SIZE + self.size:
+            raise SpecError(f"wrong length: {data.size} values, expected {HEADER_SIZE} header + {self.size}")
+        body = data[HEADER_SIZE:]
+        shape = tuple(s for _, s in self.dims)
+        return key, body.reshape(shape) if len(shape) > 1 else body
+
+
+def decode_header(msg: Any) -> StepKey:
+    """The step key of any agrl array message; SpecError if the header is missing or malformed."""
+    try:
+        offset = int(msg.layout.data_offset)
+        data = msg.data
+        n = len(data)
+    except (AttributeError, TypeError) as err:
+        raise SpecError(f"unknown layout: not a MultiArray ({err})") from None
+    if offset != HEADER_SIZE:
+        raise SpecError(f"unknown layout: data_offset {offset}, expected {HEADER_SIZE} ({', '.join(HEADER_FIELDS)})")
+    if n < HEADER_SIZE:
+        raise SpecError(f"wrong length: {n} values, shorter than the {HEADER_SIZE}-value header")
+    head = [data[i] for i in range(HEADER_SIZE)]
+    if not all(math.isfinite(v) and float(v) == int(v) for v in head):
+        raise SpecError(f"header {head} is not four integers ({', '.join(HEADER_FIELDS)})")
+    episode, step, sec, nanosec = (int(v) for v in head)
+    if episode < 0 or step < 0 or sec < 0 or not 0 <= nanosec < 1_000_000_000:
+        raise SpecError(f"header out of range: episode {episode}, step {step}, stamp {sec}.{nanosec:09d}")
+    return StepKey(episode, step, sec, nanosec)
+
+
+def check_finite_in_range(values: np.ndarray, what: str, bound: float | None = 1.0) -> None:
+    """SpecError naming the first NaN/Inf or out-of-range element (with its index)."""
+    bad = ~np.isfinite(values)
+    if bad.any():
+        i = int(np.flatnonzero(bad.reshape(-1))[0])
+        raise SpecError(f"{what} has NaN or Inf ({int(bad.sum())} values; first at index {i}: {values.flat[i]})")
+    if bound is not None:
+        out = np.abs(values) > bound + RANGE_TOLERANCE
+        if out.any():
+            i = int(np.flatnonzero(out.reshape(-1))[0])
+            raise SpecError(f"{what} out of range [-{bound}, {bound}] ({int(out.sum())} values; first at index {i}: "
+                            f"{values.flat[i]})")  # fmt: skip
+
+
+# --------------------------------------------------------------------------------------------------------
+# per-topic codecs
+
+
+class ObservationCodec(ArrayCodec):
+    """``observation``: dim [feature: F], every value finite and in [-1, 1]."""
+
+    def __init__(self, n_features: int) -> None:
+        super().__init__([("feature", n_features)])
+        self.n_features = n_features
+
+    def decode(self, msg: Any) -> tuple[StepKey, np.ndarray]:
+        key, body = super().decode(msg)
+        state = body.astype(np.float32)
+        check_finite_in_range(state, "observation")
+        return key, state
+
+
+class ManeuverCodec(ArrayCodec):
+    """``maneuver``: Int64MultiArray, dim [field: 2] = action index, explored flag."""
+
+    def __init__(self, n_actions: int) -> None:
+        super().__init__([("field", 2)], integer=True)
+        self.n_actions = n_actions
+
+    def encode_action(self, key: StepKey, action: int, explored: bool = False) -> Any:
+        return self.encode(key, (int(action), int(bool(explored))))
+
+    def decode(self, msg: Any) -> tuple[StepKey, int, bool]:  # type: ignore[override]
+        key, body = super().decode(msg)
+        action, explored = int(body[0]), int(body[1])
+        if not 0 <= action < self.n_actions:
+            raise SpecError(f"action {action} out of range for {self.n_actions} actions")
+        if explored not in (0, 1):
+            raise SpecError(f"explored flag {explored} is not 0 or 1")
+        return key, action, bool(explored)
+
+
+def relevance_codec(n_actions: int, n_features: int) -> ArrayCodec:
+    """``attribution/relevance``: dims [action: A, feature: F]."""
+    return ArrayCodec([("action", n_actions), ("feature", n_features)])
+
+
+def per_action_codec(n_actions: int) -> ArrayCodec:
+    """``attribution/sensitivity`` and ``q_values``: dim [action: A]."""
+    return ArrayCodec([("action", n_actions)])
+
+
+class StepCodec(ArrayCodec):
+    """``step``: dim [field: 10] = STEP_FIELDS (reward, the step info of CONVENTIONS, flags, action)."""
+
+    def __init__(self) -> None:
+        super().__init__([("field", len(STEP_FIELDS))])
+
+    def encode_step(self, key: StepKey, reward: float, info: dict[str, Any], terminated: bool, truncated: bool,
+                    action: int) -> Any:  # fmt: skip
+        values = {"reward": reward, "terminated": terminated, "truncated": truncated, "action": action}
+        row = [float(values[f] if f in values else info.get(f, 0.0)) for f in STEP_FIELDS]
+        return self.encode(key, row)
+
+    def decode_step(self, msg: Any) -> tuple[StepKey, dict[str, float]]:
+        key, body = self.decode(msg)
+        return key, dict(zip(STEP_FIELDS, body.tolist(), strict=True))
+
+
+class Transition(NamedTuple):
+    key: StepKey
+    obs: np.ndarray
+    action: int
+    reward: float
+    next_obs: np.ndarray
+    terminated: bool
+    truncated: bool
+
+
+class TransitionCodec(ArrayCodec):
+    """``replay``: dim [field: 2F+4] = s (F), action, reward, s' (F), terminated, truncated."""
+
+    def __init__(self, n_features: int, n_actions: int) -> None:
+        super().__init__([("field", len(transition_fields(n_features)))])
+        self.n_features, self.n_actions = n_features, n_actions
+        self._row = np.empty(2 * n_features + 4)
+
+    def encode_transition(self, key: StepKey, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
+                          terminated: bool, truncated: bool) -> Any:  # fmt: skip
+        f, row = self.n_features, self._row
+        row[:f], row[f], row[f + 1], row[f + 2 : 2 * f + 2] = obs, action, reward, next_obs
+        row[2 * f + 2], row[2 * f + 3] = float(terminated), float(truncated)
+        return self.encode(key, row)
+
+    def decode_transition(self, msg: Any) -> Transition:
+        key, row = self.decode(msg)
+        f = self.n_features
+        check_finite_in_range(row, "transition", bound=None)
+        obs, next_obs = row[:f].astype(np.float32), row[f + 2 : 2 * f + 2].astype(np.float32)
+        check_finite_in_range(obs, "transition obs")
+        check_finite_in_range(next_obs, "transition next_obs")
+        action = int(row[f])
+        if action != row[f] or not 0 <= action < self.n_actions:
+            raise SpecError(f"transition action {row[f]} is not an index below {self.n_actions}")
+        return Transition(key, obs, action, float(row[f + 1]), next_obs, bool(row[2 * f + 2]), bool(row[2 * f + 3]))
+
+
+# --------------------------------------------------------------------------------------------------------
+# JSON topics (std_msgs/String): events and announcements, rare enough that readability wins
+
+
+def encode_json(payload: dict[str, Any]) -> Any:
+    from std_msgs.msg import String
+
+    return String(data=json.dumps(payload, sort_keys=True, default=_jsonable))
+
+
+def _jsonable(value: Any) -> Any:
+    if isinstance(value, np.generic):
+        return value.item()
+    if isinstance(value, np.ndarray):
+        return value.tolist()
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")
+
+
+def decode_json(msg: Any, required: Sequence[str] = ()) -> dict[str, Any]:
+    try:
+        payload = json.loads(msg.data)
+    except (AttributeError, TypeError, ValueError) as err:
+        raise SpecError(f"not a JSON object: {err}") from None
+    if not isinstance(payload, dict):
+        raise SpecError(f"not a JSON object: {type(payload).__name__}")
+    missing = [k for k in required if k not in payload]
+    if missing:
+        raise SpecError(f"JSON message lacks {missing}")
+    return payload
+
+
+def spec_payload(scenario: str, feature_names: Sequence[str], action_names: Sequence[str]) -> dict[str, Any]:
+    """What the bridge latches on ``spec``: enough for any subscriber to label every array."""
+    return {
+        "version": SPEC_VERSION, "scenario": scenario, "feature_names": list(feature_names),
+        "action_names": list(action_names), "header_fields": list(HEADER_FIELDS), "step_fields": list(STEP_FIELDS),
+    }  # fmt: skip
+
+
+def checkpoint_payload(path: str, step: int, scenario: str, method: str) -> dict[str, Any]:
+    return {"path": str(path), "step": int(step), "scenario": scenario, "method": method}
+
+
+def decode_checkpoint(msg: Any) -> dict[str, Any]:
+    payload = decode_json(msg, ("path",))
+    if not isinstance(payload["path"], str) or not payload["path"]:
+        raise SpecError(f"checkpoint path {payload['path']!r} is not a non-empty string")
+    return payload
+
+
+def check_answer(pending: StepKey | None, answer: StepKey) -> str | None:
+    """None when ``answer`` is the maneuver for the ``pending`` observation, else why it is not applied."""
+    if pending is None:
+        return f"maneuver for episode {answer.episode} step {answer.step} arrived with no observation pending"
+    if answer == pending:
+        return None
+    if (answer.episode, answer.step) < (pending.episode, pending.step):
+        return f"stale maneuver for episode {answer.episode} step {answer.step} (waiting for {pending.episode}/" \
+               f"{pending.step})"  # fmt: skip
+    return f"mismatched maneuver {tuple(answer)} for pending observation {tuple(pending)}"

@@ -1,0 +1,171 @@
+"""Which topics exist, their common_interfaces types, layouts, QoS, and the feature and action names.
+
+Everything here is plain data (no rclpy import), so the table in docs/ros.md, the nodes, the recorder and
+the tests all read the same definitions. ``qos_profile`` turns a :class:`QoS` into an rclpy profile lazily.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+DEFAULT_NAMESPACE = "/agrl"
+SPEC_VERSION = 1
+
+# Vehicle slots and per-vehicle features (docs/CONVENTIONS.md); the yielding scenario appends "ramp".
+FEATURES_PER_VEHICLE = ("presence", "x", "y", "vx", "vy", "ax")
+VEHICLE_SLOTS = ("ego", "leader", "left_leader", "left_follower", "right_leader", "right_follower")
+RAMP_SLOT = "ramp"
+ACTION_NAMES = ("lane_left", "lane_keep", "lane_right", "accelerate", "decelerate")
+SAFE_ACTION = 1  # lane_keep: what every node answers when it cannot trust its input
+SCENARIOS = ("lane-change", "yielding", "merging")
+
+# Every array message starts with this header, held in the MultiArray's leading padding
+# (``layout.data_offset`` = 4): the step the message belongs to and the sim-time stamp of that step.
+HEADER_FIELDS = ("episode", "step", "stamp_sec", "stamp_nanosec")
+HEADER_SIZE = len(HEADER_FIELDS)
+
+# Per-step result published by the bridge on `step` after applying a maneuver.
+STEP_FIELDS = (
+    "reward", "speed", "comfort_cost", "safety_cost", "merge_cost", "collision", "lane_change", "terminated",
+    "truncated", "action",
+)  # fmt: skip
+
+
+def feature_names(scenario: str) -> tuple[str, ...]:
+    """``"<slot>.<feature>"`` names of a scenario's observation (36, or 42 for yielding)."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose from {SCENARIOS}")
+    slots = VEHICLE_SLOTS + ((RAMP_SLOT,) if scenario == "yielding" else ())
+    return tuple(f"{slot}.{feature}" for slot in slots for feature in FEATURES_PER_VEHICLE)
+
+
+def action_names(scenario: str) -> tuple[str, ...]:
+    """Lane change has three actions; yielding and merging all five."""
+    if scenario not in SCENARIOS:
+        raise ValueError(f"unknown scenario {scenario!r}; choose from {SCENARIOS}")
+    return ACTION_NAMES[:3] if scenario == "lane-change" else ACTION_NAMES
+
+
+def transition_fields(n_features: int) -> tuple[str, ...]:
+    """Columns of a replay transition: s (F), action, reward, s' (F), terminated, truncated."""
+    return (
+        tuple(f"obs[{i}]" for i in range(n_features))
+        + ("action", "reward")
+        + tuple(f"next_obs[{i}]" for i in range(n_features))
+        + ("terminated", "truncated")
+    )
+
+
+@dataclass(frozen=True)
+class QoS:
+    """A QoS as plain data. Lock-step topics are reliable: a dropped observation would stall the loop."""
+
+    reliable: bool = True
+    transient_local: bool = False  # late joiners get the last sample (spec, checkpoint, active policy)
+    depth: int = 10
+
+
+LOCKSTEP = QoS(reliable=True, depth=10)
+REPLAY = QoS(reliable=True, depth=1000)  # the trainer may fall behind while it learns; keep the backlog
+LATCHED = QoS(reliable=True, transient_local=True, depth=1)
+
+
+@dataclass(frozen=True)
+class Topic:
+    key: str  # short name used in code (`topics.OBSERVATION.key`)
+    relative: str  # name under the namespace; absolute names (leading "/") ignore the namespace
+    msg_type: str  # ROS type, "pkg/msg/Name"
+    qos: QoS
+    publisher: str
+    layout: str  # for docs/ros.md: what is in the message
+
+    def name(self, namespace: str = DEFAULT_NAMESPACE) -> str:
+        if self.relative.startswith("/"):
+            return self.relative
+        return f"{namespace.rstrip('/')}/{self.relative}" if namespace not in ("", "/") else f"/{self.relative}"
+
+
+HDR = "data[0:4] = episode, step, stamp sec, nanosec (layout.data_offset = 4)"
+OBSERVATION = Topic(
+    "observation", "observation", "std_msgs/msg/Float64MultiArray", LOCKSTEP, "sim_bridge_node",
+    f"{HDR}; dim [feature: F] (F = 36, yielding 42), values in [-1, 1], order of `feature_names`",
+)  # fmt: skip
+MANEUVER = Topic(
+    "maneuver", "maneuver", "std_msgs/msg/Int64MultiArray", LOCKSTEP, "decision_node",
+    f"{HDR} copied from the observation it answers; dim [field: 2] = action index, explored (0/1)",
+)  # fmt: skip
+RELEVANCE = Topic(
+    "relevance", "attribution/relevance", "std_msgs/msg/Float64MultiArray", LOCKSTEP, "decision_node",
+    f"{HDR}; dims [action: A, feature: F], row-major: LRP-KAN relevance r_a(s) of each feature for Q_a",
+)  # fmt: skip
+SENSITIVITY = Topic(
+    "sensitivity", "attribution/sensitivity", "std_msgs/msg/Float64MultiArray", LOCKSTEP, "decision_node",
+    f"{HDR}; dim [action: A]: D_a, the attribution change under perturbation (eq. 21 or the chosen metric)",
+)  # fmt: skip
+Q_VALUES = Topic(
+    "q_values", "q_values", "std_msgs/msg/Float64MultiArray", LOCKSTEP, "decision_node",
+    f"{HDR}; dim [action: A]: Q-values of the PAE-KAN",
+)  # fmt: skip
+STEP = Topic(
+    "step", "step", "std_msgs/msg/Float64MultiArray", LOCKSTEP, "sim_bridge_node",
+    f"{HDR} of the step acted on; dim [field: 10] = " + ", ".join(STEP_FIELDS),
+)  # fmt: skip
+REPLAY_TOPIC = Topic(
+    "replay", "replay", "std_msgs/msg/Float64MultiArray", REPLAY, "sim_bridge_node",
+    f"{HDR} of s; dim [field: 2F+4] = s (F), action, reward, s' (F), terminated, truncated",
+)  # fmt: skip
+EPISODE = Topic(
+    "episode", "episode", "std_msgs/msg/String", LOCKSTEP, "sim_bridge_node",
+    'JSON: {"event": "start"|"end"|"done", "episode", "scenario", ...}; "end" adds the paper\'s metrics '
+    "(return, success, collision, avg_speed, safety_cost, comfort_cost, merge_cost, steps) and decision "
+    "latency and timeouts",
+)  # fmt: skip
+SPEC = Topic(
+    "spec", "spec", "std_msgs/msg/String", LATCHED, "sim_bridge_node",
+    'JSON: {"version", "scenario", "feature_names", "action_names", "header_fields", "step_fields"}',
+)  # fmt: skip
+CHECKPOINT = Topic(
+    "checkpoint", "checkpoint", "std_msgs/msg/String", LATCHED, "trainer_node",
+    'JSON: {"path", "step", "scenario", "method"}: a checkpoint file written completely (atomic rename)',
+)  # fmt: skip
+POLICY = Topic(
+    "policy", "policy", "std_msgs/msg/String", LATCHED, "decision_node",
+    'JSON: {"path", "scenario", "method", "n_features", "n_actions"}: the checkpoint now in use',
+)  # fmt: skip
+CLOCK = Topic(
+    "clock", "/clock", "rosgraph_msgs/msg/Clock", LOCKSTEP, "sim_bridge_node",
+    "simulation time (env time), published after every reset and step; use_sim_time nodes follow it",
+)  # fmt: skip
+
+TOPICS: dict[str, Topic] = {
+    t.key: t
+    for t in (OBSERVATION, MANEUVER, RELEVANCE, SENSITIVITY, Q_VALUES, STEP, REPLAY_TOPIC, EPISODE, SPEC,
+              CHECKPOINT, POLICY, CLOCK)
+}  # fmt: skip
+
+
+def topic_names(namespace: str = DEFAULT_NAMESPACE, keys: Sequence[str] | None = None) -> dict[str, str]:
+    """Full topic names by key."""
+    return {k: TOPICS[k].name(namespace) for k in (keys or TOPICS)}
+
+
+def qos_profile(qos: QoS) -> Any:
+    """The rclpy ``QoSProfile`` for a :class:`QoS` (rclpy imported only here, only when called)."""
+    from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
+
+    return QoSProfile(
+        history=HistoryPolicy.KEEP_LAST,
+        depth=qos.depth,
+        reliability=ReliabilityPolicy.RELIABLE if qos.reliable else ReliabilityPolicy.BEST_EFFORT,
+        durability=DurabilityPolicy.TRANSIENT_LOCAL if qos.transient_local else DurabilityPolicy.VOLATILE,
+    )
+
+
+def message_class(msg_type: str) -> type:
+    """``"std_msgs/msg/String"`` → the generated Python class."""
+    import importlib
+
+    package, _, name = msg_type.split("/")
+    return getattr(importlib.import_module(f"{package}.msg"), name)
