@@ -11,6 +11,7 @@ from typing import Any
 
 import numpy as np
 from highway_env.road.road import Road, RoadNetwork
+from highway_env.vehicle.behavior import IDMVehicle
 
 # Observation normalisation (all values end up in [-1, 1] after division and clipping).
 OBSERVATION: dict[str, float] = {
@@ -146,3 +147,14 @@ def make_road(
         record_history=record_history,
         neighbour_vehicles_connected_lanes=neighbour_vehicles_connected_lanes,
     )
+
+
+def traffic_vehicle_class(engine: str = "stock") -> type[IDMVehicle]:
+    """The IDM/MOBIL class of the traffic: highway-env's, or (``"fast"``) its float-arithmetic twin."""
+    if engine == "fast":
+        from sim_bridge.fast_vehicles import FastIDMVehicle  # lazy: the stock path must not need it
+
+        return FastIDMVehicle
+    if engine == "stock":
+        return IDMVehicle
+    raise ValueError(f"road_engine must be 'fast' or 'stock', not {engine!r}")

@@ -16,6 +16,7 @@ to stock's (the equivalence test compares whole episodes). No random numbers are
 
 from __future__ import annotations
 
+import math
 from bisect import bisect_left
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -25,6 +26,8 @@ import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
 from highway_env.vehicle.objects import Landmark, RoadObject
+
+from sim_bridge.fast_vehicles import _TWO_PI, _axis_geometry, local_coordinates
 
 if TYPE_CHECKING:
     from highway_env.vehicle.kinematics import Vehicle
@@ -38,34 +41,63 @@ _STOCK_ON_LANE = AbstractLane.on_lane
 
 
 class FastRoadNetwork(RoadNetwork):
-    """``RoadNetwork`` whose ``get_closest_lane_index`` (every vehicle, every sub-step) skips hopeless lanes.
+    """``RoadNetwork`` whose ``get_closest_lane_index`` (every vehicle, every sub-step) is cheaper, same answers.
 
-    Stock evaluates ``distance_with_heading`` on every lane. That distance is ``abs(lateral)`` plus terms that
-    are never negative, so in floating point it is never below ``abs(lateral)``; a lane whose lateral offset
-    (cheaply bounded from below) already exceeds the best exact distance cannot be the answer. The lanes that
-    remain are evaluated with stock's own method, and ties go to the first lane in graph order, like argmin.
+    Straight, axis-aligned lanes (every main lane here): stock's ``distance_with_heading`` evaluated on Python
+    floats with the same operations (exact, see ``sim_bridge.fast_vehicles``). Other lanes: stock's method, but
+    skipped when a lower bound of their distance (their lateral offset plus end overshoot, minus a tolerance;
+    ``distance_with_heading`` only adds non-negative terms to it) already exceeds the best distance. Ties go to
+    the first lane in graph order, like stock's argmin.
     """
 
+    def _flat_lanes(self) -> list[tuple[int, LaneIndex, AbstractLane, tuple | None]]:
+        """(rank in graph order, index, lane, axis geometry or None) of every lane; rebuilt when lanes change."""
+        key = (id(self.graph), self.__dict__.get("_fast_version", 0))
+        cached = self.__dict__.get("_fast_lanes")
+        if cached is None or cached[0] != key:
+            flat = [(_from, _to, _id, lane) for _from, to_dict in self.graph.items()
+                    for _to, lanes in to_dict.items() for _id, lane in enumerate(lanes)]
+            cached = self.__dict__["_fast_lanes"] = (key, [
+                (rank, (_from, _to, _id), lane, _axis_geometry(lane))
+                for rank, (_from, _to, _id, lane) in enumerate(flat)])
+        return cached[1]
+
+    def add_lane(self, _from: str, _to: str, lane: AbstractLane) -> None:
+        super().add_lane(_from, _to, lane)
+        self.__dict__["_fast_version"] = self.__dict__.get("_fast_version", 0) + 1
+
     def get_closest_lane_index(self, position: np.ndarray, heading: float | None = None) -> LaneIndex:
-        px, py = float(position[0]), float(position[1])
-        if not (np.isfinite(px) and np.isfinite(py)) or (heading is not None and not np.isfinite(heading)):
+        px, py = position.tolist()
+        if not (math.isfinite(px) and math.isfinite(py)) or (heading is not None and not math.isfinite(heading)):
             return super().get_closest_lane_index(position, heading)
-        bounds: list[tuple[float, int, LaneIndex, AbstractLane]] = []
-        rank = 0
-        for _from, to_dict in self.graph.items():
-            for _to, lanes in to_dict.items():
-                for _id, lane in enumerate(lanes):
-                    bounds.append((_lateral_lower_bound(lane, px, py), rank, (_from, _to, _id), lane))
-                    rank += 1
-        bounds.sort()
-        best_distance, best_rank, best_index = np.inf, -1, None
-        for bound, rank, index, lane in bounds:
-            if bound > best_distance:
-                break
+        best_distance, best_rank, best_index = math.inf, -1, None
+        others = []
+        for rank, index, lane, g in self._flat_lanes():
+            if g is None:
+                others.append((rank, index, lane))
+                continue
+            # AbstractLane.distance_with_heading with StraightLane.local_coordinates / heading_at, on floats.
+            dx, dy = px - g[0], py - g[1]
+            r = abs(dx * g[4] + dy * g[5])
+            if r > best_distance:  # the distance is |r| plus non-negative terms: this lane cannot win
+                continue
+            s = dx * g[2] + dy * g[3]
+            distance = r + max(s - g[6], 0) + max(0 - s, 0)
+            if heading is not None:
+                distance = distance + 1.0 * abs(((heading - g[7] + np.pi) % _TWO_PI) - np.pi)
+            if distance < best_distance:  # lanes come in graph order: the first of equal distances stays
+                best_distance, best_rank, best_index = distance, rank, index
+            elif distance != distance:  # NaN: let stock's argmin decide
+                return super().get_closest_lane_index(position, heading)
+        for rank, index, lane in others:
+            if _lateral_lower_bound(lane, px, py) > best_distance:
+                continue
             distance = lane.distance_with_heading(position, heading)
             if distance < best_distance or (distance == best_distance and rank < best_rank):
                 best_distance, best_rank, best_index = distance, rank, index
-        if best_index is None:  # e.g. a NaN distance: let stock's argmin decide
+            elif distance != distance:
+                return super().get_closest_lane_index(position, heading)
+        if best_index is None:
             return super().get_closest_lane_index(position, heading)
         return best_index
 
@@ -110,11 +142,13 @@ class FastRoad(Road):
 
     # Set only while act() runs (positions are frozen then). Class-level defaults keep the constructor stock's
     # and let an existing Road be switched with ``road.__class__ = FastRoad``.
+    fast_vehicles = True  # EgoVehicle on this road is sim_bridge.fast_vehicles.FastEgoVehicle
     _entities: list[RoadObject] | None = None
     _positions: np.ndarray | None = None
     _order: dict[int, int]  # id(entity) -> its index in _entities (stock's iteration order)
     _lanes: dict[int, _LaneEntry]
     _offsets: dict[LaneIndex, list[tuple[AbstractLane, float]]]
+    _kinematics: dict[int, tuple[np.ndarray, np.ndarray]] | None = None  # id -> (direction, velocity), in act()
 
     def _use_fast_network(self) -> None:
         # Vehicles find their lane through road.network every sub-step: switch a plain RoadNetwork to the
@@ -139,10 +173,11 @@ class FastRoad(Road):
         self._order = {id(e): k for k, e in enumerate(self._entities)}
         self._lanes = {}
         self._offsets = {}
+        self._kinematics = {}
         try:
             yield
         finally:
-            self._entities = self._positions = None
+            self._entities = self._positions = self._kinematics = None
             self._order, self._lanes, self._offsets = {}, {}, {}
 
     def neighbour_vehicles(
@@ -159,7 +194,7 @@ class FastRoad(Road):
         # If the vehicle is on that lane, the index already holds the s that stock computes for it.
         s = self._lane_entry(lane).members.get(self._order.get(id(vehicle), -1))
         if s is None:
-            s = lane.local_coordinates(vehicle.position)[0]
+            s = local_coordinates(lane, vehicle.position)[0]
 
         best_front: tuple[float, int] | None = None  # (s_v, order): min s_v >= s, ties -> largest order
         best_rear: tuple[float, int] | None = None  # max s_v < s, ties -> smallest order
@@ -243,10 +278,16 @@ class FastRoad(Road):
         entities = self._entities
         candidates = self._candidates(lane)
         found: list[tuple[float, int]] = []
+        stock_on_lane = type(lane).on_lane is _STOCK_ON_LANE
         for order in candidates:
             position = entities[order].position
-            s_v, lat_v = lane.local_coordinates(position)
-            if lane.on_lane(position, s_v, lat_v, margin=1):
+            s_v, lat_v = local_coordinates(lane, position)
+            if stock_on_lane:  # AbstractLane.on_lane(position, s_v, lat_v, margin=1) on Python floats
+                on = (abs(lat_v) <= lane.width_at(s_v) / 2 + 1
+                      and -lane.VEHICLE_LENGTH <= s_v < lane.length + lane.VEHICLE_LENGTH)
+            else:
+                on = lane.on_lane(position, s_v, lat_v, margin=1)
+            if on:
                 found.append((s_v, -order))
         found.sort()
         entry = _LaneEntry([s for s, _ in found], [-neg for _, neg in found])

@@ -12,9 +12,9 @@ from typing import Any
 
 import numpy as np
 from highway_env.road.road import Road
-from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 
+from sim_bridge.config import traffic_vehicle_class
 from sim_bridge.roads import WIDTH, Layout
 
 
@@ -26,6 +26,7 @@ class Traffic:
         self.speeds = config["traffic_speed"]
         self.max_count = int(config["vehicles_count"])
         self.collisions = bool(config["traffic_collisions"])
+        self.vehicle_class = traffic_vehicle_class(config.get("road_engine", "stock"))  # IDM/MOBIL, same results
         self.vehicles: list[Vehicle] = []  # the ones this manager owns (never the ego or the ramp vehicle)
 
     def gap(self) -> float:
@@ -42,8 +43,8 @@ class Traffic:
         lo, hi = self.speeds
         target = float(self.rng.uniform(lo, hi))
         # Main lanes are straight along +x at y = lane * WIDTH (roads.py), so this is on the lane centre.
-        v = IDMVehicle(self.road, np.array([x, lane * WIDTH]), speed=target if speed is None else speed,
-                       target_speed=target)
+        v = self.vehicle_class(self.road, np.array([x, lane * WIDTH]), speed=target if speed is None else speed,
+                              target_speed=target)
         v.check_collisions = self.collisions
         self.road.vehicles.append(v)
         self.vehicles.append(v)

@@ -19,6 +19,14 @@ class EgoVehicle(IDMVehicle):
     proportional speed controller toward that target speed, like its ``MDPVehicle``: no car-following at all.
     """
 
+    def __new__(cls, road: Road | None = None, *args, **kwargs) -> EgoVehicle:
+        # On a FastRoad (road_engine "fast") the ego is its float-arithmetic twin, with identical results.
+        if cls is EgoVehicle and getattr(road, "fast_vehicles", False):
+            from sim_bridge.fast_vehicles import FastEgoVehicle
+
+            cls = FastEgoVehicle
+        return super().__new__(cls)
+
     def __init__(
         self,
         road: Road,

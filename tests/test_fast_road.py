@@ -1,6 +1,7 @@
-"""FastRoad gives stock highway-env's results: whole episodes, neighbour queries, collisions, lane lookup.
+"""The fast engine gives stock highway-env's results: whole episodes, neighbour queries, collisions, lane lookup.
 
-Everything runs real highway-env. The episode tests run every scenario with both road engines from the same
+Everything runs real highway-env. The episode tests run every scenario with both engines (FastRoad and the
+float-arithmetic vehicles of sim_bridge.fast_vehicles, against Road and highway-env's IDMVehicle) from the same
 seed and random actions, and compare every vehicle's state and every reward at every decision.
 """
 
@@ -22,7 +23,9 @@ from highway_env.vehicle.objects import Landmark, Obstacle
 import sim_bridge
 from sim_bridge import roads
 from sim_bridge.fast_road import FastRoad, FastRoadNetwork
+from sim_bridge.fast_vehicles import FastEgoVehicle, FastIDMVehicle
 from sim_bridge.vector import make_vector_env
+from sim_bridge.vehicles import EgoVehicle
 
 EPISODES = 20
 DECISIONS = 4  # per episode: short, so that 20 episodes of each scenario stay quick
@@ -69,6 +72,50 @@ def test_scenario_episodes_match_stock(scenario: str) -> None:
         _assert_same(stock, fast)
         moved += abs(stock[-1][4][0, 0] - stock[0][4][0, 0])
     assert moved > EPISODES * 10.0  # the comparison covered real driving, not frozen scenes
+
+
+def test_engines_use_their_vehicle_classes() -> None:
+    fast, stock = sim_bridge.make("yielding", road_engine="fast"), sim_bridge.make("yielding", road_engine="stock")
+    fast.reset(seed=0)
+    stock.reset(seed=0)
+    assert type(fast.unwrapped.vehicle) is FastEgoVehicle and type(stock.unwrapped.vehicle) is EgoVehicle
+    assert FastIDMVehicle in {type(v) for v in fast.unwrapped.road.vehicles}
+    assert {type(v) for v in stock.unwrapped.road.vehicles}.isdisjoint({FastIDMVehicle, FastEgoVehicle})
+
+
+def _exact_trace(make_env, seed: int, decisions: int, actions) -> list[tuple]:
+    """Bytes of the observation and of every vehicle's state, reward, flags, lane and target lane per decision."""
+    env = make_env()
+
+    def snapshot(obs: np.ndarray, *outcome) -> tuple:
+        lanes = [(v.lane_index, v.target_lane_index) for v in env.unwrapped.road.vehicles]
+        return obs.tobytes(), _state(env).tobytes(), lanes, outcome
+
+    trace = [snapshot(env.reset(seed=seed)[0])]
+    for step in range(decisions):
+        obs, reward, terminated, truncated, _ = env.step(actions(step))
+        trace.append(snapshot(obs, reward, terminated, truncated))
+        if terminated or truncated:
+            break
+    env.close()
+    return trace
+
+
+@pytest.mark.parametrize(("vehicles", "seeds", "decisions"), [(50, 2, 40), (100, 1, 20)])
+def test_bench_traffic_is_bit_identical(vehicles: int, seeds: int, decisions: int) -> None:
+    """The benchmark's lane change at 50 and 100 vehicles, long episodes (MOBIL lane changes): same bits."""
+    from agrl_ros.benchmarks.sim import lane_change_traffic
+
+    config = lane_change_traffic(vehicles)
+    for seed in range(seeds):
+        actions = [1] * decisions  # keep lane (random lane changes crash the ego in a few decisions), one change
+        actions[decisions // 2] = 2 * seed
+        stock = _exact_trace(lambda: sim_bridge.make("lane-change", road_engine="stock", **config), seed, decisions,
+                             actions.__getitem__)
+        fast = _exact_trace(lambda: sim_bridge.make("lane-change", road_engine="fast", **config), seed, decisions,
+                            actions.__getitem__)
+        assert len(stock) > decisions // 2
+        assert fast == stock
 
 
 def test_dense_colliding_traffic_matches_stock() -> None:

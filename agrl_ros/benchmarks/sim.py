@@ -4,9 +4,9 @@ All with random actions, in one run, as medians over repeats (resets are not tim
 
 - each scenario (lane-change, yielding, merging) with its default config, and stock ``highway-v0`` (4 lanes,
   50 vehicles, 15 Hz) as the baseline;
-- lane change with ``road_engine`` "fast" and "stock" at 20, 50 and 100 vehicles (the traffic window is
-  stretched so that that many vehicles fit at the paper's ~30 m spacing), with the ratio; fast and stock
-  alternate within each repeat so that they see the same machine load;
+- lane change with ``road_engine`` "fast" (FastRoad + sim_bridge.fast_vehicles) and "stock" at 20, 50 and 100
+  vehicles (the traffic window is stretched so that that many vehicles fit at the paper's ~30 m spacing), with the
+  ratio; fast and stock alternate within each repeat so that they see the same machine load;
 - lane change (fast) in ``sim_bridge.vector.make_vector_env`` with 1 and 2 workers: total decisions/s.
 
 The JSON line has one key per scenario, ``stock_highway_v0``, ``fast_vs_stock_50`` (lane change, 50 vehicles)
@@ -120,7 +120,7 @@ def main(args: argparse.Namespace) -> int:
     print(f"decisions/s, random actions, median of {args.repeats} x {args.decisions} decisions")
     for key in (*SCENARIOS, "stock_highway_v0"):
         print(f"  {key:<18} {rate[key]:8.1f}   ({count[key]:.0f} vehicles)")
-    print("lane change, fast vs stock road core:")
+    print("lane change, fast vs stock engine (road and vehicles):")
     for n, row in engines.items():
         print(f"  {n:>4} vehicles (~{row['vehicles']:.0f} alive)  fast {row['fast']:7.1f}  stock {row['stock']:7.1f}"
               f"  ratio {row['ratio']:5.2f}")
