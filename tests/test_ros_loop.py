@@ -34,6 +34,8 @@ def loop():
         store = {k: client.collect(k) for k in ("observation", "maneuver", "relevance", "sensitivity", "q_values",
                                                  "step", "replay")}  # fmt: skip
         decider = procs.start("decision_node", {"namespace": NS})
+        outputs = ("maneuver", "relevance", "sensitivity", "q_values")
+        assert client.wait_for_publishers(outputs, 60.0), procs.log("decision_node")[-3000:]
         bridge = procs.start("sim_bridge_node", {"namespace": NS, "episodes": EPISODES,
                                                  "wait_for_subscribers": ["episode", "step", "replay", "observation:2"],
                                                  "scenario_config": json.dumps(FAST)})  # fmt: skip

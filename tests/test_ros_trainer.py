@@ -80,6 +80,7 @@ def test_bad_checkpoint_keeps_the_old_policy(online, tmp_path):
     maneuvers = client.collect("maneuver")
     pub = publisher(client.node, "observation", NS)
     client.spin_until(lambda: pub.get_subscription_count() > 0, 10.0)
+    assert client.wait_for_publishers(["maneuver"], 10.0)
     client.spin_until(lambda: False, 0.3)
     pub.publish(ObservationCodec(36).encode(StepKey(7, 0, 0, 0), [0.0] * 36))
     assert client.spin_until(lambda: len(maneuvers) > 0, 10.0)

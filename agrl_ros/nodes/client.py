@@ -43,6 +43,7 @@ class AgrlClient:
         self.executor.add_node(self.node)
         self.events: list[dict[str, Any]] = []
         self.received: dict[str, list[Any]] = {}
+        self.subscriptions: dict[str, Any] = {}
         self.on_event: Callable[[dict[str, Any]], None] | None = None
         subscription(self.node, "episode", namespace, self._on_episode)
 
@@ -58,8 +59,13 @@ class AgrlClient:
     def collect(self, key: str) -> list[Any]:
         """Start keeping every message of topic ``key``; returns the (growing) list."""
         store = self.received.setdefault(key, [])
-        subscription(self.node, key, self.namespace, store.append)
+        self.subscriptions[key] = subscription(self.node, key, self.namespace, store.append)
         return store
+
+    def wait_for_publishers(self, keys: Sequence[str], timeout: float) -> bool:
+        """Spin until every collected topic in ``keys`` is matched with a publisher: DDS discovery takes a
+        moment, and a message published before the match is never delivered."""
+        return self.spin_until(lambda: all(self.subscriptions[k].get_publisher_count() > 0 for k in keys), timeout)
 
     def spin_until(self, done: Callable[[], bool], timeout: float, alive: Callable[[], bool] | None = None) -> bool:
         deadline = time.monotonic() + timeout
