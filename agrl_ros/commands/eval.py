@@ -1,0 +1,46 @@
+"""Greedy test episodes of a policy and the paper's test metrics (Tables 8-10).
+
+The checkpoint defaults to the shipped lane-change policy. ``--json`` prints one JSON object as the last line.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", default=None, help="policy checkpoint (default: the shipped policy)")
+    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--seed", type=int, default=0, help="picks the test episodes (never the training ones)")
+    parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
+    parser.add_argument("--out", default=None, help="also write the result (with per-episode rows) to this JSON file")
+    parser.add_argument("--json", action="store_true")
+
+
+def main(args: argparse.Namespace) -> int:
+    import torch
+
+    from agrl_ros.checkpoint import CheckpointError, shipped_policy_path
+    from agrl_ros.commands.train import parse_assignments
+    from agrl_ros.evaluation import evaluate_checkpoint
+
+    torch.set_num_threads(1)
+    path = args.checkpoint or shipped_policy_path()
+    try:
+        result = evaluate_checkpoint(path, args.episodes, args.seed, parse_assignments(args.env), progress=True)
+    except CheckpointError as err:
+        print(f"agrl eval: {err}")
+        return 1
+    if args.out:
+        with open(args.out, "w") as f:
+            json.dump(result, f, indent=2)
+    m = result["metrics"]
+    print(f"{result['method']} on {result['scenario']}, {args.episodes} greedy episodes ({path})")
+    for key, scale in (("return", 1), ("success", 100), ("avg_speed", 1), ("safety_cost", 1), ("comfort_cost", 1),
+                       ("merge_cost", 1), ("steps", 1)):  # fmt: skip
+        unit = " %" if key == "success" else ""
+        print(f"  {key:<13} {m[key]['mean'] * scale:9.4f} ± {m[key]['std'] * scale:.4f}{unit}")
+    if args.json:
+        print(json.dumps({k: v for k, v in result.items() if k != "per_episode"}))
+    return 0

@@ -1,0 +1,81 @@
+"""Global attribution prior of a trained KAN policy (paper eq. 14-15): the gate initialisation for AGRL.
+
+Runs the policy greedily for ``--states`` M decisions (or samples M states from the run's replay buffer
+with ``--source replay``), computes the LRP-KAN relevance of the greedy action in each, and writes
+u_i = mean_m |r_i^(m)| with ``save_prior``. ``agrl train --method agrl --prior OUT`` then min-max scales it
+and takes its logit (eq. 16-17) to initialise the PAE-KAN gate.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+
+import numpy as np
+import torch
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--checkpoint", required=True, help="a trained KAN-IDRL (or PAE-KAN) checkpoint")
+    parser.add_argument("--out", required=True, help="prior file to write")
+    parser.add_argument("--states", type=int, default=2000, help="M, the number of states")
+    parser.add_argument("--source", choices=("rollout", "replay"), default="rollout")
+    parser.add_argument("--seed", type=int, default=12345)
+    parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
+
+
+def collect_states(checkpoint, n_states: int, seed: int, env_config: dict) -> np.ndarray:
+    """M states visited by the greedy policy, over as many episodes as it takes."""
+    from agrl_ros.training import make_env
+
+    env = make_env(checkpoint.scenario, env_config)
+    states, episode = [], 0
+    try:
+        while len(states) < n_states:
+            obs, _ = env.reset(seed=seed + episode)
+            episode += 1
+            done = False
+            while not done and len(states) < n_states:
+                states.append(obs)
+                with torch.no_grad():
+                    action = int(checkpoint.model(torch.as_tensor(obs).unsqueeze(0)).argmax())
+                obs, _, terminated, truncated, _ = env.step(action)
+                done = terminated or truncated
+    finally:
+        env.close()
+    return np.stack(states).astype(np.float32)
+
+
+def main(args: argparse.Namespace) -> int:
+    from agrl_ros.attribution import global_importance_of_policy
+    from agrl_ros.checkpoint import load_checkpoint, save_prior
+    from agrl_ros.commands.train import parse_assignments
+    from agrl_ros.models import PAEKAN
+    from agrl_ros.replay import ReplayBuffer
+
+    torch.set_num_threads(1)
+    ckpt = load_checkpoint(args.checkpoint)
+    if not isinstance(ckpt.model, PAEKAN):
+        raise SystemExit(f"{args.checkpoint}: LRP-KAN needs a KAN policy, this is a {ckpt.config['kind']} network")
+    if args.source == "replay":
+        replay = ReplayBuffer.load(Path(args.checkpoint).with_suffix(".replay.npz"))
+        idx = np.random.default_rng(args.seed).choice(len(replay), size=min(args.states, len(replay)), replace=False)
+        states = replay.obs[idx]
+    else:
+        states = collect_states(ckpt, args.states, args.seed, parse_assignments(args.env))
+    importance = global_importance_of_policy(ckpt.model, torch.from_numpy(states))
+    extra = {"source_checkpoint": str(args.checkpoint), "source_method": ckpt.method, "n_states": int(len(states)),
+             "state_source": args.source, "seed": args.seed}  # fmt: skip
+    save_prior(args.out, importance, feature_names=ckpt.feature_names, scenario=ckpt.scenario, extra=extra)
+    top = torch.argsort(importance, descending=True)[:8].tolist()
+    print(
+        json.dumps(
+            {
+                "out": args.out,
+                "n_states": len(states),
+                "top_features": [[ckpt.feature_names[i], round(float(importance[i]), 5)] for i in top],
+            }
+        )
+    )
+    return 0

@@ -1,0 +1,51 @@
+"""Tables (like paper Tables 4 and 8-10), learning curves (Fig. 4) and an attribution heatmap (Fig. 9) from runs.
+
+``agrl report runs/cmp --out docs/results --heatmap agrl_ros/policies/lane_change_agrl.pt`` finds every run
+directory below the given ones, writes ``training.md``, ``test.md``, ``learning_curves_<scenario>.png`` and
+``attribution_heatmap.png`` into OUT, and prints the markdown.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("dirs", nargs="+", help="run directories, or folders holding them")
+    parser.add_argument("--out", required=True)
+    parser.add_argument("--window", type=int, default=None, help="override Table 3's W")
+    parser.add_argument("--threshold", type=float, default=None, help="override Table 3's R_th")
+    parser.add_argument("--smooth", type=int, default=10, help="moving-average window of the learning curves")
+    parser.add_argument("--heatmap", default=None, help="KAN checkpoint for the attribution heatmap")
+    parser.add_argument("--state-seed", type=int, default=7, help="episode seed of the heatmap's state")
+    parser.add_argument("--state-step", type=int, default=20, help="greedy decisions before the heatmap's state")
+    parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
+
+
+def main(args: argparse.Namespace) -> int:
+    from agrl_ros import report
+    from agrl_ros.checkpoint import load_checkpoint
+    from agrl_ros.commands.train import parse_assignments
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    runs = report.find_runs(args.dirs)
+    if not runs:
+        print(f"agrl report: no run directories (run.json + episodes.csv) under {args.dirs}")
+        return 1
+    training = report.training_table(runs, args.window, args.threshold)
+    test = report.test_table(runs)
+    (out / "training.md").write_text(training)
+    (out / "test.md").write_text(test)
+    written = report.plot_learning_curves(runs, out, args.smooth)
+    written += report.plot_learning_curves(runs, out, args.smooth, by="decisions")
+    if args.heatmap:
+        ckpt = load_checkpoint(args.heatmap)
+        state = report.state_after(ckpt, args.state_seed, args.state_step, parse_assignments(args.env))
+        written.append(report.plot_attribution_heatmap(ckpt, state, out / "attribution_heatmap.png"))
+    print(training)
+    print(test)
+    for path in written:
+        print(f"wrote {path}")
+    return 0

@@ -1,0 +1,79 @@
+"""Greedy test episodes and the paper's test metrics (Tables 8-10).
+
+Test episodes use seeds far from the training ones (``TEST_SEED_BASE``), the greedy action (ε = 0) and no
+learning. Per method the paper reports the mean and std over episodes of the cumulative reward, the success
+rate, the average speed and the safety, comfort and merge-speed costs; ``summarise`` computes them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+TEST_SEED_BASE = 900_000_000
+METRIC_KEYS = ("return", "success", "collision", "avg_speed", "safety_cost", "comfort_cost", "merge_cost", "steps")
+
+
+def run_episodes(
+    model: nn.Module,
+    scenario: str,
+    episodes: int,
+    seed: int = 0,
+    env_config: dict[str, Any] | None = None,
+    progress: bool = False,
+) -> list[dict[str, Any]]:
+    """``episodes`` greedy episodes; one metrics row each (sim_bridge.metrics.EpisodeMetrics)."""
+    from agrl_ros.training import make_env
+    from sim_bridge.metrics import EpisodeMetrics
+
+    env = make_env(scenario, env_config)
+    rows = []
+    iterator = range(episodes)
+    if progress:
+        from tqdm import tqdm
+
+        iterator = tqdm(iterator, desc=f"eval {scenario}", unit="ep")
+    model.eval()
+    try:
+        for episode in iterator:
+            obs, _ = env.reset(seed=TEST_SEED_BASE + seed * 10_007 + episode)
+            metrics = EpisodeMetrics()
+            while True:
+                with torch.inference_mode():
+                    action = int(model(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)).argmax())
+                obs, reward, terminated, truncated, info = env.step(action)
+                metrics.add(reward, info)
+                if terminated or truncated:
+                    break
+            rows.append(metrics.summary())
+    finally:
+        env.close()
+    return rows
+
+
+def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
+    """Mean and std over episodes of every test metric; success is reported as a rate in [0, 1]."""
+    out = {}
+    for key in METRIC_KEYS:
+        values = np.array([float(r[key]) for r in rows], dtype=np.float64)
+        out[key] = (
+            {"mean": float(values.mean()), "std": float(values.std())}
+            if len(values)
+            else {"mean": float("nan"), "std": float("nan")}
+        )
+    out["episodes"] = {"mean": float(len(rows)), "std": 0.0}
+    return out
+
+
+def evaluate_checkpoint(path, episodes: int, seed: int = 0, env_config: dict[str, Any] | None = None,
+                        progress: bool = False) -> dict[str, Any]:  # fmt: skip
+    from agrl_ros.checkpoint import load_checkpoint
+
+    ckpt = load_checkpoint(path)
+    rows = run_episodes(ckpt.model, ckpt.scenario, episodes, seed, env_config, progress)
+    return {"checkpoint": str(path), "scenario": ckpt.scenario, "method": ckpt.method, "episodes": episodes,
+            "env_config": env_config or {}, "metrics": summarise(rows), "per_episode": rows}  # fmt: skip

@@ -1,0 +1,251 @@
+"""Tables and figures of paper §5 from run directories.
+
+- Table 4/6/7: training collisions and convergence episodes (eq. 33–34 with Table 3's W and R_th), mean ± std
+  over seeds; a seed whose moving average never reaches R_th is counted apart ("reached k/n").
+- Tables 8–10: greedy test metrics from each run's ``eval.json`` (``agrl eval --out``), mean ± std over seeds.
+- Fig. 4-style learning curves (return, success, speed, safety and comfort cost), mean over seeds ± std.
+- Fig. 9-style attribution heatmap: LRP-KAN relevance of one state, vehicles × features, one panel per action.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import warnings
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from agrl_ros.hyperparams import CONVERGENCE, METHODS
+
+CURVES = (("return", "cumulative reward"), ("success", "success rate"), ("avg_speed", "average speed [m/s]"),
+          ("safety_cost", "safety cost"), ("comfort_cost", "comfort cost"))  # fmt: skip
+TEST_COLUMNS = (("return", "Avg. cumulative reward", 1.0), ("success", "Success rate (%)", 100.0),
+                ("avg_speed", "Avg. speed (m/s)", 1.0), ("safety_cost", "Safety cost", 1.0),
+                ("comfort_cost", "Comfort cost", 1.0), ("merge_cost", "Merge-speed cost", 1.0))  # fmt: skip
+
+
+@dataclass
+class Run:
+    path: Path
+    scenario: str
+    method: str
+    seed: int
+    rows: list[dict[str, float]]
+    eval: dict[str, Any] | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+
+    def column(self, key: str) -> np.ndarray:
+        return np.array([r[key] for r in self.rows], dtype=np.float64)
+
+
+def load_run(path: Path) -> Run:
+    meta = json.loads((path / "run.json").read_text())
+    with (path / "episodes.csv").open(newline="") as f:
+        rows = [{k: float(v) if v not in ("", None) else float("nan") for k, v in r.items()} for r in csv.DictReader(f)]
+    ev = json.loads((path / "eval.json").read_text()) if (path / "eval.json").exists() else None
+    return Run(path, meta["scenario"], meta["method"], int(meta["seed"]), rows, ev, meta)
+
+
+def find_runs(dirs: Sequence[str | Path]) -> list[Run]:
+    """Every run directory (one holding run.json and episodes.csv) at or below ``dirs``."""
+    found: dict[Path, Run] = {}
+    for d in map(Path, dirs):
+        for run_json in [d / "run.json", *sorted(d.rglob("run.json"))]:
+            if run_json.exists() and (run_json.parent / "episodes.csv").exists():
+                found.setdefault(run_json.parent.resolve(), load_run(run_json.parent))
+    return list(found.values())
+
+
+def moving_average(x: np.ndarray, window: int) -> np.ndarray:
+    """Eq. 33: R̄_e = (1/W) Σ_{i=e−W+1..e} R_i, defined from episode W on (shorter prefixes are NaN)."""
+    out = np.full(len(x), np.nan)
+    if len(x) >= window:
+        c = np.cumsum(np.insert(np.asarray(x, dtype=np.float64), 0, 0.0))
+        out[window - 1 :] = (c[window:] - c[:-window]) / window
+    return out
+
+
+def convergence_episode(returns: Sequence[float], window: int, threshold: float) -> int | None:
+    """Eq. 34: the first episode e (1-based) with R̄_e ≥ R_th, or None if never reached."""
+    avg = moving_average(np.asarray(returns, dtype=np.float64), window)
+    hits = np.flatnonzero(avg >= threshold)
+    return int(hits[0]) + 1 if hits.size else None
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float]:
+    v = np.asarray(values, dtype=np.float64)
+    if v.size == 0:
+        return float("nan"), float("nan")
+    return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0
+
+
+def _fmt(values: Sequence[float], scale: float = 1.0, digits: int = 2) -> str:
+    m, s = mean_std([scale * v for v in values])
+    return "—" if np.isnan(m) else f"{m:.{digits}f} ± {s:.{digits}f}"
+
+
+def group(runs: Sequence[Run]) -> dict[tuple[str, str], list[Run]]:
+    groups: dict[tuple[str, str], list[Run]] = defaultdict(list)
+    order = list(METHODS)
+    for run in sorted(runs, key=lambda r: (r.scenario, order.index(r.method) if r.method in order else 99, r.seed)):
+        groups[(run.scenario, run.method)].append(run)
+    return groups
+
+
+def label(method: str) -> str:
+    return METHODS[method].label if method in METHODS else method
+
+
+def training_table(runs: Sequence[Run], window: int | None = None, threshold: float | None = None) -> str:
+    """Markdown like Table 4: training collisions and convergence episodes per method, mean ± std over seeds."""
+    lines = []
+    for (scenario, method), group_runs in group(runs).items():
+        conv = CONVERGENCE[scenario]
+        w, th = window or conv.window, threshold if threshold is not None else conv.threshold
+        if not lines:
+            header = ("Scenario", "Method", "Seeds", "Episodes", "Decisions", "Training collisions",
+                      "Convergence episodes", "Reached", "Final return (last W)")  # fmt: skip
+            lines += [f"Convergence: first episode whose {w}-episode moving average return reaches {th} (eq. 33–34).",
+                      "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]  # fmt: skip
+        collisions = [r.column("collision").sum() for r in group_runs]
+        reached = [convergence_episode(r.column("return"), w, th) for r in group_runs]
+        hit = [e for e in reached if e is not None]
+        final = [np.nanmean(r.column("return")[-w:]) for r in group_runs]
+        n_eps = "/".join(map(str, sorted({len(r.rows) for r in group_runs})))
+        decisions = [r.column("total_steps")[-1] for r in group_runs]
+        cells = (scenario, label(method), len(group_runs), n_eps, _fmt(decisions, digits=0),
+                 _fmt(collisions, digits=1), _fmt(hit, digits=1) if hit else "not reached",
+                 f"{len(hit)}/{len(group_runs)}", _fmt(final))  # fmt: skip
+        lines.append("| " + " | ".join(map(str, cells)) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def test_table(runs: Sequence[Run]) -> str:
+    """Markdown like Tables 8–10 from each run's eval.json: the mean over seeds of each seed's test mean ± std."""
+    lines = ["| Scenario | Method | Seeds | " + " | ".join(c[1] for c in TEST_COLUMNS) + " |",
+             "|---|---|---|" + "---|" * len(TEST_COLUMNS)]  # fmt: skip
+    any_eval = False
+    for (scenario, method), group_runs in group(runs).items():
+        evals = [r.eval for r in group_runs if r.eval is not None]
+        if not evals:
+            continue
+        any_eval = True
+        cells = [_fmt([e["metrics"][key]["mean"] for e in evals], scale, 3 if scale == 1.0 else 1)
+                 for key, _, scale in TEST_COLUMNS]  # fmt: skip
+        episodes = evals[0]["episodes"]
+        lines.append(f"| {scenario} | {label(method)} | {len(evals)} × {episodes} ep | " + " | ".join(cells) + " |")
+    if not any_eval:
+        return "(no eval.json in these runs: run `agrl eval --out RUN/eval.json`)\n"
+    return "\n".join(lines) + "\n"
+
+
+def _curve(run: Run, key: str, smooth: int, by: str, n: int, grid: np.ndarray | None) -> np.ndarray:
+    y = moving_average(run.column(key), smooth)
+    if by == "episode":
+        return y[:n]
+    # by decisions: the moving average at the end of each episode, interpolated onto a common step grid
+    x, ok = run.column("total_steps"), ~np.isnan(y)
+    return np.interp(grid, x[ok], y[ok], left=np.nan, right=np.nan) if ok.sum() > 1 else np.full(len(grid), np.nan)
+
+
+def plot_learning_curves(runs: Sequence[Run], out: Path, smooth: int = 10, by: str = "episode") -> list[Path]:
+    """One PNG per scenario: panels (a)–(e) of Fig. 4, each method's mean over seeds with a ±std band.
+
+    ``by="episode"`` is the paper's x axis; ``by="decisions"`` puts runs with equal sample budgets but
+    different episode lengths side by side.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    written = []
+    by_scenario: dict[str, dict[str, list[Run]]] = defaultdict(dict)
+    for (scenario, method), group_runs in group(runs).items():
+        by_scenario[scenario][method] = group_runs
+    for scenario, methods in by_scenario.items():
+        fig, axes = plt.subplots(1, len(CURVES), figsize=(4 * len(CURVES), 3.4))
+        for ax, (key, title) in zip(axes, CURVES, strict=True):
+            for method, group_runs in methods.items():
+                n = min(len(r.rows) for r in group_runs)
+                if n < smooth:
+                    continue
+                last = min(r.column("total_steps")[-1] for r in group_runs)
+                grid = np.linspace(0, last, 200) if by != "episode" else None
+                x = np.arange(1, n + 1) if by == "episode" else grid
+                curves = np.stack([_curve(r, key, smooth, by, n, grid) for r in group_runs])
+                with warnings.catch_warnings():  # the first smooth-1 episodes have no moving average yet
+                    warnings.simplefilter("ignore", RuntimeWarning)
+                    m, s = np.nanmean(curves, 0), np.nanstd(curves, 0)
+                ax.plot(x, m, label=f"{label(method)} ({len(group_runs)} seeds)")
+                ax.fill_between(x, m - s, m + s, alpha=0.2)
+            ax.set_title(title)
+            ax.set_xlabel("episode" if by == "episode" else "decisions")
+            ax.grid(alpha=0.3)
+        axes[0].legend(fontsize=8)
+        fig.suptitle(f"{scenario}: learning curves ({smooth}-episode moving average, mean ± std over seeds)")
+        fig.tight_layout()
+        path = out / f"learning_curves_{scenario}{'' if by == 'episode' else '_by_decisions'}.png"
+        fig.savefig(path, dpi=110)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+def state_after(checkpoint, seed: int, steps: int, env_config: dict[str, Any] | None = None) -> np.ndarray:
+    """The observation after ``steps`` greedy decisions of the policy from the episode reset with ``seed``."""
+    import torch
+
+    from agrl_ros.training import make_env
+
+    env = make_env(checkpoint.scenario, env_config)
+    try:
+        obs, _ = env.reset(seed=seed)
+        for _ in range(steps):
+            with torch.no_grad():
+                action = int(checkpoint.model(torch.as_tensor(obs).unsqueeze(0)).argmax())
+            next_obs, _, terminated, truncated, _ = env.step(action)
+            if terminated or truncated:
+                break
+            obs = next_obs
+    finally:
+        env.close()
+    return obs
+
+
+def plot_attribution_heatmap(checkpoint, state: np.ndarray, path: Path) -> Path:
+    """Fig. 9: relevance r_a(s) reshaped vehicles × features, one panel per action (shared colour scale)."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import torch
+
+    from agrl_ros.attribution import lrp
+
+    relevance = lrp(checkpoint.model, torch.as_tensor(state, dtype=torch.float32).unsqueeze(0))[0].numpy()
+    slots = list(dict.fromkeys(name.rsplit(".", 1)[0] for name in checkpoint.feature_names))
+    features = list(dict.fromkeys(name.rsplit(".", 1)[1] for name in checkpoint.feature_names))
+    grid = relevance.reshape(len(checkpoint.action_names), len(slots), len(features))
+    with torch.no_grad():
+        q = checkpoint.model(torch.as_tensor(state).unsqueeze(0))[0].numpy()
+    vmax = float(np.abs(grid).max()) or 1.0
+    fig, axes = plt.subplots(1, len(checkpoint.action_names), figsize=(3.6 * len(checkpoint.action_names), 3.6))
+    for a, ax in enumerate(np.atleast_1d(axes)):
+        image = ax.imshow(grid[a], cmap="RdBu_r", vmin=-vmax, vmax=vmax)
+        ax.set_xticks(range(len(features)), features, rotation=45)
+        ax.set_yticks(range(len(slots)), slots if a == 0 else [""] * len(slots))
+        ax.set_title(f"{checkpoint.action_names[a]} (Q = {q[a]:.2f})")
+        for i in range(len(slots)):
+            for j in range(len(features)):
+                ax.text(j, i, f"{grid[a, i, j]:.2f}", ha="center", va="center", fontsize=6)
+    fig.colorbar(image, ax=axes, shrink=0.8, label="LRP-KAN relevance")
+    fig.suptitle(f"{checkpoint.method} on {checkpoint.scenario}: attribution per action")
+    fig.savefig(path, dpi=110, bbox_inches="tight")
+    plt.close(fig)
+    return path
