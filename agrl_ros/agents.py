@@ -111,8 +111,7 @@ class Agent:
         return self.schedule(self.step_count)
 
     def greedy(self, obs: np.ndarray) -> Decision:
-        with torch.inference_mode():
-            q = self.model(torch.as_tensor(obs, dtype=torch.float32).reshape(1, -1))[0].numpy()
+        q = self.policy.q_values(obs)
         return Decision(int(q.argmax()), False, 0.0, q, None, None, None)
 
     def act(self, obs: np.ndarray, explore: bool = True, attribution: bool = False) -> Decision:

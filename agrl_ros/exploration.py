@@ -119,6 +119,14 @@ class AttributionGuidedPolicy:
         self.rng = np.random.default_rng(seed)
         self.engine = NumpyPAEKAN(model) if isinstance(model, PAEKAN) else None
 
+    def q_values(self, state: np.ndarray) -> np.ndarray:
+        """Q-values ``[A]`` of one state: the NumPy path for KAN models, torch for the MLP baselines."""
+        state = np.asarray(state, dtype=np.float32).reshape(1, -1)
+        if self.engine is not None:
+            return self.engine(state).q[0]
+        with torch.inference_mode():
+            return self.model(torch.from_numpy(state))[0].numpy()
+
     def sensitivity(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
         """For states ``[B, F]``: Q ``[B, A]``, r(s) and r(s̃) ``[B, A, F]``, D ``[B, A]`` (euclidean unless
         the policy's metric is one of the other attribution metrics)."""
@@ -138,13 +146,7 @@ class AttributionGuidedPolicy:
         """
         explore = bool(self.rng.random() < epsilon)
         if not attribution and self.metric == "random":
-            state = np.asarray(state, dtype=np.float32).reshape(1, -1)
-            if self.engine is not None:
-                q = self.engine(state).q[0]
-            else:
-                with torch.inference_mode():
-                    q = self.model(torch.from_numpy(state))[0].numpy()
-            r = r_tilde = change = None
+            q, r, r_tilde, change = self.q_values(state), None, None, None
         else:
             q4, r4, rt4, d4 = self.sensitivity(np.asarray(state, dtype=np.float32).reshape(1, -1))
             q, r, r_tilde, change = q4[0], r4[0], rt4[0], d4[0]
