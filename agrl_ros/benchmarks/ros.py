@@ -25,7 +25,9 @@ import numpy as np
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     parser.add_argument("--probes", type=int, default=1000, help="round trips per measurement")
-    parser.add_argument("--episodes", type=int, default=3, help="closed-loop episodes (ROS and in-process each)")
+    parser.add_argument("--episodes", type=int, default=2, help="closed-loop episodes per round (ROS and in-process)")
+    parser.add_argument("--rounds", type=int, default=3, help="alternating in-process / ROS closed-loop rounds")
+    parser.add_argument("--blocks", type=int, default=5, help="alternating echo / decision probe blocks")
     parser.add_argument("--duration", type=int, default=60, help="closed-loop episode length [decisions]")
     parser.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="scenario config overrides")
     parser.add_argument("--gap-ms", type=float, default=2.0, help="pause between probes (both kinds)")
@@ -104,32 +106,44 @@ def main(args: argparse.Namespace) -> int:
     states = collect_states(env_config, min(args.probes, 400))
     probes = [states[i % len(states)] for i in range(args.probes)]
     gap = args.gap_ms * 1e-3
-    before = inprocess_loop(env_config, args.episodes)
+    # The machine's speed drifts by tens of percent over a minute, so everything compared is interleaved:
+    # echo and decision probes in alternating blocks, and in-process and ROS closed loops in alternating
+    # rounds (the ratio is the median over rounds), never one long run of each.
+    echo_blocks, decision_blocks, ratios, ros_rates, inproc_rates = [], [], [], [], []
     with AgrlClient(name="agrl_bench") as client, NodeProcesses() as procs:
         procs.start("echo_node")
         procs.start("decision_node")
-        echo = client.roundtrip("echo", probes, gap_s=gap)
-        decision = client.roundtrip("decision", probes, gap_s=gap)
-        echo2 = client.roundtrip("echo", probes, gap_s=gap)  # again: the machine's load drifts
+        for block in np.array_split(np.arange(len(probes)), args.blocks):
+            chunk = [probes[i] for i in block]
+            echo_blocks.append(client.roundtrip("echo", chunk, gap_s=gap))
+            decision_blocks.append(client.roundtrip("decision", chunk, gap_s=gap))
         procs.stop("echo_node")
-        echo = np.concatenate([echo, echo2])
-        bridge = procs.start(
-            "sim_bridge_node",
-            {"episodes": args.episodes, "scenario_config": json.dumps(env_config), "wait_for_subscribers": ["episode"]},
-        )
-        ends = client.wait_done(600.0, alive=lambda: bridge.poll() is None)
-    ros_steps = sum(int(e["steps"]) for e in ends)
-    ros_rate = ros_steps / sum(float(e["wall_s"]) for e in ends) if ends else 0.0
+        for round_ in range(args.rounds):
+            inproc_rates.append(inprocess_loop(env_config, args.episodes))
+            client.events.clear()
+            bridge = procs.start(
+                "sim_bridge_node",
+                {"episodes": args.episodes, "scenario_config": json.dumps(env_config),
+                 "wait_for_subscribers": ["episode"]},
+                label=f"sim_bridge_node_{round_}",
+            )  # fmt: skip
+            ends = client.wait_done(600.0, alive=lambda b=bridge: b.poll() is None)
+            procs.stop(f"sim_bridge_node_{round_}")
+            if not ends:
+                break
+            ros_rates.append(sum(int(e["steps"]) for e in ends) / sum(float(e["wall_s"]) for e in ends))
+            ratios.append(ros_rates[-1] / inproc_rates[-1])
+    echo, decision = np.concatenate(echo_blocks), np.concatenate(decision_blocks)
+    ros_rate = float(np.median(ros_rates)) if ros_rates else 0.0
+    inproc_rate = float(np.median(inproc_rates))
+    ros_steps = args.episodes * args.duration * len(ros_rates)
     inproc = inprocess_decisions(probes)
-    # The in-process loop runs before and after the ROS loop and the two are averaged: on a shared machine
-    # the load drifts over a minute, and the ratio should compare like with like.
-    inproc_rate = (before + inprocess_loop(env_config, args.episodes)) / 2
     result = {
         "echo_p50_ms": _pct(echo, 50), "echo_p99_ms": _pct(echo, 99),
         "roundtrip_p50_ms": _pct(decision, 50), "roundtrip_p99_ms": _pct(decision, 99),
         "decision_inprocess_p50_ms": _pct(inproc, 50), "decision_inprocess_p99_ms": _pct(inproc, 99),
         "ros_decisions_per_s": ros_rate, "inprocess_decisions_per_s": inproc_rate,
-        "ros_vs_inprocess": ros_rate / inproc_rate if inproc_rate else 0.0,
+        "ros_vs_inprocess": float(np.median(ratios)) if ratios else 0.0, "ros_vs_inprocess_rounds": ratios,
         "closed_loop_steps": ros_steps, "probes": args.probes, "domain_id": int(ros_env["ROS_DOMAIN_ID"]),
     }  # fmt: skip
     overhead = result["roundtrip_p50_ms"] - result["decision_inprocess_p50_ms"]
@@ -147,8 +161,8 @@ def main(args: argparse.Namespace) -> int:
     print(f"in-process decision             p50 {result['decision_inprocess_p50_ms']:.3f} ms   p99 "
           f"{result['decision_inprocess_p99_ms']:.3f} ms")  # fmt: skip
     print(f"ROS overhead (p50)              {overhead:.3f} ms = {result['overhead_vs_echo']:.2f} x echo p50")
-    print(f"closed loop: {ros_rate:.1f} decisions/s over ROS, {inproc_rate:.1f} in-process "
-          f"({result['ros_vs_inprocess']:.2f} x)")  # fmt: skip
+    print(f"closed loop: {ros_rate:.1f} decisions/s over ROS, {inproc_rate:.1f} in-process (medians); "
+          f"median ratio over {len(ratios)} rounds {result['ros_vs_inprocess']:.2f} x")  # fmt: skip
     for name, ok in targets.items():
         print(f"  target {name}: {'met' if ok else 'NOT met'}")
     if args.json:
