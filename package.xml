@@ -12,8 +12,8 @@
   <exec_depend>rosgraph_msgs</exec_depend>
   <exec_depend>builtin_interfaces</exec_depend>
   <exec_depend>python3-numpy</exec_depend>
-  <exec_depend>python3-pytorch-pip</exec_depend>
-  <exec_depend>python3-highway-env-pip</exec_depend>
+  <!-- torch (CPU build), highway-env, rosbags and captum have no reliable rosdep keys: they are pinned in
+       requirements.txt and installed with pip (scripts/setup). -->
 
   <test_depend>python3-pytest</test_depend>
 
