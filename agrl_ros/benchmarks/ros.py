@@ -73,7 +73,8 @@ def inprocess_decisions(states: list[np.ndarray]) -> np.ndarray:
 
 
 def inprocess_loop(env_config: dict[str, Any], episodes: int) -> float:
-    """Decisions/s of env.step + decide, the bridge's loop without ROS (same seeds: seed + episode)."""
+    """Decisions/s of env.step + decide, the bridge's loop without ROS. Like the ROS loop below, episode 0
+    (seed 0) is a warm-up and episodes 1..N (seeds 1..N) are timed."""
     import sim_bridge
     from agrl_ros.checkpoint import load_checkpoint, shipped_policy_path
     from agrl_ros.exploration import AttributionGuidedPolicy
@@ -82,14 +83,16 @@ def inprocess_loop(env_config: dict[str, Any], episodes: int) -> float:
     policy = AttributionGuidedPolicy(ck.model, ck.feature_names, "euclidean", 0)
     env = sim_bridge.make("lane-change", **env_config)
     steps, wall = 0, 0.0
-    for episode in range(episodes):
+    for episode in range(episodes + 1):
         obs, _ = env.reset(seed=episode)
-        started, done = time.perf_counter(), False
+        started, done, n = time.perf_counter(), False, 0
         while not done:
             action = policy.decide(obs, 0.0).action
             obs, _, terminated, truncated, _ = env.step(action)
-            done, steps = terminated or truncated, steps + 1
-        wall += time.perf_counter() - started
+            done, n = terminated or truncated, n + 1
+        if episode > 0:
+            wall += time.perf_counter() - started
+            steps += n
     env.close()
     return steps / wall
 
@@ -108,7 +111,8 @@ def main(args: argparse.Namespace) -> int:
     gap = args.gap_ms * 1e-3
     # The machine's speed drifts by tens of percent over a minute, so everything compared is interleaved:
     # echo and decision probes in alternating blocks, and in-process and ROS closed loops in alternating
-    # rounds (the ratio is the median over rounds), never one long run of each.
+    # rounds (the ratio is the median over rounds), never one long run of each. Both loops are compared in steady
+    # state: the first episode of every run is a warm-up and not timed.
     echo_blocks, decision_blocks, ratios, ros_rates, inproc_rates = [], [], [], [], []
     with AgrlClient(name="agrl_bench") as client, NodeProcesses() as procs:
         procs.start("echo_node")
@@ -121,13 +125,13 @@ def main(args: argparse.Namespace) -> int:
         for round_ in range(args.rounds):
             inproc_rates.append(inprocess_loop(env_config, args.episodes))
             client.events.clear()
-            bridge = procs.start(
+            bridge = procs.start(  # episode 0 warms up the bridge and the decision node, as in-process
                 "sim_bridge_node",
-                {"episodes": args.episodes, "scenario_config": json.dumps(env_config),
+                {"episodes": args.episodes + 1, "scenario_config": json.dumps(env_config),
                  "wait_for_subscribers": ["episode"]},
                 label=f"sim_bridge_node_{round_}",
             )  # fmt: skip
-            ends = client.wait_done(600.0, alive=lambda b=bridge: b.poll() is None)
+            ends = [e for e in client.wait_done(600.0, alive=lambda b=bridge: b.poll() is None) if e["episode"] > 0]
             procs.stop(f"sim_bridge_node_{round_}")
             if not ends:
                 break
