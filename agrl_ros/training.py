@@ -86,16 +86,17 @@ def train(
             "max_steps": max_steps,
             "prior": str(prior) if prior else None, "env_config": env_config or {}, "overrides": overrides}  # fmt: skip
 
+    env = make_env(scenario, env_config)
     if resume and last.exists():
         agent = Agent.load(last)
-        done = int(agent_extra(last).get("episodes_done", 0))
-        wall_offset = float(agent_extra(last).get("wall_s", 0.0))
+        extra = agent_extra(last)
+        done, wall_offset = int(extra.get("episodes_done", 0)), float(extra.get("wall_s", 0.0))
         rows: list[dict[str, Any]] = [r for r in _read_rows(csv_path) if int(r["episode"]) < done]
         if (agent.scenario, agent.method) != (scenario, method):
             raise ValueError(f"{last} is a {agent.method} run on {agent.scenario}, not {method} on {scenario}")
     else:
-        agent = build_agent(method, _names(scenario, env_config)[0], _names(scenario, env_config)[1], scenario, seed,
-                            prior=prior, **overrides)  # fmt: skip
+        features, actions = env_names(env)
+        agent = build_agent(method, features, actions, scenario, seed, prior=prior, **overrides)
         done, wall_offset, rows = 0, 0.0, []
     (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
     _write_rows(csv_path, rows)
@@ -105,7 +106,6 @@ def train(
         from torch.utils.tensorboard import SummaryWriter
 
         writer = SummaryWriter(str(out / "tb"), purge_step=done)
-    env = make_env(scenario, env_config)
     bar = None
     if progress:
         from tqdm import tqdm
@@ -172,14 +172,6 @@ def agent_extra(path: Path) -> dict[str, Any]:
     return load_checkpoint(path).extra
 
 
-_NAMES_CACHE: dict[tuple, tuple[tuple[str, ...], tuple[str, ...]]] = {}
-
-
-def _names(scenario: str, env_config: dict[str, Any] | None) -> tuple[tuple[str, ...], tuple[str, ...]]:
-    """Feature and action names of a scenario (from a throw-away env: the env is their one source)."""
-    key = (scenario, json.dumps(env_config or {}, sort_keys=True))
-    if key not in _NAMES_CACHE:
-        env = make_env(scenario, env_config)
-        _NAMES_CACHE[key] = (tuple(env.unwrapped.feature_names), tuple(env.unwrapped.action_names))
-        env.close()
-    return _NAMES_CACHE[key]
+def env_names(env: Any) -> tuple[tuple[str, ...], tuple[str, ...]]:
+    """Feature and action names of a scenario env (the env is their one source)."""
+    return tuple(env.unwrapped.feature_names), tuple(env.unwrapped.action_names)

@@ -77,10 +77,12 @@ def decisions_per_second(method: str, scenario: str, steps: int, learn: bool, pr
 
 def main(args: argparse.Namespace) -> int:
     from agrl_ros.checkpoint import load_prior, shipped_prior_path
-    from agrl_ros.training import _names
+    from agrl_ros.training import env_names, make_env
 
     torch.set_num_threads(args.threads)
-    features, actions = _names(args.scenario, {"road_engine": "fast"})
+    env = make_env(args.scenario, {"road_engine": "fast"})
+    features, actions = env_names(env)
+    env.close()
     result: dict = {"threads": args.threads, "batch": 256, "update_ms": {}, "decisions_per_s": {}}
     for method, label in BACKBONES.items():
         ms = 1e3 * update_time(method, features, actions, args.scenario, args.updates)
