@@ -1,0 +1,26 @@
+"""The benchmark commands run and end with the JSON keys their issues promise (figures are not asserted:
+speed is measured by the benchmarks themselves, not by timed tests)."""
+
+import json
+import subprocess
+import sys
+
+
+def run_json(*args: str) -> dict:
+    out = subprocess.run([sys.executable, "-m", "agrl_ros.cli", "bench", *args, "--json"], capture_output=True,
+                         text=True, timeout=300, check=True).stdout  # fmt: skip
+    return json.loads(out.strip().splitlines()[-1])
+
+
+def test_bench_decision_json():
+    result = run_json("decision", "--repeats", "50", "--baseline-repeats", "20")
+    for key in ("params", "decision_p50_us", "decision_p99_us", "attribution_p50_us", "baseline_attribution_p50_us"):
+        assert result[key] > 0
+    assert result["params"] == 2436
+
+
+def test_bench_learner_json():
+    result = run_json("learner", "--updates", "3", "--steps", "5")
+    assert set(result["update_ms"]) >= {"dqn", "ddqn", "dueling", "kan-idrl"}
+    assert all(v > 0 for v in result["update_ms"].values())
+    assert all(v["loop"] > 0 and v["agent_only"] > 0 for v in result["decisions_per_s"].values())
