@@ -20,9 +20,6 @@ from agrl_ros.attribution import lrp
 from agrl_ros.exploration import AttributionGuidedPolicy
 from agrl_ros.models import PAEKAN, count_parameters
 
-FEATURES = ("presence", "x", "y", "vx", "vy", "ax")
-SLOTS = ("ego", "leader", "left_leader", "left_follower", "right_leader", "right_follower")
-
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3000, help="timed calls per figure (after warm-up)")
@@ -45,10 +42,12 @@ def time_call(fn: Callable[[], object], repeats: int, warmup: int = 200) -> np.n
 def main(args: argparse.Namespace) -> int:
     from captum.attr import InputXGradient, IntegratedGradients  # only the benchmark needs captum
 
+    from sim_bridge import feature_names
+
     torch.set_num_threads(1)
     torch.manual_seed(0)
     model = PAEKAN(36, 3).eval()
-    names = [f"{slot}.{feature}" for slot in SLOTS for feature in FEATURES]
+    names = feature_names(6)  # the lane-change observation's 36 names
     policy = AttributionGuidedPolicy(model, names, seed=0)
     rng = np.random.default_rng(0)
     state = rng.uniform(-1, 1, 36).astype(np.float32)
