@@ -9,7 +9,7 @@ ablations; ``random`` is ordinary ε-greedy (KAN-IDRL, the DQN family, AGRL with
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -123,7 +123,7 @@ class AttributionGuidedPolicy:
         """Q-values ``[A]`` of one state: the NumPy path for KAN models, torch for the MLP baselines."""
         state = np.asarray(state, dtype=np.float32).reshape(1, -1)
         if self.engine is not None:
-            return self.engine(state).q[0]
+            return self.engine.q_values(state)[0]
         with torch.inference_mode():
             return self.model(torch.from_numpy(state))[0].numpy()
 
@@ -139,21 +139,40 @@ class AttributionGuidedPolicy:
         change = attribution_change(r, r_tilde, "euclidean" if self.metric == "random" else self.metric)
         return out.q[:batch], r, r_tilde, change
 
-    def decide(self, state: np.ndarray, epsilon: float, attribution: bool = True) -> Decision:
+    def decide(
+        self,
+        state: np.ndarray,
+        epsilon: float,
+        attribution: bool = True,
+        on_action: Callable[[int, bool], None] | None = None,
+    ) -> Decision:
         """Eq. 24: greedy with probability 1 − ε, else argmax_a D_a (or a uniform action for ``random``).
 
         ``attribution=False`` skips LRP for the ``random`` metric when no one needs the relevances.
+        ``on_action(action, explored)`` is called once, as soon as the action is known: on a greedy step
+        that is after a forward pass of s without LRP, before the attribution pass, so a caller that acts
+        on the action (the decision node's maneuver) does not wait for the attributions. The random draws,
+        and so the decisions, are the same with or without it.
         """
         explore = bool(self.rng.random() < epsilon)
+        state = np.asarray(state, dtype=np.float32).reshape(1, -1)
+        q_early = None
+        if on_action is not None and not explore:
+            q_early = self.q_values(state)
+            on_action(int(q_early.argmax()), False)
         if not attribution and self.metric == "random":
-            q, r, r_tilde, change = self.q_values(state), None, None, None
+            q, r, r_tilde, change = self.q_values(state) if q_early is None else q_early, None, None, None
         else:
-            q4, r4, rt4, d4 = self.sensitivity(np.asarray(state, dtype=np.float32).reshape(1, -1))
+            q4, r4, rt4, d4 = self.sensitivity(state)
             q, r, r_tilde, change = q4[0], r4[0], rt4[0], d4[0]
+        if q_early is not None:
+            q = q_early  # the Q-values the action was taken on
         if not explore:
             action = int(q.argmax())
         elif self.metric == "random":
             action = int(self.rng.integers(len(q)))
         else:
             action = argmax_random_ties(change, self.rng)
+        if on_action is not None and explore:
+            on_action(action, True)
         return Decision(action, explore, float(epsilon), q, r, r_tilde, change)

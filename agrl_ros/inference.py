@@ -23,23 +23,30 @@ from agrl_ros.models import PAEKAN, KANLayer
 class _LayerView:
     def __init__(self, layer: KANLayer) -> None:
         self.base = layer.base_weight.detach().numpy()  # [out, in]
-        self.coef = layer.spline_weight.detach().numpy()  # [out, in, n_basis]
+        coef = layer.spline_weight.detach().numpy()  # [out, in, n_basis]
+        self.coef = coef.reshape(coef.shape[0], -1)  # [out, in * n_basis], still a view
         self.scale = layer.spline_scale.detach().numpy()  # [out, in]
         self.poly = layer.cell_polynomials.numpy()  # [order + 1, order + 1]
-        self.lo, self.hi = layer.grid_range
+        self.powers = np.arange(layer.spline_order + 1, dtype=np.float32)
         self.cells = layer.grid_size
-        self.window = np.arange(layer.spline_order + 1)
-        self.inputs = np.arange(layer.in_features)[None, :, None]
+        lo, hi = layer.grid_range
+        self.per_unit = self.cells / (hi - lo)
+        self.offset = lo * self.per_unit
+        # flat index of input i's first basis function, plus the order+1 consecutive ones that are non-zero
+        self.window = (np.arange(layer.in_features) * coef.shape[-1])[None, :, None] + np.arange(layer.spline_order + 1)
 
     def edges(self, x: np.ndarray) -> np.ndarray:
-        """phi ``[B, out, in]``: the order+1 non-zero B-splines of each input, times their coefficients."""
-        # np.minimum/maximum rather than np.clip: a third of the cost on tiny arrays
-        u = (np.minimum(np.maximum(x, self.lo), self.hi) - self.lo) * (self.cells / (self.hi - self.lo))
+        """phi ``[B, out, in]``: the order+1 non-zero B-splines of each input, times their coefficients.
+
+        Written for batch 1-2, where each NumPy call costs more than its arithmetic: one call per step where
+        there is a choice (np.minimum/maximum rather than np.clip, f ** [0..3], np.take on a flat view,
+        einsum rather than (coef * weights).sum(-1)).
+        """
+        u = np.minimum(np.maximum(x * self.per_unit - self.offset, 0.0), self.cells)  # grid units, clamped
         cell = np.minimum(np.floor(u), self.cells - 1)
-        f = (u - cell)[..., None]
-        weights = np.concatenate([np.ones_like(f), f, f * f, f * f * f], -1) @ self.poly  # [B, in, order+1]
-        coef = self.coef[:, self.inputs, cell.astype(np.intp)[..., None] + self.window]  # [out, B, in, order+1]
-        spline = np.einsum("obim,bim->boi", coef, weights)  # 3x faster than (coef * weights).sum(-1) here
+        weights = ((u - cell)[..., None] ** self.powers) @ self.poly  # [B, in, order+1]
+        coef = np.take(self.coef, cell.astype(np.intp)[..., None] + self.window, axis=1)  # [out, B, in, order+1]
+        spline = np.einsum("obim,bim->boi", coef, weights)
         silu = x / (1.0 + np.exp(-x))
         return silu[:, None, :] * self.base + spline * self.scale
 
@@ -60,7 +67,8 @@ class NumpyPAEKAN:
         self.logits = model.gate.logits.detach().numpy() if model.gate is not None else None
         self.gate_scale = model.gate.scale if model.gate is not None else 1.0
 
-    def __call__(self, states: np.ndarray) -> NumpyTrace:
+    def _forward(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Edges of the shared layer, the hidden units, the V and A head edges, and Q ``[B, A]``."""
         x = states
         if self.logits is not None:
             x = x * (self.gate_scale / (1.0 + np.exp(-self.logits)))
@@ -69,6 +77,15 @@ class NumpyPAEKAN:
         heads = self.heads.edges(hidden)
         value, advantage = heads[:, :1], heads[:, 1:]
         q = value.sum(-1) + advantage.sum(-1) - advantage.sum(-1).mean(-1, keepdims=True)
+        return shared, hidden, heads, q
+
+    def q_values(self, states: np.ndarray) -> np.ndarray:
+        """Q ``[B, A]`` alone: the forward pass without LRP, for an action that cannot wait for attribution."""
+        return self._forward(states)[3].astype(np.float32, copy=False)
+
+    def __call__(self, states: np.ndarray) -> NumpyTrace:
+        shared, hidden, heads, q = self._forward(states)
+        value, advantage = heads[:, :1], heads[:, 1:]
         hidden_relevance = value + advantage - advantage.mean(1, keepdims=True)  # [B, A, H]
         denominator = hidden + self.eps * np.where(hidden >= 0, 1.0, -1.0)
         relevance = (hidden_relevance / denominator[:, None, :]) @ shared

@@ -133,6 +133,37 @@ def test_decisions_are_reproducible_for_a_seed():
     assert [other.decide(s, epsilon=0.5).action for s in states] != runs[0]
 
 
+def test_early_action_is_the_decision_and_changes_no_random_draw():
+    model, states = model_and_states()
+    plain = AttributionGuidedPolicy(model, NAMES, seed=7)
+    early = AttributionGuidedPolicy(model, NAMES, seed=7)
+    explored = 0
+    for s in states:
+        handed: list[tuple[int, bool]] = []
+        a = plain.decide(s, epsilon=0.3)
+        b = early.decide(s, epsilon=0.3, on_action=lambda action, explore, h=handed: h.append((action, explore)))
+        assert handed == [(b.action, b.explored)], "called once, with the decision's action"
+        assert (a.action, a.explored) == (b.action, b.explored)
+        np.testing.assert_array_equal(a.relevance, b.relevance)
+        np.testing.assert_array_equal(a.sensitivity, b.sensitivity)
+        np.testing.assert_allclose(a.q, b.q, rtol=1e-6, atol=1e-7)
+        explored += b.explored
+    assert 5 < explored < 40, "both kinds of step were exercised"
+
+
+def test_greedy_action_is_handed_over_before_the_attribution_pass(monkeypatch):
+    model, states = model_and_states()
+    policy = AttributionGuidedPolicy(model, NAMES)
+    events: list[str] = []
+    sensitivity = policy.sensitivity
+    monkeypatch.setattr(policy, "sensitivity", lambda s: events.append("lrp") or sensitivity(s))
+    policy.decide(states[0], epsilon=0.0, on_action=lambda *_: events.append("action"))
+    assert events == ["action", "lrp"]
+    events.clear()
+    policy.decide(states[0], epsilon=1.0, on_action=lambda *_: events.append("action"))
+    assert events == ["lrp", "action"], "an exploratory action needs D_a first"
+
+
 @pytest.mark.parametrize("metric", ["cosine", "signflip", "topk"])
 def test_ablation_metrics_drive_exploration(metric):
     model, states = model_and_states(3)

@@ -21,6 +21,7 @@ def test_numpy_path_equals_torch_forward_and_lrp():
         with torch.no_grad():
             q = model(torch.from_numpy(states)).numpy()
         np.testing.assert_allclose(out.q, q, rtol=1e-5, atol=1e-5)
+        np.testing.assert_array_equal(engine.q_values(states), out.q)  # the Q-only pass is the same pass
         # LRP divides by the hidden activations: compare where none is near zero (float32 rounding is amplified)
         clear = model.trace(torch.from_numpy(states)).hidden.abs().min(-1).values.detach().numpy() > 1e-2
         reference = lrp(model, torch.from_numpy(states)).numpy()

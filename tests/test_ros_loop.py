@@ -1,5 +1,6 @@
 """The closed loop over real rclpy, in separate processes: episodes complete, attribution arrays have the
-documented shape, and malformed observations are answered with lane keep without crashing the node."""
+documented shape, malformed observations are answered with lane keep without crashing the node, and the
+node's parameter services answer while it decides in lock step."""
 
 from __future__ import annotations
 
@@ -8,6 +9,8 @@ import math
 
 import numpy as np
 import pytest
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
 from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
 
 from agrl_ros.nodes.client import AgrlClient
@@ -113,3 +116,34 @@ def test_malformed_observations_get_lane_keep(loop):
     log = procs.log("decision_node")
     for reason in ("wrong length", "NaN or Inf", "out of range", "unknown layout"):
         assert reason in log, reason
+
+
+def test_parameters_are_described_and_exploration_switches_at_run_time(loop):
+    client, maneuvers = loop["client"], loop["maneuver"]
+    params = AsyncParameterClient(client.node, "decision_node")
+    assert params.wait_for_services(10.0)
+
+    def call(future):
+        client.executor.spin_until_future_complete(future, 10.0)
+        assert future.done(), "the decision node did not answer its parameter service"
+        return future.result()
+
+    described = call(params.describe_parameters(["exploration", "metric"])).descriptors
+    assert "attribution-guided exploration" in described[0].description and not described[0].read_only
+    assert "one of: euclidean" in described[1].description and described[1].read_only
+    pub = publisher(client.node, "observation", NS)
+    states = np.random.default_rng(0).uniform(-0.5, 0.5, (12, 36))
+    states[:, ::6] = 1.0
+
+    def explored(switch: bool, episode: int) -> list[bool]:
+        assert call(params.set_parameters([Parameter("exploration", value=switch)])).results[0].successful
+        flags = []
+        for step, state in enumerate(states):
+            before = len(maneuvers)
+            pub.publish(ObservationCodec(36).encode(StepKey(episode, step, step, 0), state))
+            assert client.spin_until(lambda b=before: len(maneuvers) > b, 10.0)
+            flags.append(ManeuverCodec(3).decode(maneuvers[-1])[2])
+        return flags
+
+    assert sum(explored(True, 20)) >= 6, "epsilon starts at 1.0 and has decayed little"
+    assert not any(explored(False, 21)), "greedy again"

@@ -54,8 +54,8 @@ def main(args: argparse.Namespace) -> int:
     state_t = torch.from_numpy(state).unsqueeze(0)
     actions = range(model.n_actions)
 
-    def greedy() -> None:
-        policy.engine(state[None]).q.argmax()
+    def greedy() -> None:  # what the decision node hands over as the maneuver on a greedy step, before LRP
+        policy.q_values(state).argmax()
 
     def lrp_all_actions() -> None:  # what the decision path runs: NumPy forward + relevance, all actions
         policy.engine(state[None])
@@ -83,7 +83,7 @@ def main(args: argparse.Namespace) -> int:
     }
     labels = {
         "decision": "AGRL decision (Q, LRP at s and s~, D_a, choice)",
-        "greedy_q": "greedy Q (forward pass, relevance included)",
+        "greedy_q": "greedy Q (forward pass alone: the early maneuver)",
         "attribution": "LRP-KAN, all actions (forward + relevance)",
         "attribution_torch": "LRP-KAN in torch (training path), all actions",
         "baseline_attribution": "captum InputXGradient, all actions",

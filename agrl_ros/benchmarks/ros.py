@@ -4,9 +4,11 @@ Measured in one run, on the same machine state:
 1. bare echo: a 40-value Float64MultiArray to ``echo_node`` and back (what ROS itself costs);
 2. decision round trip: observation published → maneuver received from ``decision_node`` (decode,
    validation, PAE-KAN, LRP for every action at s and s̃, D_a, encode), one message in flight;
-3. in-process decision time: the same ``AttributionGuidedPolicy.decide`` on the same states, no ROS;
-4. closed loop: decisions/s of sim_bridge_node + decision_node over ROS against the in-process loop
-   (env.step + decide) on the same scenario, config and seeds.
+3. in-process decision time: the same ``AttributionGuidedPolicy.decide`` on the same states at the same
+   pace as the probes, no ROS, until the action is known (the node publishes the maneuver then); back to
+   back and to the end of the attributions, for reference;
+4. closed loop: decisions/s of the bridge (``SimBridgeNode``) + decision_node over ROS against the
+   in-process loop (env.step + decide) on the same env and seeds, episode by episode in turn.
 Observations are real states of the scenario (collected first). Targets: round trip p50 <= 2 ms; ROS
 overhead (round trip p50 - in-process p50) <= 1.5 x echo p50; closed loop over ROS >= 0.9 x in-process.
 """
@@ -25,8 +27,7 @@ import numpy as np
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     parser.add_argument("--probes", type=int, default=1000, help="round trips per measurement")
-    parser.add_argument("--episodes", type=int, default=2, help="closed-loop episodes per round (ROS and in-process)")
-    parser.add_argument("--rounds", type=int, default=3, help="alternating in-process / ROS closed-loop rounds")
+    parser.add_argument("--episodes", type=int, default=16, help="timed closed-loop episodes of each kind, in turn")
     parser.add_argument("--blocks", type=int, default=5, help="alternating echo / decision probe blocks")
     parser.add_argument("--duration", type=int, default=60, help="closed-loop episode length [decisions]")
     parser.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="scenario config overrides")
@@ -54,47 +55,93 @@ def collect_states(env_config: dict[str, Any], n: int, seed: int = 0) -> list[np
     return states
 
 
-def inprocess_decisions(states: list[np.ndarray]) -> np.ndarray:
+def shipped_policy() -> Any:
     from agrl_ros.checkpoint import load_checkpoint, shipped_policy_path
     from agrl_ros.exploration import AttributionGuidedPolicy
     from agrl_ros.nodes.common import limit_torch_threads
 
     limit_torch_threads()  # as the decision node does
     ck = load_checkpoint(shipped_policy_path())
-    policy = AttributionGuidedPolicy(ck.model, ck.feature_names, "euclidean", 0)
+    return AttributionGuidedPolicy(ck.model, ck.feature_names, "euclidean", 0)
+
+
+def inprocess_decisions(policy: Any, states: list[np.ndarray], gap_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Times [s] of ``AttributionGuidedPolicy.decide`` on ``states``, ``gap_s`` apart (0 = back to back):
+    until the action is handed over (what a decision round trip contains) and to the end (attributions too).
+
+    Paced like the probes, this is the decision node's own computation without ROS: after an idle gap a
+    core runs the same code about twice as slowly (cold caches on this VM), and that is not ROS's cost.
+    """
     for s in states[:50]:
         policy.decide(s, 0.0)
-    times = []
+    to_action, whole = [], []
     for s in states:
         t = time.perf_counter()
-        policy.decide(s, 0.0)
-        times.append(time.perf_counter() - t)
-    return np.asarray(times)
+        policy.decide(s, 0.0, on_action=lambda *_, t=t: to_action.append(time.perf_counter() - t))
+        whole.append(time.perf_counter() - t)
+        if gap_s > 0:
+            time.sleep(gap_s)
+    return np.asarray(to_action), np.asarray(whole)
 
 
-def inprocess_loop(env_config: dict[str, Any], episodes: int) -> float:
-    """Decisions/s of env.step + decide, the bridge's loop without ROS. Like the ROS loop below, episode 0
-    (seed 0) is a warm-up and episodes 1..N (seeds 1..N) are timed."""
-    import sim_bridge
-    from agrl_ros.checkpoint import load_checkpoint, shipped_policy_path
-    from agrl_ros.exploration import AttributionGuidedPolicy
+def closed_loops(policy: Any, env_config: dict[str, Any], episodes: int) -> dict[str, Any]:
+    """Decisions/s of the lock-step loop over ROS and of the in-process loop, episode by episode in turn.
 
-    ck = load_checkpoint(shipped_policy_path())
-    policy = AttributionGuidedPolicy(ck.model, ck.feature_names, "euclidean", 0)
-    env = sim_bridge.make("lane-change", **env_config)
-    steps, wall = 0, 0.0
-    for episode in range(episodes + 1):
-        obs, _ = env.reset(seed=episode)
+    The bridge is the real ``SimBridgeNode``, built in this process, so both loops step the same env object
+    with the same seeds in the same process and the only difference is the decision: a round trip to
+    ``decision_node`` in its own process, or ``decide`` called here. Alternating single episodes (ROS
+    first in even pairs, in-process first in odd ones) cancels the machine's drift, which over a minute is
+    larger than the effect measured. Pair 0 warms both up and is not timed.
+    """
+    from rclpy.executors import SingleThreadedExecutor
+    from rclpy.parameter import Parameter
+
+    from agrl_ros.nodes.sim_bridge_node import SimBridgeNode
+
+    bridge = SimBridgeNode(parameter_overrides=[Parameter("scenario_config", value=json.dumps(env_config))])
+    executor = SingleThreadedExecutor()
+    executor.add_node(bridge)
+    env = bridge.env
+
+    def inprocess(episode: int) -> tuple[int, float]:
+        obs, _ = env.reset(seed=bridge.seed + episode)
         started, done, n = time.perf_counter(), False, 0
         while not done:
-            action = policy.decide(obs, 0.0).action
-            obs, _, terminated, truncated, _ = env.step(action)
+            obs, _, terminated, truncated, _ = env.step(policy.decide(obs, 0.0).action)
             done, n = terminated or truncated, n + 1
-        if episode > 0:
-            wall += time.perf_counter() - started
-            steps += n
-    env.close()
-    return steps / wall
+        return n, time.perf_counter() - started
+
+    def over_ros(episode: int) -> tuple[int, float]:
+        summary = bridge.run_episode(executor, episode, 0.0)
+        if summary["decision_timeouts"]:
+            raise RuntimeError(f"episode {episode}: {summary['decision_timeouts']} decision timeouts")
+        return int(summary["steps"]), float(summary["wall_s"])
+
+    totals = {"ros": [0, 0.0], "inprocess": [0, 0.0]}
+    pairs = []
+    try:
+        bridge.wait_for_decider(executor)
+        for episode in range(episodes + 1):
+            runs = {"ros": over_ros, "inprocess": inprocess}
+            order = ("ros", "inprocess") if episode % 2 == 0 else ("inprocess", "ros")
+            rate = {}
+            for name in order:
+                steps, wall = runs[name](episode)
+                rate[name] = steps / wall
+                if episode > 0:
+                    totals[name][0] += steps
+                    totals[name][1] += wall
+            if episode > 0:
+                pairs.append(rate["ros"] / rate["inprocess"])
+    finally:
+        executor.remove_node(bridge)
+        bridge.close()
+        bridge.destroy_node()
+        executor.shutdown()
+    ros_rate, inproc_rate = (totals[k][0] / totals[k][1] for k in ("ros", "inprocess"))
+    return {"ros_decisions_per_s": ros_rate, "inprocess_decisions_per_s": inproc_rate,
+            "ros_vs_inprocess": ros_rate / inproc_rate, "ros_vs_inprocess_pairs": pairs,
+            "ros_vs_inprocess_pair_median": float(np.median(pairs)), "closed_loop_steps": totals["ros"][0]}  # fmt: skip
 
 
 def main(args: argparse.Namespace) -> int:
@@ -110,10 +157,10 @@ def main(args: argparse.Namespace) -> int:
     probes = [states[i % len(states)] for i in range(args.probes)]
     gap = args.gap_ms * 1e-3
     # The machine's speed drifts by tens of percent over a minute, so everything compared is interleaved:
-    # echo and decision probes in alternating blocks, and in-process and ROS closed loops in alternating
-    # rounds (the ratio is the median over rounds), never one long run of each. Both loops are compared in steady
-    # state: the first episode of every run is a warm-up and not timed.
-    echo_blocks, decision_blocks, ratios, ros_rates, inproc_rates = [], [], [], [], []
+    # echo and decision probes in alternating blocks, paced and back-to-back in-process decisions, and
+    # ROS and in-process closed-loop episodes one by one.
+    policy = shipped_policy()
+    echo_blocks, decision_blocks, paced_blocks, whole_blocks, warm_blocks = [], [], [], [], []
     with AgrlClient(name="agrl_bench") as client, NodeProcesses() as procs:
         procs.start("echo_node")
         procs.start("decision_node")
@@ -121,34 +168,22 @@ def main(args: argparse.Namespace) -> int:
             chunk = [probes[i] for i in block]
             echo_blocks.append(client.roundtrip("echo", chunk, gap_s=gap))
             decision_blocks.append(client.roundtrip("decision", chunk, gap_s=gap))
+            to_action, whole = inprocess_decisions(policy, chunk, gap)
+            paced_blocks.append(to_action)
+            whole_blocks.append(whole)
+            warm_blocks.append(inprocess_decisions(policy, chunk, 0.0)[0])
         procs.stop("echo_node")
-        for round_ in range(args.rounds):
-            inproc_rates.append(inprocess_loop(env_config, args.episodes))
-            client.events.clear()
-            bridge = procs.start(  # episode 0 warms up the bridge and the decision node, as in-process
-                "sim_bridge_node",
-                {"episodes": args.episodes + 1, "scenario_config": json.dumps(env_config),
-                 "wait_for_subscribers": ["episode"]},
-                label=f"sim_bridge_node_{round_}",
-            )  # fmt: skip
-            ends = [e for e in client.wait_done(600.0, alive=lambda b=bridge: b.poll() is None) if e["episode"] > 0]
-            procs.stop(f"sim_bridge_node_{round_}")
-            if not ends:
-                break
-            ros_rates.append(sum(int(e["steps"]) for e in ends) / sum(float(e["wall_s"]) for e in ends))
-            ratios.append(ros_rates[-1] / inproc_rates[-1])
+        print(f"closed loop: {args.episodes} ROS and {args.episodes} in-process episodes in turn ...", file=sys.stderr,
+              flush=True)  # fmt: skip
+        loops = closed_loops(policy, env_config, args.episodes)
     echo, decision = np.concatenate(echo_blocks), np.concatenate(decision_blocks)
-    ros_rate = float(np.median(ros_rates)) if ros_rates else 0.0
-    inproc_rate = float(np.median(inproc_rates))
-    ros_steps = args.episodes * args.duration * len(ros_rates)
-    inproc = inprocess_decisions(probes)
+    paced, whole, warm = (np.concatenate(b) for b in (paced_blocks, whole_blocks, warm_blocks))
     result = {
         "echo_p50_ms": _pct(echo, 50), "echo_p99_ms": _pct(echo, 99),
         "roundtrip_p50_ms": _pct(decision, 50), "roundtrip_p99_ms": _pct(decision, 99),
-        "decision_inprocess_p50_ms": _pct(inproc, 50), "decision_inprocess_p99_ms": _pct(inproc, 99),
-        "ros_decisions_per_s": ros_rate, "inprocess_decisions_per_s": inproc_rate,
-        "ros_vs_inprocess": float(np.median(ratios)) if ratios else 0.0, "ros_vs_inprocess_rounds": ratios,
-        "closed_loop_steps": ros_steps, "probes": args.probes, "domain_id": int(ros_env["ROS_DOMAIN_ID"]),
+        "decision_inprocess_p50_ms": _pct(paced, 50), "decision_inprocess_p99_ms": _pct(paced, 99),
+        "decision_inprocess_back_to_back_p50_ms": _pct(warm, 50), "decision_inprocess_whole_p50_ms": _pct(whole, 50),
+        **loops, "probes": args.probes, "domain_id": int(ros_env["ROS_DOMAIN_ID"]),
     }  # fmt: skip
     overhead = result["roundtrip_p50_ms"] - result["decision_inprocess_p50_ms"]
     result["ros_overhead_p50_ms"] = overhead
@@ -162,13 +197,17 @@ def main(args: argparse.Namespace) -> int:
     print(f"bare rclpy echo round trip      p50 {result['echo_p50_ms']:.3f} ms   p99 {result['echo_p99_ms']:.3f} ms")
     print(f"decision round trip over ROS    p50 {result['roundtrip_p50_ms']:.3f} ms   p99 "
           f"{result['roundtrip_p99_ms']:.3f} ms")  # fmt: skip
-    print(f"in-process decision             p50 {result['decision_inprocess_p50_ms']:.3f} ms   p99 "
-          f"{result['decision_inprocess_p99_ms']:.3f} ms")  # fmt: skip
+    print(f"in-process decision, paced      p50 {result['decision_inprocess_p50_ms']:.3f} ms   p99 "
+          f"{result['decision_inprocess_p99_ms']:.3f} ms   to the action (back to back p50 "
+          f"{result['decision_inprocess_back_to_back_p50_ms']:.3f} ms; with the attributions, paced p50 "
+          f"{result['decision_inprocess_whole_p50_ms']:.3f} ms)")  # fmt: skip
     print(f"ROS overhead (p50)              {overhead:.3f} ms = {result['overhead_vs_echo']:.2f} x echo p50")
-    print(f"closed loop: {ros_rate:.1f} decisions/s over ROS, {inproc_rate:.1f} in-process (medians); "
-          f"median ratio over {len(ratios)} rounds {result['ros_vs_inprocess']:.2f} x")  # fmt: skip
+    print(f"closed loop: {result['ros_decisions_per_s']:.1f} decisions/s over ROS, "
+          f"{result['inprocess_decisions_per_s']:.1f} in-process = {result['ros_vs_inprocess']:.3f} x "
+          f"(median of {len(result['ros_vs_inprocess_pairs'])} episode pairs "
+          f"{result['ros_vs_inprocess_pair_median']:.3f} x)")  # fmt: skip
     for name, ok in targets.items():
         print(f"  target {name}: {'met' if ok else 'NOT met'}")
     if args.json:
         print(json.dumps(result))
-    return 0 if ends else 1
+    return 0

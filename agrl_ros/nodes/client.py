@@ -16,7 +16,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from agrl_ros.nodes.common import publisher, subscription
+from agrl_ros.nodes.common import LockstepWait, publisher, subscription
 from agrl_ros.nodes.echo_node import ECHO_REPLY, ECHO_REQUEST
 from msg_spec import (
     DEFAULT_NAMESPACE,
@@ -104,6 +104,7 @@ class AgrlClient:
                                                 lambda m: got.append(decode_header(m)), qos)  # fmt: skip
         self.spin_until(lambda: pub.get_subscription_count() > 0 and sub.get_publisher_count() > 0, 30.0)
         self.spin_until(lambda: False, 0.5)  # both ends matched
+        answer = LockstepWait(self.node, sub)  # waits as the bridge does
         times = []
         for i in range(warmup + len(states)):
             key = StepKey(0, i, i, 0)
@@ -113,7 +114,7 @@ class AgrlClient:
             pub.publish(msg)
             deadline = sent + timeout
             while key not in got and time.perf_counter() < deadline:
-                self.executor.spin_once(timeout_sec=timeout)
+                answer.spin_once(deadline - time.perf_counter())
             if key not in got:
                 raise TimeoutError(f"no {kind} answer to probe {i} within {timeout} s")
             if i >= warmup:

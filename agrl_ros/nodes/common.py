@@ -3,13 +3,16 @@
 from __future__ import annotations
 
 import sys
+import time
 from collections.abc import Callable
 from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
+from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
+from rclpy.signals import SignalHandlerGuardCondition
 
 from msg_spec import TOPICS, message_class, qos_profile
 
@@ -57,6 +60,65 @@ def subscription(node: Node, key: str, namespace: str, callback: Callable[[Any],
     topic = TOPICS[key]
     return node.create_subscription(message_class(topic.msg_type), topic.name(namespace), callback,
                                     qos_profile(topic.qos), raw=raw)  # fmt: skip
+
+
+class LockstepWait:
+    """Wait on one subscription alone and run its callback on each message taken.
+
+    ``executor.spin_once`` rebuilds its wait set from every entity of the node (subscriptions, the six
+    parameter services, guard conditions) and dispatches through a task on every wake-up. A lock-step round
+    trip has two wake-ups on its critical path (the decision node's on the observation, the bridge's on the
+    maneuver), so those two wait here on a wait set of one subscription, as ``rclpy.wait_for_message`` does;
+    everything else is served by ``executor.spin_once(timeout_sec=0)`` off that path. The callback is the
+    subscription's own, so a message the executor happens to take is handled the same way. Measured with a
+    bare echo between two processes: p50 0.75 ms through the executor on both ends, 0.49 ms with this.
+    """
+
+    def __init__(self, node: Node, subscription: Any) -> None:
+        self.subscription = subscription
+        self.context = node.context
+        self.wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, node.context.handle)
+        self.sigint = SignalHandlerGuardCondition(node.context)  # Ctrl-C wakes the wait
+
+    def spin_once(self, timeout_sec: float, busy_sec: float = 0.0) -> bool:
+        """Wait up to ``timeout_sec`` for a message and run the callback on it; True if one was handled.
+
+        The first ``busy_sec`` of the wait poll instead of blocking: see ``SimBridgeNode.busy_wait_s``.
+        """
+        if busy_sec > 0.0:
+            start = time.perf_counter()
+            end = start + min(busy_sec, timeout_sec)
+            while time.perf_counter() < end:
+                if self._take(0):
+                    return True
+            timeout_sec -= time.perf_counter() - start
+        return self._take(max(0, int(timeout_sec * 1e9)))
+
+    def _take(self, timeout_ns: int) -> bool:
+        sub, wait_set = self.subscription, self.wait_set
+        wait_set.clear_entities()
+        wait_set.add_subscription(sub.handle)
+        wait_set.add_guard_condition(self.sigint.handle)
+        wait_set.wait(timeout_ns)
+        if not self.context.ok():
+            raise ExternalShutdownException()
+        if sub.handle.pointer not in wait_set.get_ready_entities("subscription"):
+            return False
+        with sub.handle:
+            taken = sub.handle.take_message(sub.msg_type, sub.raw)
+        if taken is None:
+            return False
+        sub.callback(taken[0])
+        return True
+
+
+def spin_lockstep(node: Node, executor: SingleThreadedExecutor, subscription: Any, poll_s: float = 0.05) -> None:
+    """``executor.spin()`` for a node that answers one topic in lock step: that subscription through a
+    ``LockstepWait``, and after each message or ``poll_s`` of quiet the executor for everything else."""
+    hot = LockstepWait(node, subscription)
+    while node.context.ok():
+        hot.spin_once(poll_s)
+        executor.spin_once(timeout_sec=0)
 
 
 def run_node(make: Callable[[], Node], args: list[str] | None = None,

@@ -1,7 +1,8 @@
 """decision_node: PAE-KAN decisions with LRP-KAN attribution for every observation on ``<ns>/observation``.
 
 Per observation: decode and validate (msg_spec), one ``AttributionGuidedPolicy.decide`` (Q-values, LRP for
-every action at s and s̃, D_a), publish the maneuver at once, then relevance, sensitivity and Q-values.
+every action at s and s̃, D_a) that hands over the maneuver as soon as the action is known (on a greedy
+step, before LRP), then relevance, sensitivity and Q-values.
 Anything malformed is answered with lane keep and an error log that says why; the node never crashes on
 input. A checkpoint announced on ``<ns>/checkpoint`` replaces the policy without a restart; a bad file is
 logged and the old policy kept.
@@ -19,7 +20,15 @@ from rclpy.node import Node
 
 from agrl_ros.checkpoint import CheckpointError, load_checkpoint, shipped_policy_path
 from agrl_ros.exploration import METRICS, AttributionGuidedPolicy, EpsilonSchedule
-from agrl_ros.nodes.common import StartupError, declare, limit_torch_threads, publisher, run_node, subscription
+from agrl_ros.nodes.common import (
+    StartupError,
+    declare,
+    limit_torch_threads,
+    publisher,
+    run_node,
+    spin_lockstep,
+    subscription,
+)
 from msg_spec import (
     DEFAULT_NAMESPACE,
     NO_KEY,
@@ -55,6 +64,7 @@ class DecisionNode(Node):
         self.publish_attribution = declare(
             self, "publish_attribution", True, "publish relevance, sensitivity and Q-values after each maneuver"
         )
+        self.add_post_set_parameters_callback(self._on_parameters)  # `ros2 param set ... exploration` takes effect
         limit_torch_threads()
         self.decisions = 0
         self.rejected = 0
@@ -71,7 +81,7 @@ class DecisionNode(Node):
         self.pub_q = publisher(self, "q_values", ns)
         self.pub_policy = publisher(self, "policy", ns)
         self._announce_policy()
-        subscription(self, "observation", ns, self.on_observation)
+        self.sub_observation = subscription(self, "observation", ns, self.on_observation)
         subscription(self, "checkpoint", ns, self.on_checkpoint)
         subscription(self, "spec", ns, self.on_spec)
         self.get_logger().info(
@@ -91,6 +101,12 @@ class DecisionNode(Node):
         self.relevance_codec = relevance_codec(n_actions, n_features)
         self.sensitivity_codec = per_action_codec(n_actions)
         self.q_codec = per_action_codec(n_actions)
+
+    def _on_parameters(self, parameters: list[Any]) -> None:
+        for parameter in parameters:
+            if parameter.name == "exploration":
+                self.exploration = bool(parameter.value)
+                self.get_logger().info(f"exploration {'on' if self.exploration else 'off (greedy)'}")
 
     def _announce_policy(self) -> None:
         ck = self.checkpoint
@@ -120,15 +136,25 @@ class DecisionNode(Node):
         if self.spec_mismatch is not None:
             self._answer_safe(key, self.spec_mismatch)
             return
+        answered = False
+
+        def publish_maneuver(action: int, explored: bool) -> None:
+            nonlocal answered
+            self.pub_maneuver.publish(self.maneuver_codec.encode_action(key, action, explored))
+            answered = True
+
         try:
             epsilon = self.schedule(self.decisions) if self.exploration else 0.0
-            decision = self.policy.decide(state, epsilon)
+            # The maneuver goes out as soon as the action is known (on a greedy step, before LRP): it is what
+            # the bridge waits for; the arrays follow while it steps.
+            decision = self.policy.decide(state, epsilon, on_action=publish_maneuver)
         except Exception as err:  # noqa: BLE001 - a policy failure must not take the vehicle's decider down
-            self._answer_safe(key, f"policy failed: {type(err).__name__}: {err}")
+            if answered:
+                self.get_logger().error(f"attribution failed after the maneuver: {type(err).__name__}: {err}")
+            else:
+                self._answer_safe(key, f"policy failed: {type(err).__name__}: {err}")
             return
         self.decisions += 1
-        # The maneuver first: it is what the bridge waits for; the arrays follow while it steps.
-        self.pub_maneuver.publish(self.maneuver_codec.encode_action(key, decision.action, decision.explored))
         if self.publish_attribution:
             self.pub_relevance.publish(self.relevance_codec.encode(key, decision.relevance))
             self.pub_sensitivity.publish(self.sensitivity_codec.encode(key, decision.sensitivity))
@@ -182,7 +208,7 @@ class DecisionNode(Node):
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(DecisionNode, args)
+    return run_node(DecisionNode, args, body=lambda node, executor: spin_lockstep(node, executor, node.sub_observation))
 
 
 if __name__ == "__main__":

@@ -2,6 +2,7 @@
 
 No decoding, no validation, no policy: the round trip through it is what ROS itself costs between two
 processes for a message of the observation's size, measured in the same run as the decision round trip.
+It waits the way the decision node does (``spin_lockstep``), so the baseline has the same transport.
 """
 
 from __future__ import annotations
@@ -11,7 +12,7 @@ from typing import Any
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from agrl_ros.nodes.common import declare, run_node
+from agrl_ros.nodes.common import declare, run_node, spin_lockstep
 from msg_spec import DEFAULT_NAMESPACE, TOPICS, qos_profile
 
 ECHO_REQUEST, ECHO_REPLY = "echo/request", "echo/reply"
@@ -23,14 +24,14 @@ class EchoNode(Node):
         ns = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of the echo topics").rstrip("/")
         qos = qos_profile(TOPICS["observation"].qos)  # the same QoS as the lock-step topics
         self.pub = self.create_publisher(Float64MultiArray, f"{ns}/{ECHO_REPLY}", qos)
-        self.create_subscription(Float64MultiArray, f"{ns}/{ECHO_REQUEST}", self.on_request, qos)
+        self.sub_request = self.create_subscription(Float64MultiArray, f"{ns}/{ECHO_REQUEST}", self.on_request, qos)
 
     def on_request(self, msg: Any) -> None:
         self.pub.publish(msg)
 
 
 def main(args: list[str] | None = None) -> int:
-    return run_node(EchoNode, args)
+    return run_node(EchoNode, args, body=lambda node, executor: spin_lockstep(node, executor, node.sub_request))
 
 
 if __name__ == "__main__":

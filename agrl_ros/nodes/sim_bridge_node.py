@@ -22,7 +22,7 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from agrl_ros.nodes.common import StartupError, declare, publisher, run_node, subscription
+from agrl_ros.nodes.common import LockstepWait, StartupError, declare, publisher, run_node, subscription
 from msg_spec import (
     DEFAULT_NAMESPACE,
     SAFE_ACTION,
@@ -41,8 +41,9 @@ from msg_spec import (
 
 
 class SimBridgeNode(Node):
-    def __init__(self) -> None:
-        super().__init__("sim_bridge_node")
+    def __init__(self, **node_options: Any) -> None:
+        """``node_options`` go to ``rclpy.node.Node`` (e.g. ``parameter_overrides`` for an in-process bridge)."""
+        super().__init__("sim_bridge_node", **node_options)
         self.namespace = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of every agrl topic")
         self.scenario = declare(self, "scenario", "lane-change", "scenario to run", choices=SCENARIOS)
         config = declare(self, "scenario_config", "{}", "JSON object of scenario config overrides "
@@ -70,6 +71,13 @@ class SimBridgeNode(Node):
             self, "wait_for_subscribers", [""],
             'before the first step, also wait for matched subscribers: topic keys, "key" or "key:count" '
             '(e.g. ["episode", "replay:2"]); bounded by wait_for_decider_s',
+        )  # fmt: skip
+        self.busy_wait_s = declare(
+            self, "busy_wait_s", 0.002,
+            "lock-step mode: poll for the maneuver this long before blocking (0 = block at once). A core that "
+            "idles for the round trip runs the next env.step slower (measured 25 % after a 1 ms sleep on this "
+            "VM); polling keeps it busy for about the round trip, not longer",
+            minimum=0.0,
         )  # fmt: skip
         self.publish_replay = declare(self, "publish_replay", True, "publish transitions on the replay topic")
         try:
@@ -101,6 +109,7 @@ class SimBridgeNode(Node):
         self.pub_spec = publisher(self, "spec", ns)
         self.pub_clock = publisher(self, "clock", ns)
         self.sub_maneuver = subscription(self, "maneuver", ns, self.on_maneuver)
+        self.maneuver_wait = LockstepWait(self, self.sub_maneuver)
         self.pub_spec.publish(encode_json(spec_payload(self.scenario, self.feature_names, self.action_names)))
         self.clock_msg = Clock()
         self.pending: StepKey | None = None
@@ -158,11 +167,14 @@ class SimBridgeNode(Node):
         self.get_logger().warning(f"no decision node after {self.wait_for_decider_s} s; starting anyway")
 
     def await_answer(self, executor: SingleThreadedExecutor, deadline: float) -> None:
+        """Wait for the pending step's maneuver on the lock-step path; the executor (parameter services)
+        gets its turn first, while the decision node is still computing."""
+        executor.spin_once(timeout_sec=0)
         while self.answer is None:
             remaining = deadline - time.monotonic()
             if remaining <= 0:
                 return
-            executor.spin_once(timeout_sec=remaining)
+            self.maneuver_wait.spin_once(remaining, self.busy_wait_s)
 
     def send_observation(self, episode: int, step: int, obs: np.ndarray) -> tuple[StepKey, float]:
         """Publish the observation of ``step`` and make it the one a maneuver must answer."""
@@ -180,7 +192,7 @@ class SimBridgeNode(Node):
         episode = 0
         total = 0
         while (self.episodes == 0 or episode < self.episodes) and (self.max_steps == 0 or total < self.max_steps):
-            total += self.run_episode(executor, episode, period)
+            total += self.run_episode(executor, episode, period)["steps"]
             episode += 1
         self.pub_episode.publish(encode_json({"event": "done", "episodes": episode, "scenario": self.scenario}))
         end = time.monotonic() + 0.3  # reliable delivery of the last messages before the node goes away
@@ -188,7 +200,8 @@ class SimBridgeNode(Node):
             executor.spin_once(timeout_sec=0.05)
         return 0
 
-    def run_episode(self, executor: SingleThreadedExecutor, episode: int, period: float) -> int:
+    def run_episode(self, executor: SingleThreadedExecutor, episode: int, period: float) -> dict[str, Any]:
+        """One episode over ROS; its summary, also published as the "end" event."""
         env, log = self.env, self.get_logger()
         obs, _ = env.reset(seed=self.seed + episode)
         metrics = self.metrics_class()
@@ -254,7 +267,7 @@ class SimBridgeNode(Node):
             f"{summary['collision']}, {step} steps, {summary['steps_per_s']:.1f} steps/s, decision latency "
             f"p50 {summary['decision_latency_p50_ms'] or float('nan'):.2f} ms, {timeouts} timeouts"
         )
-        return step
+        return summary
 
     def close(self) -> None:
         self.env.close()
