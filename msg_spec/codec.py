@@ -145,6 +145,10 @@ def decode_header(msg: Any) -> StepKey:
 
 def check_finite_in_range(values: np.ndarray, what: str, bound: float | None = 1.0) -> None:
     """SpecError naming the first NaN/Inf or out-of-range element (with its index)."""
+    if values.size:  # the common case in two NumPy calls: a NaN makes the max NaN, and both comparisons False
+        top = np.abs(values).max()
+        if (top < np.inf) if bound is None else (top <= bound + RANGE_TOLERANCE):
+            return
     bad = ~np.isfinite(values)
     if bad.any():
         i = int(np.flatnonzero(bad.reshape(-1))[0])
@@ -183,7 +187,9 @@ class ManeuverCodec(ArrayCodec):
         self.n_actions = n_actions
 
     def encode_action(self, key: StepKey, action: int, explored: bool = False) -> Any:
-        return self.encode(key, (int(action), int(bool(explored))))
+        msg = self.message()  # encode() without the array round trip: this is on the lock-step path
+        msg.data = array.array("q", (*key, int(action), int(bool(explored))))
+        return msg
 
     def decode(self, msg: Any) -> tuple[StepKey, int, bool]:  # type: ignore[override]
         key, body = super().decode(msg)

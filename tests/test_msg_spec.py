@@ -119,6 +119,11 @@ def test_step_and_transition_roundtrip():
     bad.data[HEADER_SIZE + 36] = 7.0
     with pytest.raises(SpecError, match="action"):
         codec.decode_transition(bad)
+    for value in (math.inf, -math.inf, math.nan):  # the reward has no range bound, but must be finite
+        bad = codec.encode_transition(KEY, s, 1, -1.0, s2, True, False)
+        bad.data[HEADER_SIZE + 37] = value
+        with pytest.raises(SpecError, match="NaN or Inf"):
+            codec.decode_transition(bad)
 
 
 def test_names_match_the_scenarios():

@@ -124,13 +124,12 @@ class DecisionNode(Node):
     # ------------------------------------------------------------------------------------------------
     def on_observation(self, msg: Any) -> None:
         try:
-            key = decode_header(msg)
-        except SpecError as err:
-            self._answer_safe(NO_KEY, str(err))
-            return
-        try:
             key, state = self.obs_codec.decode(msg)
         except SpecError as err:
+            try:  # answer the step the message names, if its header can be read
+                key = decode_header(msg)
+            except SpecError:
+                key = NO_KEY
             self._answer_safe(key, str(err))
             return
         if self.spec_mismatch is not None:
