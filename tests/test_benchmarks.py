@@ -24,3 +24,13 @@ def test_bench_learner_json():
     assert set(result["update_ms"]) >= {"dqn", "ddqn", "dueling", "kan-idrl"}
     assert all(v > 0 for v in result["update_ms"].values())
     assert all(v["loop"] > 0 and v["agent_only"] > 0 for v in result["decisions_per_s"].values())
+
+
+def test_bench_ros_json():
+    """Real processes (echo and decision nodes) and the in-process SimBridgeNode, shrunk to a few probes."""
+    result = run_json("ros", "--probes", "60", "--blocks", "2", "--episodes", "2", "--duration", "5")
+    for key in ("roundtrip_p50_ms", "roundtrip_p99_ms", "echo_p50_ms", "decision_inprocess_p50_ms",
+                "ros_vs_inprocess", "ros_decisions_per_s", "inprocess_decisions_per_s"):  # fmt: skip
+        assert result[key] > 0, key
+    assert len(result["ros_vs_inprocess_pairs"]) == 2
+    assert result["closed_loop_steps"] >= 2  # an episode ends early only on a collision

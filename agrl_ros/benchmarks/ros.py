@@ -70,7 +70,7 @@ def inprocess_decisions(policy: Any, states: list[np.ndarray], gap_s: float) -> 
     until the action is handed over (what a decision round trip contains) and to the end (attributions too).
 
     Paced like the probes, this is the decision node's own computation without ROS: after an idle gap a
-    core runs the same code about twice as slowly (cold caches on this VM), and that is not ROS's cost.
+    core runs the same code 2.5-3x as slowly (cold caches on this VM), and that is not ROS's cost.
     """
     for s in states[:50]:
         policy.decide(s, 0.0)

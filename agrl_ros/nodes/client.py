@@ -122,6 +122,7 @@ class AgrlClient:
             end = time.perf_counter() + gap_s
             while time.perf_counter() < end:
                 self.executor.spin_once(timeout_sec=max(0.0, end - time.perf_counter()))
+        answer.destroy()
         self.node.destroy_publisher(pub)
         self.node.destroy_subscription(sub)
         return np.asarray(times)

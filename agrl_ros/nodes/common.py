@@ -111,6 +111,10 @@ class LockstepWait:
         sub.callback(taken[0])
         return True
 
+    def destroy(self) -> None:
+        """Unregister the Ctrl-C guard condition (before the subscription goes)."""
+        self.sigint.destroy()
+
 
 def spin_lockstep(node: Node, executor: SingleThreadedExecutor, subscription: Any, poll_s: float = 0.05) -> None:
     """``executor.spin()`` for a node that answers one topic in lock step: that subscription through a
