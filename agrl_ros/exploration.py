@@ -164,9 +164,8 @@ class AttributionGuidedPolicy:
             q, r, r_tilde, change = self.q_values(state) if q_early is None else q_early, None, None, None
         else:
             q4, r4, rt4, d4 = self.sensitivity(state)
-            q, r, r_tilde, change = q4[0], r4[0], rt4[0], d4[0]
-        if q_early is not None:
-            q = q_early  # the Q-values the action was taken on
+            # on an early action, keep the Q-values it was taken on
+            q, r, r_tilde, change = q4[0] if q_early is None else q_early, r4[0], rt4[0], d4[0]
         if not explore:
             action = int(q.argmax())
         elif self.metric == "random":

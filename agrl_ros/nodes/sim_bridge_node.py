@@ -270,6 +270,7 @@ class SimBridgeNode(Node):
         return summary
 
     def close(self) -> None:
+        self.maneuver_wait.destroy()
         self.env.close()
 
 
