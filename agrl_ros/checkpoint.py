@@ -56,14 +56,23 @@ class Prior:
     path: Path | None = None
 
 
-def shipped_policy_path() -> Path:
-    """The lane-change PAE-KAN policy shipped in the package (the decision node's default)."""
-    return POLICY_DIR / "lane_change_agrl.pt"
+def _shipped(scenario: str, kind: str, what: str) -> Path:
+    path = POLICY_DIR / f"{scenario.replace('-', '_')}_{kind}.pt"
+    if not scenario.replace("-", "").isalnum() or not path.is_file():  # a name, never a path out of POLICY_DIR
+        have = sorted({p.name.rsplit("_", 1)[0].replace("_", "-") for p in POLICY_DIR.glob(f"*_{kind}.pt")})
+        raise CheckpointError(f"no shipped {what} for scenario {scenario!r} (shipped: {', '.join(have) or 'none'}); "
+                              f"pass one explicitly")  # fmt: skip
+    return path
 
 
-def shipped_prior_path() -> Path:
-    """The global prior the shipped policy's gate was initialised from."""
-    return POLICY_DIR / "lane_change_prior.pt"
+def shipped_policy_path(scenario: str = "lane-change") -> Path:
+    """The PAE-KAN policy shipped for ``scenario`` (the decision node's default); CheckpointError if none is."""
+    return _shipped(scenario, "agrl", "policy")
+
+
+def shipped_prior_path(scenario: str = "lane-change") -> Path:
+    """The global prior the shipped ``scenario`` policy's gate was initialised from; CheckpointError if none."""
+    return _shipped(scenario, "prior", "prior")
 
 
 def _umask() -> int:

@@ -77,8 +77,13 @@ class BagMessage:
     data: bytes  # CDR, as on the wire
 
     def decode(self) -> Any:
-        """The message as a rosbags dataclass (duck-compatible with rclpy's for msg_spec's decoders)."""
-        return TYPESTORE.deserialize_cdr(self.data, self.msgtype)
+        """The message as a rosbags dataclass (duck-compatible with rclpy's for msg_spec's decoders);
+        RecordingError if the bytes are not a CDR ``msgtype`` (or the type is unknown)."""
+        try:
+            return TYPESTORE.deserialize_cdr(self.data, self.msgtype)
+        except Exception as err:  # noqa: BLE001 - rosbags raises SerdeError, struct, Key and Index errors alike
+            raise RecordingError(f"{self.topic} at {self.timestamp_ns} ns: undecodable {self.msgtype or 'untyped'} "
+                                 f"CDR bytes ({type(err).__name__}: {err})") from None  # fmt: skip
 
 
 def is_complete(path: str | Path) -> bool:
@@ -87,19 +92,28 @@ def is_complete(path: str | Path) -> bool:
 
 
 def read_bag(path: str | Path, topics: Sequence[str] | None = None) -> Iterator[BagMessage]:
-    """Messages of a bag in recorded order (only ``topics`` if given).
+    """Messages of a bag in recorded order (only ``topics`` if given; an empty list gives none).
 
-    A complete bag is read through rosbags' Reader; a bag cut short by a crash is scanned record by record
-    up to its last complete message, with a warning naming how much it held.
+    A bag with metadata.yaml is read through rosbags' Reader. A bag cut short by a crash (no metadata.yaml),
+    or whose MCAP file the Reader cannot use although metadata.yaml is there (a file copied or cut after
+    closing), is scanned record by record up to its last complete message, with a warning naming how much
+    it held. Anything that is not a bag at all raises RecordingError.
     """
     path = Path(path)
-    wanted = set(topics) if topics else None
+    wanted = None if topics is None else set(topics)
+    done = 0
     if is_complete(path):
-        with Reader(path) as reader:
-            conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
-            for conn, timestamp, data in reader.messages(connections=conns):
-                yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(data))
-        return
+        try:
+            with Reader(path) as reader:
+                conns = [c for c in reader.connections if wanted is None or c.topic in wanted]
+                # rosbags reads every topic when given no connections: a bag without the wanted topic has none
+                for conn, timestamp, data in reader.messages(connections=conns) if conns else ():
+                    yield BagMessage(conn.topic, conn.msgtype, timestamp, bytes(data))
+                    done += 1
+            return
+        except Exception as err:  # noqa: BLE001 - ReaderError, yaml, KeyError...: all mean "scan it instead"
+            log.warning("%s: rosbags cannot read it (%s: %s); scanning its MCAP records instead", path,
+                        type(err).__name__, err)  # fmt: skip
     files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
     if not files or not files[0].is_file():
         raise RecordingError(f"{path}: no metadata.yaml and no .mcap file: not a rosbag2 recording")
@@ -109,10 +123,17 @@ def read_bag(path: str | Path, topics: Sequence[str] | None = None) -> Iterator[
         for message in scan.messages():
             if wanted is None or message.topic in wanted:
                 count += 1
-                yield message
+                if count > done:  # what the Reader yielded before it failed is not yielded twice
+                    yield message
         clean = clean and scan.clean
-    log.warning("%s was cut short (no metadata.yaml%s): read the %d messages it holds", path,
+    log.warning("%s was cut short (%s%s): read the %d messages it holds", path,
+                "MCAP unreadable by rosbags" if is_complete(path) else "no metadata.yaml",
                 "" if clean else ", last record incomplete", count)  # fmt: skip
+
+
+def bag_topics(path: str | Path) -> dict[str, str]:
+    """Topic → type of every message in a bag (a full read: for error messages, not the hot path)."""
+    return {m.topic: m.msgtype for m in read_bag(path)}
 
 
 class _McapScan:
@@ -126,10 +147,16 @@ class _McapScan:
         self.clean = True
 
     def messages(self) -> Iterator[BagMessage]:
-        data = self.path.read_bytes()
+        try:
+            data = self.path.read_bytes()
+        except OSError as err:
+            raise RecordingError(f"{self.path}: cannot read: {err}") from None
         if not data.startswith(MCAP_MAGIC):
             raise RecordingError(f"{self.path}: not an MCAP file (bad magic)")
-        yield from self._records(memoryview(data), len(MCAP_MAGIC), top=True)
+        try:
+            yield from self._records(memoryview(data), len(MCAP_MAGIC), top=True)
+        except (struct.error, UnicodeDecodeError, ValueError):
+            self.clean = False  # a record whose fields do not fit its length: the file is torn or corrupt here
 
     def _records(self, buf: memoryview, pos: int, top: bool) -> Iterator[BagMessage]:
         end = len(buf)

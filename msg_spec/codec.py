@@ -25,6 +25,9 @@ import numpy as np
 from msg_spec.topics import HEADER_FIELDS, HEADER_SIZE, SPEC_VERSION, STEP_FIELDS, transition_fields
 
 RANGE_TOLERANCE = 1e-6  # observations are clipped to [-1, 1] in float32; allow rounding, nothing more
+# Header values must be integers a float64 holds exactly (and an int64 maneuver can echo): 2**53 is both
+# bounds. A header of 1e19 would otherwise pass as an "integer" and overflow the int64 answer.
+HEADER_LIMIT = 2**53
 
 
 class SpecError(ValueError):
@@ -80,6 +83,8 @@ class ArrayCodec:
     def __init__(self, dims: Sequence[tuple[str, int]], integer: bool = False) -> None:
         self.dims = tuple((str(label), int(size)) for label, size in dims)
         self.size = int(np.prod([s for _, s in self.dims])) if self.dims else 0
+        sizes = [s for _, s in self.dims]
+        self.strides = tuple(int(np.prod(sizes[i:])) for i in range(len(sizes)))  # ROS convention
         self.integer = integer
         self._msg: Any = None
 
@@ -111,10 +116,17 @@ class ArrayCodec:
     def decode(self, msg: Any) -> tuple[StepKey, np.ndarray]:
         """``(key, body)``, body shaped by the dims; raises SpecError on any layout mismatch."""
         key = decode_header(msg)
-        dims = [(d.label, int(d.size)) for d in msg.layout.dim]
+        try:
+            dims = [(str(d.label), int(d.size)) for d in msg.layout.dim]
+            strides = tuple(int(d.stride) for d in msg.layout.dim)
+            data = np.asarray(msg.data, dtype=np.float64)
+        except (AttributeError, TypeError, ValueError) as err:
+            raise SpecError(f"unknown layout: not a MultiArray ({err})") from None
         if tuple(dims) != self.dims:
             raise SpecError(f"unknown layout: dims {dims}, expected {list(self.dims)}")
-        data = np.asarray(msg.data)
+        if strides != self.strides:  # a foreign writer's stride 0 would index every element as the first
+            raise SpecError(f"unknown layout: strides {list(strides)}, expected {list(self.strides)} "
+                            "(dim[k].stride = product of the sizes of dims k and after)")  # fmt: skip
         if data.size != HEADER_SIZE + self.size:
             raise SpecError(f"wrong length: {data.size} values, expected {HEADER_SIZE} header + {self.size}")
         body = data[HEADER_SIZE:]
@@ -128,18 +140,20 @@ def decode_header(msg: Any) -> StepKey:
         offset = int(msg.layout.data_offset)
         data = msg.data
         n = len(data)
-    except (AttributeError, TypeError) as err:
+        head = [float(data[i]) for i in range(min(n, HEADER_SIZE))]
+    except (AttributeError, TypeError, ValueError, OverflowError) as err:
         raise SpecError(f"unknown layout: not a MultiArray ({err})") from None
     if offset != HEADER_SIZE:
         raise SpecError(f"unknown layout: data_offset {offset}, expected {HEADER_SIZE} ({', '.join(HEADER_FIELDS)})")
     if n < HEADER_SIZE:
         raise SpecError(f"wrong length: {n} values, shorter than the {HEADER_SIZE}-value header")
-    head = [data[i] for i in range(HEADER_SIZE)]
-    if not all(math.isfinite(v) and float(v) == int(v) for v in head):
+    if not all(math.isfinite(v) and v == int(v) for v in head):
         raise SpecError(f"header {head} is not four integers ({', '.join(HEADER_FIELDS)})")
     episode, step, sec, nanosec = (int(v) for v in head)
-    if episode < 0 or step < 0 or sec < 0 or not 0 <= nanosec < 1_000_000_000:
-        raise SpecError(f"header out of range: episode {episode}, step {step}, stamp {sec}.{nanosec:09d}")
+    if not (0 <= episode < HEADER_LIMIT and 0 <= step < HEADER_LIMIT and 0 <= sec < HEADER_LIMIT
+            and 0 <= nanosec < 1_000_000_000):  # fmt: skip
+        raise SpecError(f"header out of range: episode {episode}, step {step}, stamp sec {sec}, nanosec {nanosec} "
+                        f"(each in [0, 2**53), nanosec below 1e9)")  # fmt: skip
     return StepKey(episode, step, sec, nanosec)
 
 
@@ -174,9 +188,8 @@ class ObservationCodec(ArrayCodec):
 
     def decode(self, msg: Any) -> tuple[StepKey, np.ndarray]:
         key, body = super().decode(msg)
-        state = body.astype(np.float32)
-        check_finite_in_range(state, "observation")
-        return key, state
+        check_finite_in_range(body, "observation")  # in float64: 1e300 is out of range, not "Inf"
+        return key, body.astype(np.float32)
 
 
 class ManeuverCodec(ArrayCodec):
@@ -193,6 +206,8 @@ class ManeuverCodec(ArrayCodec):
 
     def decode(self, msg: Any) -> tuple[StepKey, int, bool]:  # type: ignore[override]
         key, body = super().decode(msg)
+        if not np.isfinite(body).all() or (body != np.round(body)).any():
+            raise SpecError(f"maneuver fields {body.tolist()} are not integers")
         action, explored = int(body[0]), int(body[1])
         if not 0 <= action < self.n_actions:
             raise SpecError(f"action {action} out of range for {self.n_actions} actions")
@@ -263,7 +278,10 @@ class TransitionCodec(ArrayCodec):
         action = int(row[f])
         if action != row[f] or not 0 <= action < self.n_actions:
             raise SpecError(f"transition action {row[f]} is not an index below {self.n_actions}")
-        return Transition(key, obs, action, float(row[f + 1]), next_obs, bool(row[2 * f + 2]), bool(row[2 * f + 3]))
+        terminated, truncated = float(row[2 * f + 2]), float(row[2 * f + 3])
+        if terminated not in (0.0, 1.0) or truncated not in (0.0, 1.0):  # bool(2.0) would train on a typo
+            raise SpecError(f"transition flags terminated {terminated}, truncated {truncated} are not 0 or 1")
+        return Transition(key, obs, action, float(row[f + 1]), next_obs, terminated == 1.0, truncated == 1.0)
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -303,6 +321,30 @@ def spec_payload(scenario: str, feature_names: Sequence[str], action_names: Sequ
         "version": SPEC_VERSION, "scenario": scenario, "feature_names": list(feature_names),
         "action_names": list(action_names), "header_fields": list(HEADER_FIELDS), "step_fields": list(STEP_FIELDS),
     }  # fmt: skip
+
+
+def decode_spec(msg: Any) -> dict[str, Any]:
+    """The bridge's ``spec`` JSON; SpecError unless it names a scenario and lists feature and action names."""
+    spec = decode_json(msg, ("scenario", "feature_names", "action_names"))
+    for key in ("feature_names", "action_names"):
+        if not isinstance(spec[key], list) or not all(isinstance(n, str) for n in spec[key]):
+            raise SpecError(f"spec {key} is not a list of strings")
+    return spec
+
+
+def spec_mismatch(spec: dict[str, Any], scenario: str, feature_names: Sequence[str],
+                  action_names: Sequence[str]) -> str | None:  # fmt: skip
+    """None when ``spec`` (the bridge's or a bag's) has this scenario, features and actions; else what differs,
+    e.g. ``"scenario 'yielding' vs 'lane-change', 42 vs 36 features"``."""
+    diffs = []
+    if spec.get("scenario") != scenario:
+        diffs.append(f"scenario {spec.get('scenario')!r} vs {scenario!r}")
+    for what, ours in (("features", feature_names), ("actions", action_names)):
+        theirs = spec.get(f"{what[:-1]}_names") or []
+        if tuple(theirs) != tuple(ours):
+            same = len(theirs) == len(ours)
+            diffs.append(f"{len(theirs)} vs {len(ours)} {what}" + (" with other names" if same else ""))
+    return ", ".join(diffs) or None
 
 
 def checkpoint_payload(path: str, step: int, scenario: str, method: str) -> dict[str, Any]:

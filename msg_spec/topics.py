@@ -132,7 +132,12 @@ CHECKPOINT = Topic(
 )  # fmt: skip
 POLICY = Topic(
     "policy", "policy", "std_msgs/msg/String", LATCHED, "decision_node",
-    'JSON: {"path", "scenario", "method", "n_features", "n_actions"}: the checkpoint now in use',
+    'JSON: {"path", "scenario", "method", "n_features", "n_actions", "reloads"}: the checkpoint now in use',
+)  # fmt: skip
+STATUS = Topic(
+    "status", "decision/status", "std_msgs/msg/String", LATCHED, "decision_node",
+    'JSON: {"observations", "decisions", "fallbacks", "dropped", "reasons", "last_fallback"}: counts since '
+    "start, republished within 0.25 s of a change (fallback = answered with lane keep)",
 )  # fmt: skip
 CLOCK = Topic(
     "clock", "/clock", "rosgraph_msgs/msg/Clock", LOCKSTEP, "sim_bridge_node",
@@ -142,7 +147,7 @@ CLOCK = Topic(
 TOPICS: dict[str, Topic] = {
     t.key: t
     for t in (OBSERVATION, MANEUVER, RELEVANCE, SENSITIVITY, Q_VALUES, STEP, REPLAY_TOPIC, EPISODE, SPEC,
-              CHECKPOINT, POLICY, CLOCK)
+              CHECKPOINT, POLICY, STATUS, CLOCK)
 }  # fmt: skip
 
 

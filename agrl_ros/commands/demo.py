@@ -5,6 +5,10 @@ PAE-KAN policy, greedy, attribution on) as two processes talking over loopback D
 metrics and the decision latency (observation published → maneuver received, measured by the bridge),
 and with ``--json`` a summary object as the last line. ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE
 are set for this run (LOCALHOST, a per-run domain) unless already set.
+
+It fails (exit 1) rather than report a success it did not have: a node that exits ends the run with that
+node's error, a policy that does not fit the scenario is refused by the decision node at start, and lane-keep
+fallbacks (observations the policy did not decide) are counted from the decision node's status and fail it.
 """
 
 from __future__ import annotations
@@ -17,14 +21,16 @@ from typing import Any
 
 import numpy as np
 
-DEFAULT_ENV = {"road_engine": "fast"}  # sim_bridge's vectorised road: same scenario, several times faster
+from msg_spec import SCENARIOS
+
+DEFAULT_ENV = {"road_engine": "fast"}  # sim_bridge's fast road engine: the same scenario, several times faster
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--episodes", type=int, default=3)
     parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
-    parser.add_argument("--scenario", default="lane-change", choices=("lane-change", "yielding", "merging"))
-    parser.add_argument("--checkpoint", default="", help="policy checkpoint (default: the shipped policy)")
+    parser.add_argument("--scenario", default="lane-change", choices=SCENARIOS)
+    parser.add_argument("--checkpoint", default="", help="policy checkpoint (default: the scenario's shipped policy)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--explore", action="store_true", help="attribution-guided exploration instead of greedy")
     parser.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
@@ -61,20 +67,39 @@ def summarise(ends: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def _last_error(log: str) -> str:
+    """The node's own explanation: its last [ERROR] line, else its last line."""
+    lines = [line for line in log.splitlines() if line.strip()]
+    errors = [line for line in lines if "ERROR" in line or "Error" in line]
+    return (errors or lines or ["(no output)"])[-1].strip()
+
+
 def main(args: argparse.Namespace) -> int:
+    from rclpy.executors import ExternalShutdownException
+
+    try:
+        return _run(args)
+    except (KeyboardInterrupt, ExternalShutdownException):  # Ctrl-C: the nodes are stopped on the way out
+        print("agrl demo: interrupted", file=sys.stderr)
+        return 130
+
+
+def _run(args: argparse.Namespace) -> int:
     from agrl_ros.commands.train import parse_assignments
     from agrl_ros.nodes.processes import NodeProcesses, ensure_ros_env
 
     ros_env = ensure_ros_env()
     env_config = {**DEFAULT_ENV, **parse_assignments(args.env)}
     from agrl_ros.nodes.client import AgrlClient
+    from msg_spec import decode_json
 
     started = time.perf_counter()
     ends: list[dict[str, Any]] = []
     with AgrlClient(name="agrl_demo") as client, NodeProcesses() as procs:
         client.on_event = lambda e: print(_fmt(e), flush=True) if e["event"] == "end" else None
-        procs.start("decision_node", {"checkpoint": args.checkpoint, "exploration": args.explore,
-                                      "seed": args.seed})  # fmt: skip
+        statuses = client.collect("status")
+        decider = procs.start("decision_node", {"checkpoint": args.checkpoint, "exploration": args.explore,
+                                                "seed": args.seed, "scenario": args.scenario})  # fmt: skip
         bridge = procs.start("sim_bridge_node", {
             "scenario": args.scenario, "episodes": args.episodes, "seed": args.seed,
             "scenario_config": json.dumps(env_config), "decision_timeout_s": args.decision_timeout,
@@ -82,7 +107,13 @@ def main(args: argparse.Namespace) -> int:
         })  # fmt: skip
         print(f"agrl demo: {args.episodes} {args.scenario} episodes over ROS 2 (ROS_DOMAIN_ID "
               f"{ros_env['ROS_DOMAIN_ID']}, logs in {procs.log_dir})", file=sys.stderr, flush=True)  # fmt: skip
-        ends = client.wait_done(args.timeout, alive=lambda: bridge.poll() is None)
+        ends = client.wait_done(args.timeout, alive=lambda: bridge.poll() is None and decider.poll() is None)
+        for label, proc in (("decision_node", decider), ("sim_bridge_node", bridge)):
+            # the decision node never exits on its own; the bridge exits 0 after its episodes
+            if proc.poll() is not None and (label == "decision_node" or proc.poll() != 0):
+                print(f"agrl demo: {label} exited with status {proc.poll()}: {_last_error(procs.log(label))}",
+                      file=sys.stderr)  # fmt: skip
+                return 1
         if bridge.poll() is None:
             procs.wait("sim_bridge_node", 5.0)
         code = bridge.poll()
@@ -90,13 +121,30 @@ def main(args: argparse.Namespace) -> int:
             print(f"agrl demo: only {len(ends)} of {args.episodes} episodes completed (bridge exit {code}); "
                   f"bridge log tail:\n{procs.log('sim_bridge_node')[-2000:]}\ndecision node log tail:\n"
                   f"{procs.log('decision_node')[-2000:]}", file=sys.stderr)  # fmt: skip
+        steps = sum(int(e["steps"]) for e in ends)
+        # The decision node's counts arrive latched within its status period of a change: wait for all steps.
+        client.spin_until(lambda: bool(statuses) and decode_json(statuses[-1]).get("observations", 0) >= steps, 2.0)
+        status = decode_json(statuses[-1]) if statuses else {}
     summary = summarise(ends)
     summary["wall_s"] = time.perf_counter() - started
+    summary["fallbacks"] = int(status.get("fallbacks", 0))
+    summary["dropped_observations"] = int(status.get("dropped", 0))
+    summary["rejected_maneuvers"] = sum(int(e.get("rejected_maneuvers", 0)) for e in ends)
     p50 = summary["decision_latency_p50_ms"]
     print(f"{summary['episodes']} episodes: success rate {summary['success_rate']:.2f}, collision rate "
           f"{summary['collision_rate']:.2f}, mean return {summary['mean_return']:.2f}, "
           f"{summary['decisions_per_s']:.1f} decisions/s, decision latency p50 "
-          f"{p50 if p50 is None else round(p50, 3)} ms")  # fmt: skip
+          f"{p50 if p50 is None else round(p50, 3)} ms, {summary['decision_timeouts']} timeouts, "
+          f"{summary['fallbacks']} lane-keep fallbacks, {summary['rejected_maneuvers']} rejected "
+          "maneuvers")  # fmt: skip
     if args.json:
         print(json.dumps(summary))
+    if not status:
+        print("agrl demo: no status from the decision node: its fallbacks are unknown", file=sys.stderr)
+        return 1
+    if summary["fallbacks"]:
+        print(f"agrl demo: {summary['fallbacks']} of {status.get('observations')} observations were answered with "
+              f"lane keep instead of the policy ({status.get('reasons')}; last: {status.get('last_fallback')})",
+              file=sys.stderr)  # fmt: skip
+        return 1
     return 0 if summary["episodes"] == args.episodes else 1

@@ -16,6 +16,8 @@ from rclpy.signals import SignalHandlerGuardCondition
 
 from msg_spec import TOPICS, message_class, qos_profile
 
+RECORDER_NODE = "recorder_node"  # the node name `agrl record` runs under; the bridge looks for it in the graph
+
 
 def limit_torch_threads() -> None:
     """One intra-op thread: at batch 1 torch's thread pool costs 10+ ms per decision on a busy 2-core
@@ -60,6 +62,32 @@ def subscription(node: Node, key: str, namespace: str, callback: Callable[[Any],
     topic = TOPICS[key]
     return node.create_subscription(message_class(topic.msg_type), topic.name(namespace), callback,
                                     qos_profile(topic.qos), raw=raw)  # fmt: skip
+
+
+class GapCounter:
+    """Messages lost before this node took them, counted from gaps in the (episode, step) sequence.
+
+    The bridge numbers the steps of each episode 0, 1, 2, ... and publishes each once, so a jump means a
+    depth-10 queue overflowed (a burst faster than this node decides); DDS itself does not report it.
+    A lower episode, or a step at or below the last one, starts a new sequence (a new run or a test probe).
+    """
+
+    def __init__(self) -> None:
+        self.last: tuple[int, int] | None = None
+        self.lost = 0
+
+    def see(self, episode: int, step: int) -> int:
+        """Record a message; how many were lost just before it."""
+        gap = 0
+        if self.last is not None:
+            last_episode, last_step = self.last
+            if episode == last_episode and step > last_step + 1:
+                gap = step - last_step - 1
+            elif episode > last_episode:
+                gap = step  # the first steps of this episode never arrived (the last one's tail is unknown)
+        self.last = (episode, step)
+        self.lost += gap
+        return gap
 
 
 class LockstepWait:

@@ -3,15 +3,17 @@
 Per observation: decode and validate (msg_spec), one ``AttributionGuidedPolicy.decide`` (Q-values, LRP for
 every action at s and s̃, D_a) that hands over the maneuver as soon as the action is known (on a greedy
 step, before LRP), then relevance, sensitivity and Q-values.
-Anything malformed is answered with lane keep and an error log that says why; the node never crashes on
-input. A checkpoint announced on ``<ns>/checkpoint`` replaces the policy without a restart; a bad file is
-logged and the old policy kept.
+Anything malformed is answered with lane keep (a fallback) and an error log that says why; the node never
+crashes on input. Fallbacks, decisions and observations lost to a full queue are counted and latched on
+``<ns>/decision/status``. A checkpoint announced on ``<ns>/checkpoint`` replaces the policy without a
+restart; a bad file, or one for another scenario, is logged and the old policy kept.
 
     ros2 run agrl_ros decision_node --ros-args -p checkpoint:=/path/policy.pt -p exploration:=true
 """
 
 from __future__ import annotations
 
+import contextlib
 import time
 from pathlib import Path
 from typing import Any
@@ -21,6 +23,7 @@ from rclpy.node import Node
 from agrl_ros.checkpoint import CheckpointError, load_checkpoint, shipped_policy_path
 from agrl_ros.exploration import METRICS, AttributionGuidedPolicy, EpsilonSchedule
 from agrl_ros.nodes.common import (
+    GapCounter,
     StartupError,
     declare,
     limit_torch_threads,
@@ -33,23 +36,31 @@ from msg_spec import (
     DEFAULT_NAMESPACE,
     NO_KEY,
     SAFE_ACTION,
+    SCENARIOS,
     ManeuverCodec,
     ObservationCodec,
     SpecError,
+    action_names,
     decode_checkpoint,
     decode_header,
-    decode_json,
+    decode_spec,
     encode_json,
+    feature_names,
     per_action_codec,
     relevance_codec,
+    spec_mismatch,
 )
+
+STATUS_PERIOD_S = 0.25  # the status is republished at most this often (a burst must not flood it)
 
 
 class DecisionNode(Node):
     def __init__(self) -> None:
         super().__init__("decision_node")
         self.namespace = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of every agrl topic")
-        path = declare(self, "checkpoint", "", "policy checkpoint to load; empty = the shipped lane-change policy")
+        path = declare(self, "checkpoint", "", "policy checkpoint to load; empty = the shipped policy of scenario")
+        self.scenario = declare(self, "scenario", "", "scenario the policy must fit (refused at start otherwise); "
+                                "empty = the checkpoint's, checked against the bridge's spec when it arrives")
         self.exploration = declare(self, "exploration", False,
                                    "attribution-guided exploration on (epsilon schedule) or greedy",
                                    read_only=False)  # fmt: skip
@@ -67,20 +78,36 @@ class DecisionNode(Node):
         self.add_post_set_parameters_callback(self._on_parameters)  # `ros2 param set ... exploration` takes effect
         limit_torch_threads()
         self.decisions = 0
-        self.rejected = 0
+        self.fallbacks = 0
+        self.reasons: dict[str, int] = {}  # fallback kind -> count, in the status
+        self.last_fallback = ""
+        self.gaps = GapCounter()
         self.reloads = 0
         self.spec_mismatch: str | None = None  # set while the bridge's latched spec disagrees with the policy
+        if self.scenario and self.scenario not in SCENARIOS:
+            raise StartupError(f"decision_node: scenario {self.scenario!r}: choose from {', '.join(SCENARIOS)}")
         try:
-            self._install(load_checkpoint(Path(path) if path else shipped_policy_path()))
+            checkpoint = load_checkpoint(Path(path) if path else shipped_policy_path(self.scenario or "lane-change"))
         except CheckpointError as err:
             raise StartupError(f"decision_node: cannot load the initial policy: {err}") from None
+        if self.scenario:
+            scenario = self.scenario
+            problem = spec_mismatch(self._spec_of(checkpoint), scenario, feature_names(scenario),
+                                    action_names(scenario))  # fmt: skip
+            if problem:
+                raise StartupError(f"decision_node: {checkpoint.path} does not fit scenario {scenario} (policy vs "
+                                   f"scenario: {problem})")  # fmt: skip
+        self._install(checkpoint)
         ns = self.namespace
         self.pub_maneuver = publisher(self, "maneuver", ns)
         self.pub_relevance = publisher(self, "relevance", ns)
         self.pub_sensitivity = publisher(self, "sensitivity", ns)
         self.pub_q = publisher(self, "q_values", ns)
         self.pub_policy = publisher(self, "policy", ns)
+        self.pub_status = publisher(self, "status", ns)
         self._announce_policy()
+        self.status_dirty = True
+        self.create_timer(STATUS_PERIOD_S, self._publish_status)
         self.sub_observation = subscription(self, "observation", ns, self.on_observation)
         subscription(self, "checkpoint", ns, self.on_checkpoint)
         subscription(self, "spec", ns, self.on_spec)
@@ -115,25 +142,50 @@ class DecisionNode(Node):
             "n_actions": len(ck.action_names), "reloads": self.reloads,
         }))  # fmt: skip
 
-    def _answer_safe(self, key: Any, reason: str) -> None:
-        self.rejected += 1
-        self.get_logger().error(f"malformed observation (episode {key.episode}, step {key.step}): {reason}; "
-                                "answering lane keep")  # fmt: skip
+    @staticmethod
+    def _spec_of(checkpoint: Any) -> dict[str, Any]:
+        return {"scenario": checkpoint.scenario, "feature_names": list(checkpoint.feature_names),
+                "action_names": list(checkpoint.action_names)}  # fmt: skip
+
+    def _publish_status(self) -> None:
+        if self.status_dirty:
+            self.status_dirty = False
+            self.pub_status.publish(encode_json(self.status()))
+
+    def status(self) -> dict[str, Any]:
+        return {"observations": self.decisions + self.fallbacks, "decisions": self.decisions,
+                "fallbacks": self.fallbacks, "dropped": self.gaps.lost, "reasons": dict(self.reasons),
+                "last_fallback": self.last_fallback}  # fmt: skip
+
+    def _answer_safe(self, key: Any, kind: str, reason: str) -> None:
+        """The fallback: lane keep for the step ``key`` names, one error line, counted by ``kind``."""
+        self.fallbacks += 1
+        self.reasons[kind] = self.reasons.get(kind, 0) + 1
+        self.last_fallback, self.status_dirty = reason, True
+        self.get_logger().error(f"{kind} (episode {key.episode}, step {key.step}): {reason}; answering lane keep")
         self.pub_maneuver.publish(self.maneuver_codec.encode_action(key, SAFE_ACTION, False))
 
     # ------------------------------------------------------------------------------------------------
     def on_observation(self, msg: Any) -> None:
+        try:
+            self._decide(msg)
+        except Exception as err:  # noqa: BLE001 - no input may take the vehicle's decider down
+            self.get_logger().error(f"observation not handled: {type(err).__name__}: {err}")
+
+    def _decide(self, msg: Any) -> None:
         try:
             key, state = self.obs_codec.decode(msg)
         except SpecError as err:
             try:  # answer the step the message names, if its header can be read
                 key = decode_header(msg)
             except SpecError:
-                key = NO_KEY
-            self._answer_safe(key, str(err))
+                key = NO_KEY  # unreadable or out of range: the answer says so with -1, -1, 0, 0
+            self._count_gap(key)
+            self._answer_safe(key, "malformed observation", str(err))
             return
+        self._count_gap(key)
         if self.spec_mismatch is not None:
-            self._answer_safe(key, self.spec_mismatch)
+            self._answer_safe(key, "spec mismatch", self.spec_mismatch)
             return
         answered = False
 
@@ -151,13 +203,25 @@ class DecisionNode(Node):
             if answered:
                 self.get_logger().error(f"attribution failed after the maneuver: {type(err).__name__}: {err}")
             else:
-                self._answer_safe(key, f"policy failed: {type(err).__name__}: {err}")
+                self._answer_safe(key, "policy failure", f"{type(err).__name__}: {err}")
             return
         self.decisions += 1
+        self.status_dirty = True
         if self.publish_attribution:
             self.pub_relevance.publish(self.relevance_codec.encode(key, decision.relevance))
             self.pub_sensitivity.publish(self.sensitivity_codec.encode(key, decision.sensitivity))
             self.pub_q.publish(self.q_codec.encode(key, decision.q))
+
+    def _count_gap(self, key: Any) -> None:
+        if key == NO_KEY:
+            return
+        lost = self.gaps.see(key.episode, key.step)
+        if lost:
+            self.status_dirty = True
+            self.get_logger().warning(
+                f"{lost} observations before episode {key.episode} step {key.step} never reached this node "
+                f"({self.gaps.lost} in all): the depth-10 queue overflowed, observations came faster than "
+                "decisions", throttle_duration_sec=1.0)  # fmt: skip
 
     def on_checkpoint(self, msg: Any) -> None:
         try:
@@ -174,12 +238,10 @@ class DecisionNode(Node):
             self.get_logger().error(f"keeping the current policy: {err}")
             return
         old = self.checkpoint
-        if (checkpoint.feature_names, checkpoint.action_names) != (old.feature_names, old.action_names):
-            self.get_logger().error(
-                f"keeping the current policy: {path} has {len(checkpoint.feature_names)} features / "
-                f"{len(checkpoint.action_names)} actions ({checkpoint.scenario}), the running one "
-                f"{len(old.feature_names)} / {len(old.action_names)} ({old.scenario})"
-            )
+        problem = spec_mismatch(self._spec_of(checkpoint), old.scenario, old.feature_names, old.action_names)
+        if problem:
+            self.get_logger().error(f"keeping the current policy: {path} does not fit it (new vs running: "
+                                    f"{problem})")  # fmt: skip
             return
         self.reloads += 1
         self._install(checkpoint)
@@ -187,23 +249,28 @@ class DecisionNode(Node):
         self.get_logger().info(f"reloaded policy {path} in {1e3 * (time.perf_counter() - started):.1f} ms")
 
     def on_spec(self, msg: Any) -> None:
-        """The bridge's latched contract: warn once if its features are not the ones the policy was trained on."""
+        """The bridge's latched contract: until it names the policy's scenario, features and actions, every
+        observation is answered with lane keep (one error line now, one per fallback after)."""
         try:
-            names = tuple(decode_json(msg, ("feature_names",))["feature_names"])
+            spec = decode_spec(msg)
         except SpecError as err:
             self.get_logger().error(f"unreadable spec message: {err}")
             return
-        mismatch = names != tuple(self.checkpoint.feature_names)
-        if mismatch and self.spec_mismatch is None:
-            self.get_logger().error(
-                f"the bridge publishes {len(names)} features, the policy expects {len(self.checkpoint.feature_names)}"
-                " with other names: its observations will be answered with lane keep"
-            )
-        self.spec_mismatch = f"the bridge's feature names are not the policy's ({names[:2]}...)" if mismatch else None
+        ck = self.checkpoint
+        problem = spec_mismatch(spec, ck.scenario, ck.feature_names, ck.action_names)
+        if problem:
+            problem = f"the bridge's spec does not fit the policy {ck.path} (bridge vs policy: {problem})"
+            if problem != self.spec_mismatch:
+                self.get_logger().error(f"{problem}: its observations will be answered with lane keep")
+        self.spec_mismatch = problem
 
     def close(self) -> None:
-        self.get_logger().info(f"{self.decisions} decisions, {self.rejected} malformed observations answered "
-                               f"with lane keep, {self.reloads} reloads")  # fmt: skip
+        self.status_dirty = True
+        with contextlib.suppress(Exception):  # after a shutdown signal nobody can be told; the log line says it
+            self._publish_status()
+        self.get_logger().info(f"{self.decisions} decisions, {self.fallbacks} lane-keep fallbacks {self.reasons}, "
+                               f"{self.gaps.lost} observations lost to a full queue, {self.reloads} "
+                               "reloads")  # fmt: skip
 
 
 def main(args: list[str] | None = None) -> int:

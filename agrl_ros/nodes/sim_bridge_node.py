@@ -22,7 +22,15 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
-from agrl_ros.nodes.common import LockstepWait, StartupError, declare, publisher, run_node, subscription
+from agrl_ros.nodes.common import (
+    RECORDER_NODE,
+    LockstepWait,
+    StartupError,
+    declare,
+    publisher,
+    run_node,
+    subscription,
+)
 from msg_spec import (
     DEFAULT_NAMESPACE,
     SAFE_ACTION,
@@ -33,9 +41,12 @@ from msg_spec import (
     StepCodec,
     StepKey,
     TransitionCodec,
+    action_names,
     check_answer,
     decode_header,
     encode_json,
+    feature_names,
+    spec_mismatch,
     spec_payload,
 )
 
@@ -72,6 +83,11 @@ class SimBridgeNode(Node):
             'before the first step, also wait for matched subscribers: topic keys, "key" or "key:count" '
             '(e.g. ["episode", "replay:2"]); bounded by wait_for_decider_s',
         )  # fmt: skip
+        self.wait_for_recorder = declare(
+            self, "wait_for_recorder", False,
+            f"before the first step, wait for a {RECORDER_NODE} (agrl record) to appear, bounded by "
+            "wait_for_decider_s; one already running is always waited for until it subscribes to what it records",
+        )  # fmt: skip
         self.busy_wait_s = declare(
             self, "busy_wait_s", 0.002,
             "lock-step mode: poll for the maneuver this long before blocking (0 = block at once). A core that "
@@ -98,6 +114,12 @@ class SimBridgeNode(Node):
         self.metrics_class = EpisodeMetrics
         env = self.env.unwrapped
         self.feature_names, self.action_names = tuple(env.feature_names), tuple(env.action_names)
+        # msg_spec is the contract the other nodes read: an env that drifted from it must not start
+        drift = spec_mismatch(spec_payload(self.scenario, self.feature_names, self.action_names), self.scenario,
+                              feature_names(self.scenario), action_names(self.scenario))  # fmt: skip
+        if drift:
+            raise StartupError(f"sim_bridge_node: {self.scenario} env does not follow msg_spec (env vs msg_spec: "
+                               f"{drift})")  # fmt: skip
         n_f, n_a = len(self.feature_names), len(self.action_names)
         self.obs_codec, self.maneuver_codec = ObservationCodec(n_f), ManeuverCodec(n_a)
         self.step_codec, self.transition_codec = StepCodec(), TransitionCodec(n_f, n_a)
@@ -160,11 +182,32 @@ class SimBridgeNode(Node):
         deadline = time.monotonic() + self.wait_for_decider_s
         while time.monotonic() < deadline:
             others = all(pub.get_subscription_count() >= n for pub, n in wanted)
-            if others and self.pub_obs.get_subscription_count() > 0 and self.sub_maneuver.get_publisher_count() > 0:
+            decider = self.pub_obs.get_subscription_count() > 0 and self.sub_maneuver.get_publisher_count() > 0
+            if others and decider and self.recorder_ready(publishers.values()):
                 executor.spin_once(timeout_sec=0.2)  # let the other side see the match too
                 return
             executor.spin_once(timeout_sec=0.05)
-        self.get_logger().warning(f"no decision node after {self.wait_for_decider_s} s; starting anyway")
+        self.get_logger().warning(f"no decision node{' or recorder' if self.wait_for_recorder else ''} (or "
+                                  f"wait_for_subscribers) after {self.wait_for_decider_s} s; starting anyway")
+
+    def recorder_ready(self, publishers: Any) -> bool:
+        """True unless a recorder is expected or running and not yet matched on every topic of ours it
+        records: a volatile topic drops what is published before the match, so a bag would miss the start."""
+        found = False
+        for name, ns in self.get_node_names_and_namespaces():
+            if name != RECORDER_NODE:
+                continue
+            try:
+                recorded = {topic for topic, _ in self.get_subscriber_names_and_types_by_node(name, ns)}
+            except Exception:  # noqa: BLE001 - it left the graph between the two calls
+                return False
+            if not recorded:
+                return False  # its subscriptions are not discovered yet
+            for pub in publishers:
+                if pub.topic_name in recorded and pub.get_subscription_count() < self.count_subscribers(pub.topic_name):
+                    return False
+            found = True
+        return found or not self.wait_for_recorder
 
     def await_answer(self, executor: SingleThreadedExecutor, deadline: float) -> None:
         """Wait for the pending step's maneuver on the lock-step path; the executor (parameter services)

@@ -5,7 +5,9 @@ Online mode subscribes to ``<ns>/replay``: every transition goes to ``agent.obse
 atomically (``checkpoint_dir/<method>_<scenario>_<step>.pt``, never overwritten) and announced on
 ``<ns>/checkpoint`` (latched), where the decision node picks it up. Offline mode reads the replay topic of a
 recording (``bag``), trains ``offline_epochs`` passes over it, writes and announces the final checkpoint and
-exits. A recording cut short by a crash trains on what it holds, with a warning.
+exits. A recording cut short by a crash trains on what it holds, with a warning. Transitions from another
+scenario (the bag's or the bridge's ``spec``) are refused; malformed rows are rejected, logged and counted;
+a run that made no update writes no checkpoint and exits 1.
 
     ros2 run agrl_ros trainer_node --ros-args -p checkpoint_dir:=/tmp/agrl -p checkpoint_every:=500
     ros2 run agrl_ros trainer_node --ros-args -p mode:=offline -p bag:=runs/bag1
@@ -22,17 +24,30 @@ from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
 from agrl_ros.checkpoint import shipped_prior_path
-from agrl_ros.nodes.common import StartupError, declare, limit_torch_threads, publisher, run_node, subscription
+from agrl_ros.nodes.common import (
+    GapCounter,
+    StartupError,
+    declare,
+    limit_torch_threads,
+    publisher,
+    run_node,
+    subscription,
+)
 from msg_spec import (
     DEFAULT_NAMESPACE,
     SCENARIOS,
+    TOPICS,
     SpecError,
     TransitionCodec,
     action_names,
     checkpoint_payload,
+    decode_spec,
     encode_json,
     feature_names,
+    spec_mismatch,
 )
+
+LOGGED_REJECTIONS = 20  # one line each for the first malformed rows; after that they are counted, not logged
 
 
 class TrainerNode(Node):
@@ -70,7 +85,7 @@ class TrainerNode(Node):
         self.features, self.actions = feature_names(self.scenario), action_names(self.scenario)
         try:
             spec = method_spec(self.method)
-            prior_arg = (prior or str(shipped_prior_path())) if spec.prior else None
+            prior_arg = (prior or str(shipped_prior_path(self.scenario))) if spec.prior else None
             self.agent = build_agent(self.method, self.features, self.actions, self.scenario, self.seed,
                                      prior=prior_arg, **self.overrides)  # fmt: skip
         except Exception as err:  # noqa: BLE001 - unknown method, bad prior or override: explain and stop
@@ -78,31 +93,62 @@ class TrainerNode(Node):
         self.codec = TransitionCodec(len(self.features), len(self.actions))
         self.pub_checkpoint = publisher(self, "checkpoint", self.namespace)
         self.rejected = 0
+        self.gaps = GapCounter()
+        self.spec_problem: str | None = None  # set while the transitions' spec is not this trainer's
         self.updates = 0
         self.last_saved_step = 0
         self.last_loss: float | None = None
         if self.mode == "online":
             subscription(self, "replay", self.namespace, self.on_transition)
+            subscription(self, "spec", self.namespace, self.on_spec)
         elif not self.bag:
             raise StartupError("trainer_node: mode offline needs the bag parameter")
         self.get_logger().info(f"{self.mode} {self.method} trainer for {self.scenario}; checkpoints in "
                                f"{self.checkpoint_dir}")  # fmt: skip
 
     # ------------------------------------------------------------------------------------------------
+    def reject(self, reason: str) -> None:
+        self.rejected += 1
+        if self.rejected <= LOGGED_REJECTIONS:
+            more = "; further ones are counted, not logged" if self.rejected == LOGGED_REJECTIONS else ""
+            self.get_logger().error(f"rejected transition {self.rejected}: {reason}{more}")
+
     def learn_from(self, msg: Any) -> bool:
-        """Decode one transition and learn from it; False (with an error log) if it is malformed."""
+        """Decode one transition and learn from it; False (logged, counted) if it is malformed or foreign."""
+        if self.spec_problem is not None:
+            self.reject(self.spec_problem)
+            return False
         try:
             t = self.codec.decode_transition(msg)
         except SpecError as err:
-            self.rejected += 1
-            self.get_logger().error(f"ignoring malformed transition: {err}")
+            self.reject(str(err))
             return False
+        lost = self.gaps.see(t.key.episode, t.key.step)
+        if lost:
+            self.get_logger().warning(f"{lost} transitions before episode {t.key.episode} step {t.key.step} are "
+                                      f"missing ({self.gaps.lost} in all)", throttle_duration_sec=1.0)  # fmt: skip
         self.agent.observe(t.obs, t.action, t.reward, t.next_obs, t.terminated, t.truncated)
         stats = self.agent.learn()
         if stats is not None:
             self.updates += 1
             self.last_loss = stats.get("loss")
         return True
+
+    def check_spec(self, spec: dict[str, Any]) -> str | None:
+        problem = spec_mismatch(spec, self.scenario, self.features, self.actions)
+        if problem is None:
+            return None
+        return f"its transitions come from another task (theirs vs this trainer's: {problem}); scenario:=" \
+               f"{spec.get('scenario')} would fit"  # fmt: skip
+
+    def on_spec(self, msg: Any) -> None:
+        try:
+            self.spec_problem = self.check_spec(decode_spec(msg))
+        except SpecError as err:
+            self.get_logger().error(f"unreadable spec message: {err}")
+            return
+        if self.spec_problem:
+            self.get_logger().error(f"the bridge's spec: {self.spec_problem}; they are rejected")
 
     def on_transition(self, msg: Any) -> None:
         if self.learn_from(msg) and self.agent.step_count - self.last_saved_step >= self.checkpoint_every:
@@ -124,28 +170,66 @@ class TrainerNode(Node):
         return path
 
     def run_offline(self, executor: SingleThreadedExecutor) -> int:
-        from agrl_ros.recording import RecordingError, read_bag
-        from msg_spec import TOPICS
+        from agrl_ros.recording import RecordingError, bag_topics, read_bag
 
+        log = self.get_logger()
         topic = TOPICS["replay"].name(self.namespace)
         started = time.perf_counter()
         try:
+            problem = self.bag_spec_problem(read_bag(self.bag, [TOPICS["spec"].name(self.namespace)]))
+            if problem:
+                log.error(f"{self.bag}: {problem}; nothing trained")
+                return 1
             for epoch in range(self.offline_epochs):
-                count = sum(self.learn_from(m.decode()) for m in read_bag(self.bag, [topic]))
-                self.get_logger().info(f"epoch {epoch + 1}/{self.offline_epochs}: {count} transitions from "
-                                       f"{self.bag}")  # fmt: skip
+                count = 0
+                for message in read_bag(self.bag, [topic]):
+                    try:
+                        msg = message.decode()
+                    except RecordingError as err:
+                        self.reject(str(err))
+                        continue
+                    count += self.learn_from(msg)
+                log.info(f"epoch {epoch + 1}/{self.offline_epochs}: {count} transitions from {self.bag}, "
+                         f"{self.rejected} rejected so far, {self.gaps.lost} missing")  # fmt: skip
                 if count == 0:
-                    self.get_logger().error(f"{self.bag} holds no {topic} messages: nothing to train on")
+                    others = sorted(bag_topics(self.bag))
+                    hint = [t for t in others if t.endswith("/replay")]
+                    log.error(f"{self.bag} holds no usable {topic} transitions ({self.rejected} rejected); its "
+                              f"topics: {others}" + (f" (set namespace:= to the one of {hint})" if hint else ""))
                     return 1
         except (RecordingError, OSError) as err:
-            self.get_logger().error(f"cannot read the recording: {err}")
+            log.error(f"cannot read the recording: {err}")
             return 1
-        self.get_logger().info(f"trained offline in {time.perf_counter() - started:.1f} s")
+        if self.updates == 0:
+            log.error(f"{self.agent.step_count} transitions made no update (learning starts after "
+                      f"{max(self.agent.config.learning_starts, self.agent.config.batch_size)}): no checkpoint "
+                      "written")  # fmt: skip
+            return 1
+        log.info(f"trained offline in {time.perf_counter() - started:.1f} s: {self.updates} updates, "
+                 f"{self.rejected} transitions rejected, {self.gaps.lost} missing from the recording")  # fmt: skip
         self.save_and_announce()
         end = time.monotonic() + 0.5  # let a listening decision node receive the announcement
         while time.monotonic() < end:
             executor.spin_once(timeout_sec=0.05)
         return 0
+
+    def bag_spec_problem(self, messages: Any) -> str | None:
+        """Why the bag's ``spec`` rules it out for this trainer, if it does; a bag without one only warns."""
+        from agrl_ros.recording import RecordingError
+
+        seen = 0
+        for message in messages:
+            try:
+                problem = self.check_spec(decode_spec(message.decode()))
+            except (RecordingError, SpecError) as err:
+                return f"unreadable spec: {err}"
+            if problem is not None:
+                return problem
+            seen += 1
+        if not seen:
+            self.get_logger().warning(f"{self.bag} has no spec topic: its scenario cannot be checked, only the row "
+                                      "width")  # fmt: skip
+        return None
 
     def close(self) -> None:
         # Checkpoints already written stay (each is a complete file under its own name); a final one keeps
