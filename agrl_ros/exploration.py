@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from agrl_ros.inference import NumpyPAEKAN
+from agrl_ros.inference import make_engine
 from agrl_ros.models import PAEKAN
 
 # Table 1: standard deviation of the Gaussian perturbation per feature type, in normalised units.
@@ -36,8 +36,12 @@ def perturbation_scales(feature_names: Sequence[str]) -> np.ndarray:
 
 def perturb(states: np.ndarray, sigma: np.ndarray, rng: np.random.Generator) -> np.ndarray:
     """Eq. 19–20: s̃ = clip(s + N(0, σ²), −1, 1); features with σ = 0 (presence) are returned unchanged."""
-    noise = rng.standard_normal(states.shape, dtype=np.float32) * sigma
-    return np.clip(states + noise, -1.0, 1.0)
+    return perturb_with(states, rng.standard_normal(states.shape, dtype=np.float32), sigma)
+
+
+def perturb_with(states: np.ndarray, noise: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+    """``perturb`` with its standard-normal draws given (the fused kernel forms the same s̃ from them)."""
+    return np.clip(states + noise * sigma, -1.0, 1.0)
 
 
 def attribution_change(r: np.ndarray, r_tilde: np.ndarray, metric: str = "euclidean", k: int = TOP_K) -> np.ndarray:
@@ -77,8 +81,13 @@ class EpsilonSchedule:
 def argmax_random_ties(values: np.ndarray, rng: np.random.Generator) -> int:
     """argmax with ties broken uniformly: the discrete metrics (signflip, topk) tie often, and always taking
     the first would bias exploration towards action 0."""
-    best = np.flatnonzero(values >= values.max() - 1e-12)
-    return int(best[0] if best.size == 1 else rng.choice(best))
+    values = np.asarray(values)
+    # np.flatnonzero(values >= values.max() - 1e-12) on Python floats (a few values: ~4x cheaper); the
+    # threshold stays in the values' own precision (a float32 max minus 1e-12 rounds back to float32)
+    listed = values.ravel().tolist()
+    threshold = float(values.dtype.type(max(listed)) - 1e-12)
+    best = [i for i, v in enumerate(listed) if v >= threshold]
+    return best[0] if len(best) == 1 else int(rng.choice(best))
 
 
 @dataclass
@@ -97,10 +106,11 @@ class Decision:
 class AttributionGuidedPolicy:
     """Algorithm 1's action selection for a PAE-KAN (or KAN-IDRL) Q-network.
 
-    ``decide`` does one batched pass: the forward pass and LRP-KAN for s and s̃ together (batch 2, on the
-    NumPy inference path), then D_a for all actions at once. Seeded: the same seed and the same states give
-    the same decisions. Any Q-network with ``n_features`` works with ``metric="random"`` and
-    ``attribution=False`` (the MLP baselines).
+    ``decide`` does one pass: the forward pass and LRP-KAN for s and s̃ and D_a for all actions, in one call
+    of the fused kernel (``agrl_ros.kernel``), or on the NumPy path as one batch of 2 followed by D_a where
+    the kernel is off. The noise for s̃ is drawn here either way, so both paths draw alike. Seeded: the same
+    seed and the same states give the same decisions. Any Q-network with ``n_features`` works with
+    ``metric="random"`` and ``attribution=False`` (the MLP baselines).
     """
 
     def __init__(
@@ -117,7 +127,7 @@ class AttributionGuidedPolicy:
         if len(self.sigma) != model.n_features:
             raise ValueError(f"{len(self.sigma)} feature names for a model of {model.n_features} inputs")
         self.rng = np.random.default_rng(seed)
-        self.engine = NumpyPAEKAN(model) if isinstance(model, PAEKAN) else None
+        self.engine = make_engine(model) if isinstance(model, PAEKAN) else None
 
     def q_values(self, state: np.ndarray) -> np.ndarray:
         """Q-values ``[A]`` of one state: the NumPy path for KAN models, torch for the MLP baselines."""
@@ -132,12 +142,16 @@ class AttributionGuidedPolicy:
         the policy's metric is one of the other attribution metrics)."""
         if self.engine is None:
             raise TypeError(f"attribution needs a PAE-KAN / KAN-IDRL model, not {type(self.model).__name__}")
+        metric = "euclidean" if self.metric == "random" else self.metric
+        noise = self.rng.standard_normal(states.shape, dtype=np.float32)  # what perturb draws, in its order
+        fused = getattr(self.engine, "decision", None)
+        if fused is not None:
+            return fused(states, noise, self.sigma, metric, TOP_K)
         batch = states.shape[0]
-        both = np.concatenate([states, perturb(states, self.sigma, self.rng)]).astype(np.float32, copy=False)
+        both = np.concatenate([states, perturb_with(states, noise, self.sigma)]).astype(np.float32, copy=False)
         out = self.engine(both)
         r, r_tilde = out.relevance[:batch], out.relevance[batch:]
-        change = attribution_change(r, r_tilde, "euclidean" if self.metric == "random" else self.metric)
-        return out.q[:batch], r, r_tilde, change
+        return out.q[:batch], r, r_tilde, attribution_change(r, r_tilde, metric)
 
     def decide(
         self,

@@ -1,23 +1,38 @@
-"""The per-step inference path: PAE-KAN forward pass and LRP-KAN in NumPy, on live views of the torch weights.
+"""The per-step inference path: PAE-KAN forward pass and LRP-KAN on live views of the torch weights.
 
-At batch 1 or 2 a PAE-KAN forward pass is ~50,000 floating-point operations, and torch's per-operator
-dispatch (a few µs each, ~70 operators) costs several times the arithmetic. NumPy's per-call overhead is
-far lower, so the decision path (Algorithm 1 at every step, in training and in the decision node) runs
-here, while training (batch 256, autograd) stays in torch.
+At batch 1 or 2 a PAE-KAN forward pass is ~4,200 floating-point operations (a whole AGRL decision, two
+passes with LRP for every action and D_a, ~11,600), and torch's per-operator dispatch (a few µs each, ~70
+operators) costs many times the arithmetic. So the decision path (Algorithm 1 at every step, in training
+and in the decision node) runs outside torch, while training (batch 256, autograd) stays in torch.
+
+Two engines with one interface (``q_values``, ``__call__``): ``NumpyPAEKAN`` here, the reference, and
+``agrl_ros.kernel.FusedPAEKAN``, the same maths compiled with numba, which also does a whole decision in
+one call. ``make_engine`` picks the compiled one unless ``AGRL_KERNEL=numpy`` is set or it cannot be
+loaded (the reason is logged once), and then the NumPy path runs.
 
 The arrays are views of the torch parameters (``Tensor.numpy()`` shares memory), so optimiser steps and
 ``load_state_dict`` (both in place) are seen without copying. The maths is ``models.KANLayer.edges`` /
-``PAEKAN.trace`` and ``attribution.lrp_from_trace``; tests hold the two paths equal.
+``PAEKAN.trace`` and ``attribution.lrp_from_trace``; tests hold the paths equal.
 """
 
 from __future__ import annotations
 
+import functools
+import logging
+import os
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from agrl_ros.attribution import EPSILON
 from agrl_ros.models import PAEKAN, KANLayer
+
+if TYPE_CHECKING:
+    from agrl_ros.kernel import FusedPAEKAN
+
+log = logging.getLogger(__name__)
+KERNEL_ENV = "AGRL_KERNEL"  # "numpy": the NumPy path even where the compiled kernel loads
 
 
 class _LayerView:
@@ -71,7 +86,8 @@ class NumpyPAEKAN:
         """Edges of the shared layer, the hidden units, the V and A head edges, and Q ``[B, A]``."""
         x = states
         if self.logits is not None:
-            x = x * (self.gate_scale / (1.0 + np.exp(-self.logits)))
+            # in the states' precision: float64 states make this a float64 reference (tests compare the kernel with it)
+            x = x * (self.gate_scale / (1.0 + np.exp(-self.logits.astype(x.dtype, copy=False))))
         shared = self.shared.edges(x)
         hidden = shared.sum(-1)
         heads = self.heads.edges(hidden)
@@ -90,3 +106,33 @@ class NumpyPAEKAN:
         denominator = hidden + self.eps * np.where(hidden >= 0, 1.0, -1.0)
         relevance = (hidden_relevance / denominator[:, None, :]) @ shared
         return NumpyTrace(q.astype(np.float32, copy=False), relevance.astype(np.float32, copy=False))
+
+
+@functools.cache
+def fused_engine_class() -> type[FusedPAEKAN] | None:
+    """The compiled engine's class, or None where it is switched off or cannot load; decided (and logged)
+    once per process. The first call imports ``agrl_ros.kernel``, which loads numba's cached machine code."""
+    choice = os.environ.get(KERNEL_ENV, "numba").strip().lower()
+    if choice == "numpy":
+        log.info("%s=numpy: decisions run on the NumPy path", KERNEL_ENV)
+        return None
+    if choice not in ("numba", ""):
+        log.warning("%s=%r is not 'numba' or 'numpy'; trying the compiled kernel", KERNEL_ENV, choice)
+    try:
+        from agrl_ros.kernel import FusedPAEKAN
+    except Exception as err:  # noqa: BLE001 - whatever stops numba (missing, LLVM, cache), the NumPy path works
+        log.warning("fused decision kernel unavailable (%s: %s); decisions run on the NumPy path",
+                    type(err).__name__, err)  # fmt: skip
+        return None
+    return FusedPAEKAN
+
+
+def make_engine(model: PAEKAN, eps: float = EPSILON) -> NumpyPAEKAN | FusedPAEKAN:
+    """The per-step engine for ``model``: the compiled kernel where available, else the NumPy path."""
+    fused = fused_engine_class()
+    if fused is not None:
+        try:
+            return fused(model, eps)
+        except TypeError as err:  # e.g. a float64 model: the kernel is compiled for float32 weights
+            log.warning("fused decision kernel not used for this model (%s); NumPy path", err)
+    return NumpyPAEKAN(model, eps)

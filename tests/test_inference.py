@@ -1,5 +1,7 @@
 """The NumPy inference path equals the torch model and LRP-KAN, and follows the weights as they train."""
 
+import copy
+
 import numpy as np
 import torch
 
@@ -43,3 +45,21 @@ def test_numpy_path_sees_optimiser_steps_and_loaded_weights():
     np.testing.assert_allclose(after, model(torch.from_numpy(s)).detach().numpy(), rtol=1e-5, atol=1e-5)
     model.load_state_dict(PAEKAN(36, 3).state_dict())
     np.testing.assert_allclose(engine(s).q, model(torch.from_numpy(s)).detach().numpy(), rtol=1e-5, atol=1e-5)
+
+
+def test_float64_states_make_the_numpy_path_a_float64_reference():
+    """What tests/test_kernel.py compares the fused kernel with: the gate too in the states' precision."""
+    torch.manual_seed(2)
+    model = PAEKAN(36, 3)
+    with torch.no_grad():
+        model.gate.logits.add_(torch.randn(36))
+    states = np.random.default_rng(1).uniform(-1, 1, (32, 36))
+    double = copy.deepcopy(model).double()
+    with torch.no_grad():
+        q = double(torch.from_numpy(states)).numpy()
+    out = NumpyPAEKAN(model)(states)
+    np.testing.assert_allclose(out.q, q, rtol=1e-6, atol=1e-6)
+    clear = double.trace(torch.from_numpy(states)).hidden.abs().min(-1).values.detach().numpy() > 1e-3
+    reference = lrp(double, torch.from_numpy(states)).numpy()
+    scale = np.abs(reference).max(-1, keepdims=True)
+    np.testing.assert_array_less(np.abs(out.relevance - reference)[clear], (1e-5 * (np.abs(reference) + scale))[clear])

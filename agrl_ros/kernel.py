@@ -1,0 +1,330 @@
+"""The fused per-step kernel: one AGRL decision's arithmetic in one compiled call (numba).
+
+A decision is ~11,600 flops (forward at s and s̃, LRP-KAN for every action at both, D_a): a few µs of
+arithmetic, on which the NumPy path (``agrl_ros.inference.NumpyPAEKAN``, the reference the tests compare
+with) spends ~80 µs, nearly all of it per-call overhead on tiny arrays. Here the same maths is plain loops,
+compiled with explicit signatures and ``cache=True``: the first import compiles (~10 s) and writes the
+machine code beside this file (``__pycache__``); later imports only load it (~0.2 s). Where the package is
+installed read-only numba caches in ``~/.cache/numba`` (or ``NUMBA_CACHE_DIR``), and where that cannot be
+written either, in a per-user temporary directory (``_cache_dir_fallback``).
+
+Precision: float64 inside (LRP divides by hidden activations, which amplifies rounding), the weights read
+as they are (float32 views of the live torch parameters), results stored as float32 like the NumPy path.
+The perturbation noise is drawn by the caller's Generator and passed in, so seeded runs draw the same
+numbers in the same order whichever path runs; s̃ = clip(s + noise·σ, −1, 1) is formed in float32 with the
+operations of ``exploration.perturb``, so it has the same bits.
+
+Importing this module compiles or loads the kernels; ``agrl_ros.inference.make_engine`` imports it lazily
+and falls back to the NumPy path if that fails.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import numba
+import numpy as np
+import torch
+from numba import float32, float64, int64, void
+
+from agrl_ros.attribution import EPSILON
+from agrl_ros.inference import NumpyTrace
+from agrl_ros.models import PAEKAN, KANLayer
+
+METRIC_CODES = {"euclidean": 0, "cosine": 1, "signflip": 2, "topk": 3}
+
+
+def _can_write(path: Path) -> bool:
+    """Whether ``path`` is a writable directory or could be made one (its nearest existing ancestor is)."""
+    while not path.exists():
+        path = path.parent
+    return path.is_dir() and os.access(path, os.W_OK | os.X_OK)
+
+
+def _cache_dir_fallback() -> None:
+    """Numba caches in ``__pycache__`` beside the source, else in its user-wide directory, and refuses
+    ``cache=True`` when neither can be written (a read-only install run by a user without a writable home):
+    then the cache goes to a per-user temporary directory instead of failing."""
+    if numba.config.CACHE_DIR:
+        return
+    user_wide = Path(os.environ.get("XDG_CACHE_HOME", Path.home() / ".cache")) / "numba"
+    if _can_write(Path(__file__).resolve().parent / "__pycache__") or _can_write(user_wide):
+        return
+    numba.config.CACHE_DIR = os.path.join(tempfile.gettempdir(), f"agrl_ros-numba-{os.getuid()}")
+
+
+_cache_dir_fallback()
+
+_V, _M, _T = float32[::1], float32[:, ::1], float32[:, :, ::1]  # C-contiguous float32 vector, matrix, tensor
+# The model: gate logits (empty without a gate) and λ, then per layer (shared, heads): base weight
+# [out, in], spline coefficients [out, in, n_basis], spline scale [out, in], cell polynomials
+# [order+1, order+1], grid (per_unit, offset, cells). ``FusedPAEKAN.weights`` is this tuple.
+_MODEL = (_V, float64, _M, _T, _M, _M, float64[::1], _M, _T, _M, _M, float64[::1])
+
+
+def _compiled(*arg_types: object):  # noqa: ANN202 - returns numba's decorator
+    # explicit signatures: compiled (or loaded from the cache) at import, never at a first call
+    return numba.njit(void(*arg_types), cache=True, nogil=True, error_model="numpy")
+
+
+_inline = numba.njit(cache=True, inline="always")
+
+
+@_inline
+def _layer(x: np.ndarray, base: np.ndarray, coef: np.ndarray, scale: np.ndarray, poly: np.ndarray,
+           grid: np.ndarray, weights: np.ndarray, phi: np.ndarray) -> None:  # fmt: skip
+    """phi [out, in] of a KAN layer at x [in] (``KANLayer.edges``): the order+1 non-zero B-splines of each
+    input (a polynomial in its offset inside its cell), times their coefficients, plus the SiLU branch."""
+    per_unit, offset, cells = grid[0], grid[1], grid[2]
+    n_out, n_in = base.shape
+    order1 = poly.shape[0]
+    for i in range(n_in):
+        xi = x[i]
+        u = min(max(xi * per_unit - offset, 0.0), cells)  # grid units, clamped: the spline holds its end value
+        cell = min(np.floor(u), cells - 1.0)  # x == hi belongs to the last cell, at offset 1
+        f = u - cell
+        c = int(cell)
+        silu = xi / (1.0 + np.exp(-xi))  # the SiLU branch sees the raw input
+        if order1 == 4:  # cubic (the paper's): the four weights in registers, not in a scratch array
+            w0 = poly[0, 0] + f * (poly[1, 0] + f * (poly[2, 0] + f * poly[3, 0]))
+            w1 = poly[0, 1] + f * (poly[1, 1] + f * (poly[2, 1] + f * poly[3, 1]))
+            w2 = poly[0, 2] + f * (poly[1, 2] + f * (poly[2, 2] + f * poly[3, 2]))
+            w3 = poly[0, 3] + f * (poly[1, 3] + f * (poly[2, 3] + f * poly[3, 3]))
+            for j in range(n_out):
+                spline = coef[j, i, c] * w0 + coef[j, i, c + 1] * w1 + coef[j, i, c + 2] * w2 + coef[j, i, c + 3] * w3
+                phi[j, i] = base[j, i] * silu + scale[j, i] * spline
+            continue
+        for m in range(order1):  # any other order: Horner in the offset for each of the order+1 weights
+            w = 0.0
+            for p in range(order1 - 1, -1, -1):
+                w = w * f + poly[p, m]
+            weights[m] = w
+        for j in range(n_out):
+            spline = 0.0
+            for m in range(order1):
+                spline += coef[j, i, c + m] * weights[m]
+            phi[j, i] = base[j, i] * silu + scale[j, i] * spline
+
+
+@_inline
+def _gate(logits: np.ndarray, gate_scale: float, n_features: int) -> np.ndarray:
+    """g = λ·σ(z) (eq. 6), once per call (the same for every state); all ones without a gate (KAN-IDRL).
+    Computed outside the per-state loop on purpose: the compiler cannot hoist it past the output stores."""
+    gate = np.ones(n_features)
+    for i in range(logits.size):
+        gate[i] = gate_scale / (1.0 + np.exp(-np.float64(logits[i])))
+    return gate
+
+
+@_inline
+def _work(b1: np.ndarray, b2: np.ndarray, poly1: np.ndarray, poly2: np.ndarray) -> tuple:
+    """Per-call scratch: x, basis weights, phi1 [H, F], hidden [H], phi2 [1+A, H], q [A], R_k/a_k [A, H], r [A, F]."""
+    n_hidden, n_features = b1.shape
+    n_actions = b2.shape[0] - 1
+    return (np.empty(n_features), np.empty(max(poly1.shape[0], poly2.shape[0])), np.empty((n_hidden, n_features)),
+            np.empty(n_hidden), np.empty(b2.shape), np.empty(n_actions), np.empty((n_actions, n_hidden)),
+            np.empty((n_actions, n_features)))  # fmt: skip
+
+
+@_inline
+def _forward(s: np.ndarray, gate: np.ndarray, b1: np.ndarray, c1: np.ndarray, s1: np.ndarray, p1: np.ndarray,
+             g1: np.ndarray, b2: np.ndarray, c2: np.ndarray, s2: np.ndarray, p2: np.ndarray, g2: np.ndarray,
+             work: tuple) -> None:  # fmt: skip
+    """gate → shared KAN → heads (row 0 V, rows 1… A) → Q = V + A − mean(A), keeping phi for LRP."""
+    x, weights, phi1, hidden, phi2, q = work[0], work[1], work[2], work[3], work[4], work[5]
+    n_hidden, n_features = phi1.shape
+    for i in range(n_features):
+        x[i] = s[i] * gate[i]
+    _layer(x, b1, c1, s1, p1, g1, weights, phi1)
+    for k in range(n_hidden):
+        hidden[k] = phi1[k].sum()
+    _layer(hidden, b2, c2, s2, p2, g2, weights, phi2)
+    value = phi2[0].sum()
+    mean = 0.0
+    for a in range(q.size):
+        q[a] = phi2[1 + a].sum()
+        mean += q[a]
+    mean /= q.size
+    for a in range(q.size):
+        q[a] = value + q[a] - mean
+
+
+@_inline
+def _relevance(eps: float, work: tuple) -> None:
+    """LRP-KAN (eq. 12–13, ``attribution.lrp_from_trace``) into work's r [A, F]: hidden node k's relevance
+    for Q_a is phi^V_k + phi^A_ak − mean_j phi^A_jk, handed back to input i as phi_ki / (h_k + ε·sign)."""
+    phi1, hidden, phi2, ratio, r = work[2], work[3], work[4], work[6], work[7]
+    n_hidden, n_features = phi1.shape
+    n_actions = r.shape[0]
+    for k in range(n_hidden):
+        mean = 0.0
+        for a in range(n_actions):
+            mean += phi2[1 + a, k]
+        mean /= n_actions
+        denominator = hidden[k] + eps if hidden[k] >= 0 else hidden[k] - eps
+        for a in range(n_actions):
+            ratio[a, k] = (phi2[0, k] + phi2[1 + a, k] - mean) / denominator
+    for a in range(n_actions):
+        for i in range(n_features):
+            total = 0.0
+            for k in range(n_hidden):
+                total += ratio[a, k] * phi1[k, i]
+            r[a, i] = total
+
+
+@_inline
+def _top(v: np.ndarray, k: int) -> np.ndarray:
+    """Indices of the k largest |v|, ties to the lower index: ``np.argsort(-|v|, kind="stable")[:k]``."""
+    top = np.full(k, -1, np.int64)
+    for t in range(k):
+        best, best_i = -1.0, -1
+        for i in range(v.size):
+            if abs(v[i]) > best and not (top[:t] == i).any():
+                best, best_i = abs(v[i]), i
+        top[t] = best_i
+    return top
+
+
+@_inline
+def _change(r: np.ndarray, rt: np.ndarray, metric: int, k: int) -> float:
+    """One action's D_a from its stored (float32) relevances, as ``exploration.attribution_change``."""
+    n = r.size
+    if metric == 0:  # euclidean, eq. 21
+        total = 0.0
+        for i in range(n):
+            total += (np.float64(r[i]) - rt[i]) ** 2
+        return np.sqrt(total)
+    if metric == 1:  # cosine
+        dot, rr, tt = 0.0, 0.0, 0.0
+        for i in range(n):
+            dot += np.float64(r[i]) * rt[i]
+            rr += np.float64(r[i]) * r[i]
+            tt += np.float64(rt[i]) * rt[i]
+        return 1.0 - dot / max(np.sqrt(rr * tt), 1e-12)
+    if metric == 2:  # signflip; np.sign(0) = 0 is a sign of its own
+        flips = 0
+        for i in range(n):
+            flips += np.sign(r[i]) != np.sign(rt[i])
+        return flips / n
+    k = min(k, n)  # topk: the share of the k most relevant features that leave the top-k set
+    top, top_tilde = _top(r, k), _top(rt, k)
+    kept = 0
+    for t in range(k):
+        kept += (top_tilde == top[t]).any()
+    return 1.0 - kept / k
+
+
+@_compiled(_M, *_MODEL, _M)
+def q_kernel(states: np.ndarray, logits: np.ndarray, gate_scale: float, b1: np.ndarray, c1: np.ndarray,
+             s1: np.ndarray, p1: np.ndarray, g1: np.ndarray, b2: np.ndarray, c2: np.ndarray, s2: np.ndarray,
+             p2: np.ndarray, g2: np.ndarray, q_out: np.ndarray) -> None:  # fmt: skip
+    """Q ``[B, A]`` alone (the early maneuver on a greedy step)."""
+    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2, p1, p2)
+    for b in range(states.shape[0]):
+        _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
+        q_out[b] = work[5]
+
+
+@_compiled(_M, *_MODEL, float64, _M, _T)
+def attribute_kernel(states: np.ndarray, logits: np.ndarray, gate_scale: float, b1: np.ndarray, c1: np.ndarray,
+                     s1: np.ndarray, p1: np.ndarray, g1: np.ndarray, b2: np.ndarray, c2: np.ndarray, s2: np.ndarray,
+                     p2: np.ndarray, g2: np.ndarray, eps: float, q_out: np.ndarray,
+                     r_out: np.ndarray) -> None:  # fmt: skip
+    """Q ``[B, A]`` and LRP-KAN relevance ``[B, A, F]`` of every state (batch mode: a recorded run)."""
+    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2, p1, p2)
+    for b in range(states.shape[0]):
+        _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
+        _relevance(eps, work)
+        q_out[b] = work[5]
+        r_out[b] = work[7]
+
+
+@_compiled(_M, _M, _V, int64, int64, *_MODEL, float64, _M, _T, _T, _M)
+def decision_kernel(states: np.ndarray, noise: np.ndarray, sigma: np.ndarray, metric: int, k: int,
+                    logits: np.ndarray, gate_scale: float, b1: np.ndarray, c1: np.ndarray, s1: np.ndarray,
+                    p1: np.ndarray, g1: np.ndarray, b2: np.ndarray, c2: np.ndarray, s2: np.ndarray, p2: np.ndarray,
+                    g2: np.ndarray, eps: float, q_out: np.ndarray, r_out: np.ndarray, rt_out: np.ndarray,
+                    d_out: np.ndarray) -> None:  # fmt: skip
+    """Everything of one decision per state: Q and r at s, s̃ = clip(s + noise·σ, −1, 1), r at s̃, D_a."""
+    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2, p1, p2)
+    s_tilde = np.empty(states.shape[1], np.float32)
+    for b in range(states.shape[0]):
+        _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
+        _relevance(eps, work)
+        q_out[b] = work[5]
+        r_out[b] = work[7]
+        for i in range(s_tilde.size):  # float32 throughout, as exploration.perturb
+            s_tilde[i] = min(max(states[b, i] + noise[b, i] * sigma[i], np.float32(-1.0)), np.float32(1.0))
+        _forward(s_tilde, gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
+        _relevance(eps, work)
+        rt_out[b] = work[7]
+        for a in range(q_out.shape[1]):
+            d_out[b, a] = _change(r_out[b, a], rt_out[b, a], metric, k)
+
+
+def _layer_args(layer: KANLayer) -> tuple[np.ndarray, ...]:
+    """Views of the layer's live parameters (``Tensor.numpy()`` shares memory) and its fixed grid."""
+    lo, hi = layer.grid_range
+    per_unit = layer.grid_size / (hi - lo)
+    return (
+        layer.base_weight.detach().numpy(),
+        layer.spline_weight.detach().numpy(),
+        layer.spline_scale.detach().numpy(),
+        np.ascontiguousarray(layer.cell_polynomials.numpy(), np.float32),  # a constant (solve leaves it F-ordered)
+        np.array([per_unit, lo * per_unit, layer.grid_size], dtype=np.float64),
+    )
+
+
+class FusedPAEKAN:
+    """The NumPy path's interface (``q_values``, ``__call__``) on the compiled kernels, plus ``decision``:
+    Q, r(s), r(s̃) and D_a in one call. Reads the live torch weights through views, like the NumPy path."""
+
+    def __init__(self, model: PAEKAN, eps: float = EPSILON) -> None:
+        if any(p.dtype != torch.float32 or not p.is_contiguous() for p in model.parameters()):
+            raise TypeError("the fused kernel is compiled for contiguous float32 parameters")
+        self.model, self.eps = model, float(eps)
+        logits = model.gate.logits.detach().numpy() if model.gate is not None else np.empty(0, np.float32)
+        gate_scale = float(model.gate.scale) if model.gate is not None else 1.0
+        self.weights = (logits, gate_scale, *_layer_args(model.shared), *_layer_args(model.heads))
+        self.n_features, self.n_actions = model.n_features, model.n_actions
+
+    def _states(self, states: np.ndarray) -> np.ndarray:
+        states = np.ascontiguousarray(states, dtype=np.float32)
+        if states.ndim != 2 or states.shape[1] != self.n_features:
+            raise ValueError(f"states must be [B, {self.n_features}], got {states.shape}")
+        return states
+
+    def q_values(self, states: np.ndarray) -> np.ndarray:
+        """Q ``[B, A]`` (float32)."""
+        states = self._states(states)
+        q = np.empty((states.shape[0], self.n_actions), np.float32)
+        q_kernel(states, *self.weights, q)
+        return q
+
+    def __call__(self, states: np.ndarray) -> NumpyTrace:
+        """Q ``[B, A]`` and relevance ``[B, A, F]`` of every state: also the batch mode for recorded runs."""
+        states = self._states(states)
+        q = np.empty((states.shape[0], self.n_actions), np.float32)
+        r = np.empty((states.shape[0], self.n_actions, self.n_features), np.float32)
+        attribute_kernel(states, *self.weights, self.eps, q, r)
+        return NumpyTrace(q, r)
+
+    def decision(
+        self, states: np.ndarray, noise: np.ndarray, sigma: np.ndarray, metric: str = "euclidean", k: int = 5
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """For states ``[B, F]`` and standard-normal noise ``[B, F]``: Q ``[B, A]``, r(s) and r(s̃)
+        ``[B, A, F]``, and D ``[B, A]`` by ``metric``, with s̃ = clip(s + noise·σ, −1, 1). Fresh arrays
+        each call (a Decision keeps them)."""
+        states = self._states(states)
+        noise, sigma = np.ascontiguousarray(noise, np.float32), np.ascontiguousarray(sigma, np.float32)
+        if noise.shape != states.shape or sigma.shape != (self.n_features,):
+            raise ValueError(f"noise {noise.shape} and sigma {sigma.shape} do not fit states {states.shape}")
+        batch, n_actions, n_features = states.shape[0], self.n_actions, self.n_features
+        q, change = np.empty((batch, n_actions), np.float32), np.empty((batch, n_actions), np.float32)
+        r = np.empty((batch, n_actions, n_features), np.float32)
+        r_tilde = np.empty((batch, n_actions, n_features), np.float32)
+        decision_kernel(states, noise, sigma, METRIC_CODES[metric], k, *self.weights, self.eps,
+                        q, r, r_tilde, change)  # fmt: skip
+        return q, r, r_tilde, change

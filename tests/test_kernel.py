@@ -1,0 +1,213 @@
+"""The fused decision kernel equals the NumPy reference path, draws the same noise, follows the live weights,
+is loaded from numba's cache, and falls back to the NumPy path (logged once) when it cannot be used.
+
+The tight comparisons feed the reference float64 states, which makes ``NumpyPAEKAN`` a float64 computation
+on the same float32 weights: the float32 NumPy path is itself only good to ~1e-4 relative in relevance where
+a hidden activation is ~1e-3 (LRP divides by it), so it is compared with looser bounds and on the decisions.
+"""
+
+from __future__ import annotations
+
+import logging
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+import torch
+
+from agrl_ros import inference
+from agrl_ros.exploration import AttributionGuidedPolicy, argmax_random_ties, attribution_change, perturb
+from agrl_ros.inference import NumpyPAEKAN, make_engine
+from agrl_ros.models import PAEKAN
+
+kernel = pytest.importorskip("agrl_ros.kernel", reason="numba is not installed")
+
+FEATURES = ("presence", "x", "y", "vx", "vy", "ax")
+NAMES = [f"v{slot}.{feature}" for slot in range(6) for feature in FEATURES]
+METRICS = ("euclidean", "cosine", "signflip", "topk")
+
+
+def trained_like(model: PAEKAN, seed: int) -> PAEKAN:
+    torch.manual_seed(seed)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    return model
+
+
+def states_for(model: PAEKAN, n: int = 256, seed: int = 0) -> np.ndarray:
+    states = np.random.default_rng(seed).uniform(-1.2, 1.2, (n, model.n_features)).astype(np.float32)
+    states[:, ::6] = (states[:, ::6] > 0).astype(np.float32)  # presence flags
+    states[0] = 1.0  # the upper knot
+    return states
+
+
+def clear_of_zero(model: PAEKAN, states: np.ndarray, bound: float = 1e-3) -> np.ndarray:
+    """States whose hidden activations are all |h_k| > bound (LRP divides by them)."""
+    with torch.no_grad():
+        hidden = model.trace(torch.from_numpy(np.asarray(states, np.float64)).to(torch.float32)).hidden
+    return hidden.abs().min(-1).values.numpy() > bound
+
+
+def assert_relevance_close(fast: np.ndarray, slow: np.ndarray, rtol: float) -> None:
+    """Relative to each attribution's size: an entry that cancels to ~0 is held to rtol · max |r|."""
+    scale = np.abs(slow).max(-1, keepdims=True)
+    np.testing.assert_array_less(np.abs(fast - slow), rtol * (np.abs(slow) + scale) + 1e-30)
+
+
+@pytest.fixture(autouse=True)
+def fresh_engine_choice():
+    """Each test decides the engine anew (the choice is cached per process) and leaves no choice behind."""
+    inference.fused_engine_class.cache_clear()
+    yield
+    inference.fused_engine_class.cache_clear()
+
+
+@pytest.mark.parametrize("model", [PAEKAN(36, 3), PAEKAN(42, 5, gate=False)], ids=["paekan", "kan-idrl"])
+def test_kernel_equals_the_numpy_reference(model):
+    model = trained_like(model, 0)
+    fused, reference = kernel.FusedPAEKAN(model), NumpyPAEKAN(model)
+    states = states_for(model)
+    out, ref = fused(states), reference(states.astype(np.float64))
+    np.testing.assert_allclose(out.q, ref.q, rtol=1e-6, atol=1e-6)
+    np.testing.assert_array_equal(fused.q_values(states), out.q)  # the Q-only kernel is the same pass
+    clear = clear_of_zero(model, states)
+    assert clear.sum() > 200
+    assert_relevance_close(out.relevance[clear], ref.relevance[clear], 1e-5)
+    # the production float32 NumPy path: float32 rounding, amplified where some |h_k| is small
+    f32 = reference(states)
+    np.testing.assert_allclose(out.q, f32.q, rtol=1e-5, atol=1e-5)
+    well_clear = clear_of_zero(model, states, 1e-2)
+    assert_relevance_close(out.relevance[well_clear], f32.relevance[well_clear], 1e-4)
+
+
+def test_batch_mode_equals_one_state_at_a_time():
+    model = trained_like(PAEKAN(36, 3), 1)
+    fused = kernel.FusedPAEKAN(model)
+    states = states_for(model, 64)
+    batch = fused(states)
+    for b in range(0, 64, 7):
+        one = fused(states[b : b + 1])
+        np.testing.assert_array_equal(one.q[0], batch.q[b])
+        np.testing.assert_array_equal(one.relevance[0], batch.relevance[b])
+
+
+@pytest.mark.parametrize("metric", METRICS)
+def test_fused_decision_equals_the_reference_at_s_and_s_tilde(metric):
+    model = trained_like(PAEKAN(36, 3), 2)
+    fused, reference = kernel.FusedPAEKAN(model), NumpyPAEKAN(model)
+    sigma = np.tile(np.array([0.0, 0.03, 0.03, 0.02, 0.02, 0.01], np.float32), 6)
+    states = states_for(model, 128, seed=3)
+    noise = np.random.default_rng(9).standard_normal(states.shape, dtype=np.float32)
+    q, r, r_tilde, change = fused.decision(states, noise, sigma, metric)
+    perturbed = perturb(states, sigma, np.random.default_rng(9))  # the same draws, the policy's own s̃
+    ref, ref_tilde = reference(states.astype(np.float64)), reference(perturbed.astype(np.float64))
+    clear = clear_of_zero(model, states) & clear_of_zero(model, perturbed)
+    assert clear.sum() > 100
+    np.testing.assert_allclose(q, ref.q, rtol=1e-6, atol=1e-6)
+    assert_relevance_close(r[clear], ref.relevance[clear], 1e-5)
+    assert_relevance_close(r_tilde[clear], ref_tilde.relevance[clear], 1e-5)
+    expected = attribution_change(ref.relevance.astype(np.float64), ref_tilde.relevance.astype(np.float64), metric)
+    np.testing.assert_allclose(change[clear], expected[clear], rtol=1e-5, atol=1e-7)
+    # D is the metric of the arrays it returns (exactly, for the counting metrics)
+    own = attribution_change(r.astype(np.float64), r_tilde.astype(np.float64), metric)
+    np.testing.assert_allclose(change, own, rtol=1e-6, atol=1e-7)
+    rng_a, rng_b = np.random.default_rng(0), np.random.default_rng(0)
+    chosen = [argmax_random_ties(d, rng_a) for d in change[clear]]
+    assert chosen == [argmax_random_ties(d, rng_b) for d in expected[clear].astype(np.float32)]
+
+
+@pytest.mark.parametrize("metric", ["euclidean", "topk"])
+def test_policy_decisions_and_draws_are_the_same_on_both_paths(metric):
+    model = trained_like(PAEKAN(36, 3), 4)
+    fast = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11)
+    slow = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11)
+    slow.engine = NumpyPAEKAN(model)
+    assert isinstance(fast.engine, kernel.FusedPAEKAN)
+    states = states_for(model, 96, seed=5)
+    clear = clear_of_zero(model, states, 1e-2)
+    explored = 0
+    for s, ok in zip(states, clear, strict=True):
+        a, b = fast.decide(s, epsilon=0.5), slow.decide(s, epsilon=0.5)
+        assert (a.action, a.explored) == (b.action, b.explored)
+        np.testing.assert_allclose(a.q, b.q, rtol=1e-5, atol=1e-5)
+        if ok:
+            assert_relevance_close(a.relevance, b.relevance, 1e-4)
+            assert_relevance_close(a.relevance_perturbed, b.relevance_perturbed, 1e-4)
+        explored += a.explored
+    assert 20 < explored < 76, "both kinds of step were exercised"
+    assert fast.rng.bit_generator.state == slow.rng.bit_generator.state, "the same draws, in the same order"
+
+
+def test_kernel_sees_optimiser_steps_and_loaded_weights():
+    torch.manual_seed(1)
+    model = PAEKAN(36, 3)
+    policy = AttributionGuidedPolicy(model, NAMES, seed=0)
+    assert isinstance(policy.engine, kernel.FusedPAEKAN)
+    s = np.random.default_rng(0).uniform(-1, 1, (4, 36)).astype(np.float32)
+    before = policy.engine(s).q.copy()
+    optimiser = torch.optim.Adam(model.parameters(), lr=0.05)
+    model(torch.from_numpy(s)).sum().backward()
+    optimiser.step()
+    with torch.no_grad():
+        expected = model(torch.from_numpy(s)).numpy()
+    assert not np.allclose(before, expected)
+    np.testing.assert_allclose(policy.engine(s).q, expected, rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(policy.decide(s[0], epsilon=1.0).q, expected[0], rtol=1e-5, atol=1e-5)
+    model.load_state_dict(PAEKAN(36, 3).state_dict())
+    with torch.no_grad():
+        expected = model(torch.from_numpy(s)).numpy()
+    np.testing.assert_allclose(policy.q_values(s[1]), expected[1], rtol=1e-5, atol=1e-5)
+
+
+def test_kernel_is_loaded_from_the_cache_in_a_new_process():
+    code = "import agrl_ros.kernel as k; print(sum(f.stats.cache_hits.total() for f in " \
+           "(k.q_kernel, k.attribute_kernel, k.decision_kernel)), sum(f.stats.cache_misses.total() for f in " \
+           "(k.q_kernel, k.attribute_kernel, k.decision_kernel)))"  # fmt: skip
+    hits, misses = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
+                                  timeout=120).stdout.split()  # fmt: skip
+    assert (int(hits), int(misses)) == (3, 0), "this process compiled the kernels; a new one only loads them"
+
+
+def test_environment_variable_selects_the_numpy_path_and_says_so_once(monkeypatch, caplog):
+    monkeypatch.setenv(inference.KERNEL_ENV, "numpy")
+    model = PAEKAN(36, 3)
+    with caplog.at_level(logging.INFO, logger="agrl_ros.inference"):
+        engines = [make_engine(model) for _ in range(3)]
+        policy = AttributionGuidedPolicy(model, NAMES, seed=0)
+    assert all(type(e) is NumpyPAEKAN for e in engines) and type(policy.engine) is NumpyPAEKAN
+    assert [r.getMessage() for r in caplog.records] == ["AGRL_KERNEL=numpy: decisions run on the NumPy path"]
+    assert policy.decide(np.zeros(36, np.float32), epsilon=1.0).sensitivity.shape == (3,)
+
+
+def test_missing_numba_falls_back_to_the_numpy_path(monkeypatch, caplog):
+    monkeypatch.setitem(sys.modules, "numba", None)  # import numba raises ImportError
+    monkeypatch.delitem(sys.modules, "agrl_ros.kernel")
+    with caplog.at_level(logging.WARNING, logger="agrl_ros.inference"):
+        policy = AttributionGuidedPolicy(PAEKAN(36, 3), NAMES, seed=0)
+        AttributionGuidedPolicy(PAEKAN(36, 3), NAMES, seed=1)
+    assert type(policy.engine) is NumpyPAEKAN
+    assert len(caplog.records) == 1, "logged once"
+    assert "unavailable (ModuleNotFoundError: import of numba" in caplog.records[0].getMessage()
+    decision = policy.decide(np.zeros(36, np.float32), epsilon=1.0)
+    assert decision.relevance.shape == (3, 36)
+
+
+def test_float64_model_runs_on_the_numpy_path(caplog):
+    model = PAEKAN(36, 3).double()
+    with caplog.at_level(logging.WARNING, logger="agrl_ros.inference"):
+        engine = make_engine(model)
+    assert type(engine) is NumpyPAEKAN and "float32" in caplog.text
+
+
+def test_cache_falls_back_to_a_temporary_directory_when_nothing_else_is_writable(monkeypatch):
+    import numba
+
+    monkeypatch.setattr(numba.config, "CACHE_DIR", "")
+    monkeypatch.setattr(kernel, "_can_write", lambda path: False)
+    kernel._cache_dir_fallback()
+    assert "agrl_ros-numba-" in numba.config.CACHE_DIR
+    monkeypatch.setattr(numba.config, "CACHE_DIR", "/somewhere/chosen")
+    kernel._cache_dir_fallback()
+    assert numba.config.CACHE_DIR == "/somewhere/chosen", "NUMBA_CACHE_DIR is the user's choice"
