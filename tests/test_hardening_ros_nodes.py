@@ -289,3 +289,21 @@ def test_bridge_waits_for_a_recorder_started_after_it(tmp_path):
     for key in ("observation", "step", "replay"):
         assert topics.count(TOPICS[key].name(ns)) == steps, (key, topics.count(TOPICS[key].name(ns)), steps)
     assert topics.count(TOPICS["episode"].name(ns)) == 3  # start, end, done
+
+
+def test_online_trainer_rejects_the_transitions_of_another_task(tmp_path):
+    """Item 11, online: the bridge's spec is checked too, so a merging bridge cannot feed a lane-change trainer."""
+    ns = "/t_hard_train"
+    with AgrlClient(ns, name="t_hard_train_client") as client, NodeProcesses() as procs:
+        trainer = procs.start("trainer_node", {"namespace": ns, "checkpoint_dir": str(tmp_path),
+                                               "agent_overrides": json.dumps(SMALL)})  # fmt: skip
+        publisher(client.node, "spec", ns).publish(encode_json(_spec("merging")))
+        replay = publisher(client.node, "replay", ns)
+        assert client.spin_until(lambda: replay.get_subscription_count() > 0, 60.0), procs.log("trainer_node")
+        assert client.spin_until(lambda: "they are rejected" in procs.log("trainer_node"), 10.0)
+        for step in range(3):
+            replay.publish(ROWS.encode_transition(StepKey(0, step, step, 0), ZEROS, 1, 0.1, ZEROS, False, False))
+        assert client.spin_until(lambda: "rejected transition 3" in procs.log("trainer_node"), 10.0)
+        assert procs.stop("trainer_node") == 0 and trainer.returncode == 0
+    assert "scenario 'merging' vs 'lane-change', 5 vs 3 actions" in procs.log("trainer_node")
+    assert not _checkpoints(tmp_path)  # nothing observed, so no final checkpoint
