@@ -307,3 +307,21 @@ def test_online_trainer_rejects_the_transitions_of_another_task(tmp_path):
         assert procs.stop("trainer_node") == 0 and trainer.returncode == 0
     assert "scenario 'merging' vs 'lane-change', 5 vs 3 actions" in procs.log("trainer_node")
     assert not _checkpoints(tmp_path)  # nothing observed, so no final checkpoint
+
+
+def test_bad_node_parameters_are_one_line_and_exit_2():
+    """Issue 12 item 12 (node side): these were 16-line tracebacks."""
+    cases = {
+        ("decision_node", "metric:=foo"): "metric='foo': choose from euclidean",
+        ("decision_node", "epsilon_start:=2.0"): "epsilon_start out of range",
+        ("decision_node", "seed:=abc"): "'seed' to 'abc'",
+        ("sim_bridge_node", "episodes:=-1"): "episodes out of range",
+        ("sim_bridge_node", "scenario:=highway"): "scenario='highway': choose from lane-change",
+    }
+    procs = {case: subprocess.Popen([sys.executable, "-m", f"agrl_ros.nodes.{case[0]}", "--ros-args", "-p", case[1]],
+                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for case in cases}  # fmt: skip
+    for case, expected in cases.items():
+        out = procs[case].communicate(timeout=60)[0]
+        assert procs[case].returncode == 2 and expected in out, (case, out)
+        assert len(out.strip().splitlines()) == 1 and out.startswith("[ERROR]"), (case, out)

@@ -9,6 +9,7 @@ from typing import Any
 
 import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
+from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
@@ -47,9 +48,15 @@ def declare(node: Node, name: str, default: Any, description: str, *, read_only:
             descriptor.floating_point_range = [FloatingPointRange(
                 from_value=float(minimum if minimum is not None else -1e300),
                 to_value=float(maximum if maximum is not None else 1e300))]  # fmt: skip
-    value = node.declare_parameter(name, default, descriptor).value
+    try:
+        value = node.declare_parameter(name, default, descriptor).value
+    except InvalidParameterTypeException as err:  # "-p seed:=abc": rclpy's own message names value and types
+        raise ParameterError(f"{node.get_name()}: parameter {name}: {str(err).rsplit(': ', 1)[0]}") from None
+    except InvalidParameterValueException as err:  # outside the descriptor's range
+        reason = str(err).split("Reason: ", 1)[-1].rsplit(": ", 1)[0]
+        raise ParameterError(f"{node.get_name()}: parameter {name}: {reason}") from None
     if choices and value not in choices:
-        raise ValueError(f"parameter {name}={value!r}: choose from {choices}")
+        raise ParameterError(f"{node.get_name()}: parameter {name}={value!r}: choose from {', '.join(choices)}")
     return value
 
 
@@ -159,8 +166,8 @@ def run_node(make: Callable[[], Node], args: list[str] | None = None,
 
     rclpy's own handlers turn SIGINT and SIGTERM into a context shutdown, so a terminated node still runs
     its cleanup (``node.close()``: the trainer's last checkpoint, the recorder's bag close). A node that
-    cannot start (bad parameter, unreadable initial checkpoint) logs the reason and exits with status 1
-    instead of a traceback.
+    cannot start prints one line instead of a traceback and exits with status 2 for a bad parameter value
+    (``ParameterError``), 1 for anything else (an unreadable initial checkpoint, say).
     """
     rclpy.init(args=sys.argv if args is None else args)
     executor = SingleThreadedExecutor()
@@ -177,7 +184,7 @@ def run_node(make: Callable[[], Node], args: list[str] | None = None,
         pass
     except StartupError as err:
         print(f"[ERROR] {err}", file=sys.stderr)
-        code = 1
+        code = 2 if isinstance(err, ParameterError) else 1
     finally:
         if node is not None:
             close = getattr(node, "close", None)
@@ -191,4 +198,8 @@ def run_node(make: Callable[[], Node], args: list[str] | None = None,
 
 
 class StartupError(RuntimeError):
-    """A node cannot start; the message is the whole explanation (no traceback)."""
+    """A node cannot start; the message is the whole explanation (no traceback). Exit status 1."""
+
+
+class ParameterError(StartupError):
+    """A parameter value a node cannot use; the message names it. Exit status 2, like a CLI usage error."""

@@ -24,6 +24,7 @@ from agrl_ros.checkpoint import CheckpointError, load_checkpoint, shipped_policy
 from agrl_ros.exploration import METRICS, AttributionGuidedPolicy, EpsilonSchedule
 from agrl_ros.nodes.common import (
     GapCounter,
+    ParameterError,
     StartupError,
     declare,
     limit_torch_threads,
@@ -85,7 +86,8 @@ class DecisionNode(Node):
         self.reloads = 0
         self.spec_mismatch: str | None = None  # set while the bridge's latched spec disagrees with the policy
         if self.scenario and self.scenario not in SCENARIOS:
-            raise StartupError(f"decision_node: scenario {self.scenario!r}: choose from {', '.join(SCENARIOS)}")
+            raise ParameterError(f"decision_node: parameter scenario={self.scenario!r}: choose from "
+                                 f"{', '.join(SCENARIOS)} (or leave it empty)")  # fmt: skip
         try:
             checkpoint = load_checkpoint(Path(path) if path else shipped_policy_path(self.scenario or "lane-change"))
         except CheckpointError as err:

@@ -14,7 +14,7 @@ from typing import Any
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-from agrl_ros.nodes.common import StartupError, declare, run_node
+from agrl_ros.nodes.common import ParameterError, StartupError, declare, run_node
 from agrl_ros.recording import BagWriter
 from msg_spec import DEFAULT_NAMESPACE, TOPICS, SpecError, decode_json, message_class, qos_profile
 
@@ -31,8 +31,8 @@ class RecorderNode(Node):
         self.until_done = declare(self, "until_done", False, "stop when the bridge announces it is done")
         unknown = [k for k in keys if k not in TOPICS]
         if unknown or not self.output:
-            raise StartupError(f"recorder_node: unknown topics {unknown}, known {sorted(TOPICS)}" if unknown
-                               else "recorder_node: the output parameter is required")  # fmt: skip
+            raise ParameterError(f"recorder_node: parameter topics: unknown {unknown}, known {sorted(TOPICS)}"
+                                 if unknown else "recorder_node: the output parameter is required")  # fmt: skip
         topics = {TOPICS[k].name(self.namespace): TOPICS[k].msg_type for k in keys}
         try:
             self.writer = BagWriter(self.output, topics)

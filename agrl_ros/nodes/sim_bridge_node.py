@@ -25,6 +25,7 @@ from rosgraph_msgs.msg import Clock
 from agrl_ros.nodes.common import (
     RECORDER_NODE,
     LockstepWait,
+    ParameterError,
     StartupError,
     declare,
     publisher,
@@ -101,14 +102,15 @@ class SimBridgeNode(Node):
             if not isinstance(overrides, dict):
                 raise ValueError("not a JSON object")
         except ValueError as err:
-            raise StartupError(f"sim_bridge_node: scenario_config {config!r}: {err}") from None
+            raise ParameterError(f"sim_bridge_node: parameter scenario_config={config!r}: {err}") from None
 
         import sim_bridge  # lazy: highway-env is slow to import, and parameters are checked first
 
         try:
             self.env = sim_bridge.make(self.scenario, **overrides)
         except Exception as err:  # noqa: BLE001 - a bad override is a start-up error, not a traceback
-            raise StartupError(f"sim_bridge_node: cannot build {self.scenario} with {overrides}: {err}") from None
+            raise ParameterError(f"sim_bridge_node: parameter scenario_config: cannot build {self.scenario} with "
+                                 f"{overrides}: {err}") from None  # fmt: skip
         from sim_bridge.metrics import EpisodeMetrics
 
         self.metrics_class = EpisodeMetrics

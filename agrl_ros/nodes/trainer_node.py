@@ -26,7 +26,7 @@ from rclpy.node import Node
 from agrl_ros.checkpoint import shipped_prior_path
 from agrl_ros.nodes.common import (
     GapCounter,
-    StartupError,
+    ParameterError,
     declare,
     limit_torch_threads,
     publisher,
@@ -78,7 +78,7 @@ class TrainerNode(Node):
             if not isinstance(self.overrides, dict):
                 raise ValueError("not a JSON object")
         except ValueError as err:
-            raise StartupError(f"trainer_node: agent_overrides {overrides!r}: {err}") from None
+            raise ParameterError(f"trainer_node: parameter agent_overrides={overrides!r}: {err}") from None
         from agrl_ros.agents import build_agent
         from agrl_ros.hyperparams import method_spec
 
@@ -89,7 +89,8 @@ class TrainerNode(Node):
             self.agent = build_agent(self.method, self.features, self.actions, self.scenario, self.seed,
                                      prior=prior_arg, **self.overrides)  # fmt: skip
         except Exception as err:  # noqa: BLE001 - unknown method, bad prior or override: explain and stop
-            raise StartupError(f"trainer_node: cannot build a {self.method} agent: {err}") from None
+            raise ParameterError(f"trainer_node: cannot build a {self.method} agent (method, prior, "
+                                 f"agent_overrides): {err}") from None  # fmt: skip
         self.codec = TransitionCodec(len(self.features), len(self.actions))
         self.pub_checkpoint = publisher(self, "checkpoint", self.namespace)
         self.rejected = 0
@@ -102,7 +103,7 @@ class TrainerNode(Node):
             subscription(self, "replay", self.namespace, self.on_transition)
             subscription(self, "spec", self.namespace, self.on_spec)
         elif not self.bag:
-            raise StartupError("trainer_node: mode offline needs the bag parameter")
+            raise ParameterError("trainer_node: mode offline needs the bag parameter")
         self.get_logger().info(f"{self.mode} {self.method} trainer for {self.scenario}; checkpoints in "
                                f"{self.checkpoint_dir}")  # fmt: skip
 
