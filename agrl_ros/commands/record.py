@@ -5,6 +5,10 @@ episode, spec, checkpoint, /clock) until the bridge announces it is done; ``--to
 topics by key, ``--duration`` stops after a time. Every message is flushed as it is written, so a recorder
 that is killed leaves a truncated bag the offline trainer still trains on (with a warning). Stop with
 Ctrl-C for a complete, indexed bag. Train on it: ``trainer_node --ros-args -p mode:=offline -p bag:=runs/bag1``.
+
+A bag holds what was published after the recorder subscribed: start it before the bridge, or start the bridge
+with ``-p wait_for_recorder:=true`` (it then waits for the recorder before its first step). A bridge always
+waits for a recorder that is already running.
 """
 
 from __future__ import annotations
