@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import os
 import tempfile
+from collections.abc import Callable
 from pathlib import Path
 
 import numba
@@ -64,7 +65,7 @@ _V, _M, _T = float32[::1], float32[:, ::1], float32[:, :, ::1]  # C-contiguous f
 _MODEL = (_V, float64, _M, _T, _M, _M, float64[::1], _M, _T, _M, _M, float64[::1])
 
 
-def _compiled(*arg_types: object):  # noqa: ANN202 - returns numba's decorator
+def _compiled(*arg_types: object) -> Callable[[Callable], numba.core.registry.CPUDispatcher]:
     # explicit signatures: compiled (or loaded from the cache) at import, never at a first call
     return numba.njit(void(*arg_types), cache=True, nogil=True, error_model="numpy")
 
@@ -166,12 +167,12 @@ def _relevance(eps: float, work: tuple) -> None:
         denominator = hidden[k] + eps if hidden[k] >= 0 else hidden[k] - eps
         for a in range(n_actions):
             ratio[a, k] = (phi2[0, k] + phi2[1 + a, k] - mean) / denominator
-    for a in range(n_actions):
-        for i in range(n_features):
-            total = 0.0
-            for k in range(n_hidden):
-                total += ratio[a, k] * phi1[k, i]
-            r[a, i] = total
+    r[:] = 0.0
+    for a in range(n_actions):  # k outside, i inside: contiguous rows (vectorised), the same order of sums
+        for k in range(n_hidden):
+            weight = ratio[a, k]
+            for i in range(n_features):
+                r[a, i] += weight * phi1[k, i]
 
 
 @_inline

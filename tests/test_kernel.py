@@ -140,6 +140,21 @@ def test_policy_decisions_and_draws_are_the_same_on_both_paths(metric):
     assert fast.rng.bit_generator.state == slow.rng.bit_generator.state, "the same draws, in the same order"
 
 
+def test_one_decision_is_one_kernel_call(monkeypatch):
+    model = trained_like(PAEKAN(36, 3), 6)
+    policy = AttributionGuidedPolicy(model, NAMES, seed=0)
+    calls: list[tuple[int, ...]] = []
+    fused = policy.engine.decision
+    monkeypatch.setattr(policy.engine, "decision", lambda s, *rest: calls.append(s.shape) or fused(s, *rest))
+    def batch_of_two(self: object, states: np.ndarray) -> None:  # the NumPy-style path must not run
+        raise AssertionError("forward + LRP of [s; s̃] called")
+
+    monkeypatch.setattr(kernel.FusedPAEKAN, "__call__", batch_of_two)
+    decision = policy.decide(states_for(model, 1)[0], epsilon=1.0)
+    assert calls == [(1, 36)], "s, s̃, every action's relevance and D_a in one call"
+    assert decision.explored and decision.sensitivity.shape == (3,)
+
+
 def test_kernel_sees_optimiser_steps_and_loaded_weights():
     torch.manual_seed(1)
     model = PAEKAN(36, 3)

@@ -1,9 +1,12 @@
 """Latency of one AGRL decision at batch 1, and LRP-KAN against captum's attribution on the same model.
 
 A decision is everything of Algorithm 1's action selection: Q-values, LRP-KAN relevances at s and at the
-perturbed s̃ for every action, D_a, and the choice. The baselines are captum's InputXGradient (gradient ×
-input, the gradient analogue of relevance) and IntegratedGradients, each for every action, on the same
-PAE-KAN. One thread, medians and p99 over many repeats after warm-up, all in one run.
+perturbed s̃ for every action, D_a, and the choice. The per-step figures are timed on the engine the policy
+uses (the fused kernel, ``agrl_ros.kernel``, unless it is off) and on the NumPy reference path, in
+interleaved rounds so that both see the same machine; the batch figure is relevance for every state of a
+run-sized batch on both. The baselines are captum's InputXGradient (gradient × input, the gradient
+analogue of relevance) and IntegratedGradients, each for every action, on the same PAE-KAN. One thread,
+medians and p99 over many repeats after warm-up, all in one run.
 """
 
 from __future__ import annotations
@@ -18,12 +21,16 @@ import torch
 
 from agrl_ros.attribution import lrp
 from agrl_ros.exploration import AttributionGuidedPolicy
+from agrl_ros.inference import NumpyPAEKAN
 from agrl_ros.models import PAEKAN, count_parameters
+
+ROUNDS = 5  # interleaved rounds per pair of figures: drift on a shared machine hits both alike
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3000, help="timed calls per figure (after warm-up)")
     parser.add_argument("--baseline-repeats", type=int, default=500, help="timed calls for the slower baselines")
+    parser.add_argument("--batch", type=int, default=4096, help="states in the batch-mode figure (a recorded run)")
     parser.add_argument("--json", action="store_true", help="end with one JSON line")
 
 
@@ -39,6 +46,21 @@ def time_call(fn: Callable[[], object], repeats: int, warmup: int = 200) -> np.n
     return samples
 
 
+def time_rounds(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str, np.ndarray]:
+    """``time_call`` of every function, interleaved over ``ROUNDS`` rounds, samples pooled per function."""
+    pooled: dict[str, list[np.ndarray]] = {key: [] for key in fns}
+    for _ in range(ROUNDS):
+        for key, fn in fns.items():
+            pooled[key].append(time_call(fn, max(1, repeats // ROUNDS), warmup=50))
+    return {key: np.concatenate(parts) for key, parts in pooled.items()}
+
+
+def states_per_second(fn: Callable[[np.ndarray], object], states: np.ndarray) -> float:
+    start = time.perf_counter()
+    fn(states)
+    return len(states) / (time.perf_counter() - start)
+
+
 def main(args: argparse.Namespace) -> int:
     from captum.attr import InputXGradient, IntegratedGradients  # only the benchmark needs captum
 
@@ -49,16 +71,19 @@ def main(args: argparse.Namespace) -> int:
     model = PAEKAN(36, 3).eval()
     names = feature_names(6)  # the lane-change observation's 36 names
     policy = AttributionGuidedPolicy(model, names, seed=0)
+    reference = AttributionGuidedPolicy(model, names, seed=0)
+    reference.engine = NumpyPAEKAN(model)  # the NumPy path, whatever the default engine is
+    engine = "fused" if type(policy.engine) is not NumpyPAEKAN else "numpy"
     rng = np.random.default_rng(0)
     state = rng.uniform(-1, 1, 36).astype(np.float32)
     state_t = torch.from_numpy(state).unsqueeze(0)
     actions = range(model.n_actions)
 
-    def greedy() -> None:  # what the decision node hands over as the maneuver on a greedy step, before LRP
-        policy.q_values(state).argmax()
+    def greedy(p: AttributionGuidedPolicy) -> Callable[[], object]:  # the maneuver of a greedy step, before LRP
+        return lambda: p.q_values(state).argmax()
 
-    def lrp_all_actions() -> None:  # what the decision path runs: NumPy forward + relevance, all actions
-        policy.engine(state[None])
+    def lrp_all_actions(p: AttributionGuidedPolicy) -> Callable[[], object]:  # forward + relevance, all actions
+        return lambda: p.engine(state[None])
 
     def lrp_torch() -> None:
         lrp(model, state_t)
@@ -73,31 +98,60 @@ def main(args: argparse.Namespace) -> int:
         for a in actions:
             ig.attribute(state_t, target=a, n_steps=32)
 
-    results = {
-        "decision": time_call(lambda: policy.decide(state, epsilon=1.0), args.repeats),
-        "greedy_q": time_call(greedy, args.repeats),
-        "attribution": time_call(lrp_all_actions, args.repeats),
+    results = time_rounds({
+        "decision": lambda: policy.decide(state, epsilon=1.0),
+        "decision_numpy": lambda: reference.decide(state, epsilon=1.0),
+        "greedy_q": greedy(policy),
+        "greedy_q_numpy": greedy(reference),
+        "attribution": lrp_all_actions(policy),
+        "attribution_numpy": lrp_all_actions(reference),
+    }, args.repeats)  # fmt: skip
+    results |= {
         "attribution_torch": time_call(lrp_torch, args.repeats),
         "baseline_attribution": time_call(input_x_gradient, args.baseline_repeats, warmup=50),
         "integrated_gradients": time_call(integrated_gradients, max(100, args.baseline_repeats // 5), warmup=20),
     }
     labels = {
-        "decision": "AGRL decision (Q, LRP at s and s~, D_a, choice)",
-        "greedy_q": "greedy Q (forward pass alone: the early maneuver)",
-        "attribution": "LRP-KAN, all actions (forward + relevance)",
+        "decision": f"AGRL decision (Q, LRP at s and s~, D_a, choice), {engine}",
+        "decision_numpy": "AGRL decision, NumPy path",
+        "greedy_q": f"greedy Q (forward pass alone: the early maneuver), {engine}",
+        "greedy_q_numpy": "greedy Q, NumPy path",
+        "attribution": f"LRP-KAN, all actions (forward + relevance), {engine}",
+        "attribution_numpy": "LRP-KAN, all actions, NumPy path",
         "attribution_torch": "LRP-KAN in torch (training path), all actions",
         "baseline_attribution": "captum InputXGradient, all actions",
         "integrated_gradients": "captum IntegratedGradients (32 steps), all actions",
     }
-    print(f"PAE-KAN(36, 3): {count_parameters(model)} parameters; batch 1, 1 thread")
+    batch = rng.uniform(-1, 1, (args.batch, 36)).astype(np.float32)
+    batch[:, ::6] = (batch[:, ::6] > 0).astype(np.float32)  # presence flags, as in a recorded run
+    rates: dict[str, list[float]] = {"batch": [], "batch_numpy": []}
+    for _ in range(2 * ROUNDS):  # a pass takes tens of ms: more rounds for a steadier median
+        rates["batch"].append(states_per_second(policy.engine, batch))
+        rates["batch_numpy"].append(states_per_second(reference.engine, batch))
+    batch_rate = {key: float(np.median(v)) for key, v in rates.items()}
+
+    def ratio(key: str) -> float:  # NumPy path / default engine, medians of the same run: > 1 is faster
+        return round(float(np.median(results[f"{key}_numpy"]) / np.median(results[key])), 2)
+
+    print(f"PAE-KAN(36, 3): {count_parameters(model)} parameters; batch 1, 1 thread; engine: {engine}")
     for key, samples in results.items():
-        print(f"  {labels[key]:<52} p50 {np.median(samples):9.1f} us   p99 {np.percentile(samples, 99):9.1f} us")
+        print(f"  {labels[key]:<62} p50 {np.median(samples):9.1f} us   p99 {np.percentile(samples, 99):9.1f} us")
     speedup = np.median(results["baseline_attribution"]) / np.median(results["attribution"])
     print(f"  LRP-KAN vs InputXGradient: {speedup:.1f}x faster (medians, same run)")
+    print(f"  {engine} vs NumPy path: decision {ratio('decision')}x, greedy Q {ratio('greedy_q')}x, "
+          f"LRP-KAN {ratio('attribution')}x faster (medians, same run)")  # fmt: skip
+    print(f"  batch mode, relevance for {args.batch} states: {engine} {batch_rate['batch']:,.0f} states/s, NumPy "
+          f"path {batch_rate['batch_numpy']:,.0f} states/s ({batch_rate['batch'] / batch_rate['batch_numpy']:.1f}x)")
     if args.json:
-        summary = {"params": count_parameters(model), "threads": 1, "lrp_vs_baseline": round(float(speedup), 2)}
+        summary = {"params": count_parameters(model), "threads": 1, "engine": engine,
+                   "lrp_vs_baseline": round(float(speedup), 2)}  # fmt: skip
         for key, samples in results.items():
             summary[f"{key}_p50_us"] = round(float(np.median(samples)), 1)
             summary[f"{key}_p99_us"] = round(float(np.percentile(samples, 99)), 1)
+        for key in ("decision", "greedy_q", "attribution"):
+            summary[f"{key}_vs_numpy"] = ratio(key)
+        summary["batch_states"] = args.batch
+        summary |= {f"{key}_states_per_s": round(rate) for key, rate in batch_rate.items()}
+        summary["batch_vs_numpy"] = round(batch_rate["batch"] / batch_rate["batch_numpy"], 2)
         print(json.dumps(summary))
     return 0
