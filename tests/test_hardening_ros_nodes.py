@@ -291,8 +291,9 @@ def test_bridge_waits_for_a_recorder_started_after_it(tmp_path):
     assert topics.count(TOPICS["episode"].name(ns)) == 3  # start, end, done
 
 
-def test_online_trainer_rejects_the_transitions_of_another_task(tmp_path):
-    """Item 11, online: the bridge's spec is checked too, so a merging bridge cannot feed a lane-change trainer."""
+def test_online_trainer_rejects_another_task_and_announces_no_untrained_policy(tmp_path):
+    """Item 11, online: the bridge's spec is checked too (a merging bridge cannot feed a lane-change trainer),
+    and no checkpoint is written before the first update."""
     ns = "/t_hard_train"
     with AgrlClient(ns, name="t_hard_train_client") as client, NodeProcesses() as procs:
         trainer = procs.start("trainer_node", {"namespace": ns, "checkpoint_dir": str(tmp_path),
@@ -304,9 +305,16 @@ def test_online_trainer_rejects_the_transitions_of_another_task(tmp_path):
         for step in range(3):
             replay.publish(ROWS.encode_transition(StepKey(0, step, step, 0), ZEROS, 1, 0.1, ZEROS, False, False))
         assert client.spin_until(lambda: "rejected transition 3" in procs.log("trainer_node"), 10.0)
+        publisher(client.node, "spec", ns).publish(encode_json(_spec("lane-change")))  # now it fits
+        client.spin_until(lambda: False, 0.5)
+        for step in range(3, 6):  # accepted, but fewer than learning_starts (8): no update
+            replay.publish(ROWS.encode_transition(StepKey(0, step, step, 0), ZEROS, 1, 0.1, ZEROS, False, False))
+        client.spin_until(lambda: False, 0.5)
         assert procs.stop("trainer_node") == 0 and trainer.returncode == 0
-    assert "scenario 'merging' vs 'lane-change', 5 vs 3 actions" in procs.log("trainer_node")
-    assert not _checkpoints(tmp_path)  # nothing observed, so no final checkpoint
+    log = procs.log("trainer_node")
+    assert "scenario 'merging' vs 'lane-change', 5 vs 3 actions" in log and "rejected transition 4" not in log
+    assert "3 transitions made no update: no final checkpoint" in log  # an untrained policy is not announced
+    assert not _checkpoints(tmp_path)
 
 
 def test_bad_node_parameters_are_one_line_and_exit_2():

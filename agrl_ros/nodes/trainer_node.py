@@ -152,7 +152,9 @@ class TrainerNode(Node):
             self.get_logger().error(f"the bridge's spec: {self.spec_problem}; they are rejected")
 
     def on_transition(self, msg: Any) -> None:
-        if self.learn_from(msg) and self.agent.step_count - self.last_saved_step >= self.checkpoint_every:
+        # No checkpoint before the first update: the decision node would swap in an untrained policy.
+        if self.learn_from(msg) and self.updates > 0 and \
+                self.agent.step_count - self.last_saved_step >= self.checkpoint_every:  # fmt: skip
             self.save_and_announce()
 
     def save_and_announce(self) -> Path:
@@ -235,7 +237,9 @@ class TrainerNode(Node):
     def close(self) -> None:
         # Checkpoints already written stay (each is a complete file under its own name); a final one keeps
         # what was learned since the last, unless nothing new was observed.
-        if self.mode == "online" and self.agent.step_count > self.last_saved_step:
+        if self.mode == "online" and self.agent.step_count > self.last_saved_step and self.updates == 0:
+            self.get_logger().warning(f"{self.agent.step_count} transitions made no update: no final checkpoint")
+        elif self.mode == "online" and self.agent.step_count > self.last_saved_step:
             try:
                 self.save_and_announce()
             except Exception as err:  # noqa: BLE001 - shutting down: report, do not mask the exit
