@@ -75,37 +75,25 @@ _inline = numba.njit(cache=True, inline="always")
 
 @_inline
 def _layer(x: np.ndarray, base: np.ndarray, coef: np.ndarray, scale: np.ndarray, poly: np.ndarray,
-           grid: np.ndarray, weights: np.ndarray, phi: np.ndarray) -> None:  # fmt: skip
-    """phi [out, in] of a KAN layer at x [in] (``KANLayer.edges``): the order+1 non-zero B-splines of each
-    input (a polynomial in its offset inside its cell), times their coefficients, plus the SiLU branch."""
+           grid: np.ndarray, phi: np.ndarray) -> None:  # fmt: skip
+    """phi [out, in] of a cubic KAN layer at x [in] (``KANLayer.edges``): the four non-zero B-splines of each
+    input (polynomials in its offset inside its cell, held in registers), times their coefficients, plus
+    the SiLU branch."""
     per_unit, offset, cells = grid[0], grid[1], grid[2]
     n_out, n_in = base.shape
-    order1 = poly.shape[0]
     for i in range(n_in):
         xi = x[i]
         u = min(max(xi * per_unit - offset, 0.0), cells)  # grid units, clamped: the spline holds its end value
         cell = min(np.floor(u), cells - 1.0)  # x == hi belongs to the last cell, at offset 1
         f = u - cell
         c = int(cell)
+        w0 = poly[0, 0] + f * (poly[1, 0] + f * (poly[2, 0] + f * poly[3, 0]))
+        w1 = poly[0, 1] + f * (poly[1, 1] + f * (poly[2, 1] + f * poly[3, 1]))
+        w2 = poly[0, 2] + f * (poly[1, 2] + f * (poly[2, 2] + f * poly[3, 2]))
+        w3 = poly[0, 3] + f * (poly[1, 3] + f * (poly[2, 3] + f * poly[3, 3]))
         silu = xi / (1.0 + np.exp(-xi))  # the SiLU branch sees the raw input
-        if order1 == 4:  # cubic (the paper's): the four weights in registers, not in a scratch array
-            w0 = poly[0, 0] + f * (poly[1, 0] + f * (poly[2, 0] + f * poly[3, 0]))
-            w1 = poly[0, 1] + f * (poly[1, 1] + f * (poly[2, 1] + f * poly[3, 1]))
-            w2 = poly[0, 2] + f * (poly[1, 2] + f * (poly[2, 2] + f * poly[3, 2]))
-            w3 = poly[0, 3] + f * (poly[1, 3] + f * (poly[2, 3] + f * poly[3, 3]))
-            for j in range(n_out):
-                spline = coef[j, i, c] * w0 + coef[j, i, c + 1] * w1 + coef[j, i, c + 2] * w2 + coef[j, i, c + 3] * w3
-                phi[j, i] = base[j, i] * silu + scale[j, i] * spline
-            continue
-        for m in range(order1):  # any other order: Horner in the offset for each of the order+1 weights
-            w = 0.0
-            for p in range(order1 - 1, -1, -1):
-                w = w * f + poly[p, m]
-            weights[m] = w
         for j in range(n_out):
-            spline = 0.0
-            for m in range(order1):
-                spline += coef[j, i, c + m] * weights[m]
+            spline = coef[j, i, c] * w0 + coef[j, i, c + 1] * w1 + coef[j, i, c + 2] * w2 + coef[j, i, c + 3] * w3
             phi[j, i] = base[j, i] * silu + scale[j, i] * spline
 
 
@@ -120,13 +108,12 @@ def _gate(logits: np.ndarray, gate_scale: float, n_features: int) -> np.ndarray:
 
 
 @_inline
-def _work(b1: np.ndarray, b2: np.ndarray, poly1: np.ndarray, poly2: np.ndarray) -> tuple:
-    """Per-call scratch: x, basis weights, phi1 [H, F], hidden [H], phi2 [1+A, H], q [A], R_k/a_k [A, H], r [A, F]."""
+def _work(b1: np.ndarray, b2: np.ndarray) -> tuple:
+    """Per-call scratch: x [F], phi1 [H, F], hidden [H], phi2 [1+A, H], q [A], R_k/a_k [A, H], r [A, F]."""
     n_hidden, n_features = b1.shape
     n_actions = b2.shape[0] - 1
-    return (np.empty(n_features), np.empty(max(poly1.shape[0], poly2.shape[0])), np.empty((n_hidden, n_features)),
-            np.empty(n_hidden), np.empty(b2.shape), np.empty(n_actions), np.empty((n_actions, n_hidden)),
-            np.empty((n_actions, n_features)))  # fmt: skip
+    return (np.empty(n_features), np.empty((n_hidden, n_features)), np.empty(n_hidden), np.empty(b2.shape),
+            np.empty(n_actions), np.empty((n_actions, n_hidden)), np.empty((n_actions, n_features)))
 
 
 @_inline
@@ -134,14 +121,14 @@ def _forward(s: np.ndarray, gate: np.ndarray, b1: np.ndarray, c1: np.ndarray, s1
              g1: np.ndarray, b2: np.ndarray, c2: np.ndarray, s2: np.ndarray, p2: np.ndarray, g2: np.ndarray,
              work: tuple) -> None:  # fmt: skip
     """gate → shared KAN → heads (row 0 V, rows 1… A) → Q = V + A − mean(A), keeping phi for LRP."""
-    x, weights, phi1, hidden, phi2, q = work[0], work[1], work[2], work[3], work[4], work[5]
+    x, phi1, hidden, phi2, q = work[0], work[1], work[2], work[3], work[4]
     n_hidden, n_features = phi1.shape
     for i in range(n_features):
         x[i] = s[i] * gate[i]
-    _layer(x, b1, c1, s1, p1, g1, weights, phi1)
+    _layer(x, b1, c1, s1, p1, g1, phi1)
     for k in range(n_hidden):
         hidden[k] = phi1[k].sum()
-    _layer(hidden, b2, c2, s2, p2, g2, weights, phi2)
+    _layer(hidden, b2, c2, s2, p2, g2, phi2)
     value = phi2[0].sum()
     mean = 0.0
     for a in range(q.size):
@@ -156,7 +143,7 @@ def _forward(s: np.ndarray, gate: np.ndarray, b1: np.ndarray, c1: np.ndarray, s1
 def _relevance(eps: float, work: tuple) -> None:
     """LRP-KAN (eq. 12–13, ``attribution.lrp_from_trace``) into work's r [A, F]: hidden node k's relevance
     for Q_a is phi^V_k + phi^A_ak − mean_j phi^A_jk, handed back to input i as phi_ki / (h_k + ε·sign)."""
-    phi1, hidden, phi2, ratio, r = work[2], work[3], work[4], work[6], work[7]
+    phi1, hidden, phi2, ratio, r = work[1], work[2], work[3], work[5], work[6]
     n_hidden, n_features = phi1.shape
     n_actions = r.shape[0]
     for k in range(n_hidden):
@@ -222,10 +209,10 @@ def q_kernel(states: np.ndarray, logits: np.ndarray, gate_scale: float, b1: np.n
              s1: np.ndarray, p1: np.ndarray, g1: np.ndarray, b2: np.ndarray, c2: np.ndarray, s2: np.ndarray,
              p2: np.ndarray, g2: np.ndarray, q_out: np.ndarray) -> None:  # fmt: skip
     """Q ``[B, A]`` alone (the early maneuver on a greedy step)."""
-    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2, p1, p2)
+    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
     for b in range(states.shape[0]):
         _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
-        q_out[b] = work[5]
+        q_out[b] = work[4]
 
 
 @_compiled(_M, *_MODEL, float64, _M, _T)
@@ -234,12 +221,12 @@ def attribute_kernel(states: np.ndarray, logits: np.ndarray, gate_scale: float, 
                      p2: np.ndarray, g2: np.ndarray, eps: float, q_out: np.ndarray,
                      r_out: np.ndarray) -> None:  # fmt: skip
     """Q ``[B, A]`` and LRP-KAN relevance ``[B, A, F]`` of every state (batch mode: a recorded run)."""
-    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2, p1, p2)
+    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
     for b in range(states.shape[0]):
         _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
         _relevance(eps, work)
-        q_out[b] = work[5]
-        r_out[b] = work[7]
+        q_out[b] = work[4]
+        r_out[b] = work[6]
 
 
 @_compiled(_M, _M, _V, int64, int64, *_MODEL, float64, _M, _T, _T, _M)
@@ -249,18 +236,18 @@ def decision_kernel(states: np.ndarray, noise: np.ndarray, sigma: np.ndarray, me
                     g2: np.ndarray, eps: float, q_out: np.ndarray, r_out: np.ndarray, rt_out: np.ndarray,
                     d_out: np.ndarray) -> None:  # fmt: skip
     """Everything of one decision per state: Q and r at s, s̃ = clip(s + noise·σ, −1, 1), r at s̃, D_a."""
-    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2, p1, p2)
+    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
     s_tilde = np.empty(states.shape[1], np.float32)
     for b in range(states.shape[0]):
         _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
         _relevance(eps, work)
-        q_out[b] = work[5]
-        r_out[b] = work[7]
+        q_out[b] = work[4]
+        r_out[b] = work[6]
         for i in range(s_tilde.size):  # float32 throughout, as exploration.perturb
             s_tilde[i] = min(max(states[b, i] + noise[b, i] * sigma[i], np.float32(-1.0)), np.float32(1.0))
         _forward(s_tilde, gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
         _relevance(eps, work)
-        rt_out[b] = work[7]
+        rt_out[b] = work[6]
         for a in range(q_out.shape[1]):
             d_out[b, a] = _change(r_out[b, a], rt_out[b, a], metric, k)
 
@@ -285,6 +272,8 @@ class FusedPAEKAN:
     def __init__(self, model: PAEKAN, eps: float = EPSILON) -> None:
         if any(p.dtype != torch.float32 or not p.is_contiguous() for p in model.parameters()):
             raise TypeError("the fused kernel is compiled for contiguous float32 parameters")
+        if model.shared.spline_order != 3 or model.heads.spline_order != 3:
+            raise TypeError("the fused kernel evaluates cubic B-splines only (as KANLayer.basis does)")
         self.model, self.eps = model, float(eps)
         logits = model.gate.logits.detach().numpy() if model.gate is not None else np.empty(0, np.float32)
         gate_scale = float(model.gate.scale) if model.gate is not None else 1.0

@@ -64,7 +64,11 @@ def fresh_engine_choice():
     inference.fused_engine_class.cache_clear()
 
 
-@pytest.mark.parametrize("model", [PAEKAN(36, 3), PAEKAN(42, 5, gate=False)], ids=["paekan", "kan-idrl"])
+@pytest.mark.parametrize(
+    "model",
+    [PAEKAN(36, 3), PAEKAN(42, 5, gate=False), PAEKAN(20, 4, hidden=8, grid_size=7)],
+    ids=["paekan", "kan-idrl", "wider-finer"],
+)
 def test_kernel_equals_the_numpy_reference(model):
     model = trained_like(model, 0)
     fused, reference = kernel.FusedPAEKAN(model), NumpyPAEKAN(model)
@@ -209,11 +213,15 @@ def test_missing_numba_falls_back_to_the_numpy_path(monkeypatch, caplog):
     assert decision.relevance.shape == (3, 36)
 
 
-def test_float64_model_runs_on_the_numpy_path(caplog):
-    model = PAEKAN(36, 3).double()
+@pytest.mark.parametrize(
+    ("model", "reason"),
+    [(PAEKAN(36, 3).double(), "float32"), (PAEKAN(36, 3, spline_order=2), "cubic")],
+    ids=["float64", "quadratic-splines"],
+)
+def test_models_the_kernel_is_not_built_for_run_on_the_numpy_path(caplog, model, reason):
     with caplog.at_level(logging.WARNING, logger="agrl_ros.inference"):
         engine = make_engine(model)
-    assert type(engine) is NumpyPAEKAN and "float32" in caplog.text
+    assert type(engine) is NumpyPAEKAN and reason in caplog.text
 
 
 def test_cache_falls_back_to_a_temporary_directory_when_nothing_else_is_writable(monkeypatch):
