@@ -7,7 +7,7 @@ rate, the average speed and the safety, comfort and merge-speed costs; ``summari
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any
 
 import numpy as np
@@ -18,34 +18,58 @@ TEST_SEED_BASE = 900_000_000
 METRIC_KEYS = ("return", "success", "collision", "avg_speed", "safety_cost", "comfort_cost", "merge_cost", "steps")
 
 
+def held_out_seed(seed: int, episode: int) -> int:
+    """Reset seed of test episode ``episode`` of evaluation seed ``seed``: never a training episode's seed."""
+    return TEST_SEED_BASE + seed * 10_007 + episode
+
+
+def greedy_policy(model: nn.Module) -> Callable[[np.ndarray], int]:
+    """argmax_a Q(s, a) of a torch Q-network, one observation at a time."""
+    model.eval()
+
+    def act(obs: np.ndarray) -> int:
+        with torch.inference_mode():
+            return int(model(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)).argmax())
+
+    return act
+
+
 def run_episodes(
-    model: nn.Module,
+    policy: nn.Module | Callable[[np.ndarray], int] | str,
     scenario: str,
     episodes: int,
     seed: int = 0,
     env_config: dict[str, Any] | None = None,
     progress: bool = False,
 ) -> list[dict[str, Any]]:
-    """``episodes`` greedy episodes; one metrics row each (sim_bridge.metrics.EpisodeMetrics)."""
+    """``episodes`` test episodes; one metrics row each (sim_bridge.metrics.EpisodeMetrics).
+
+    ``policy``: a Q-network (greedy), a callable obs → action, or a reference policy's name
+    (``sim_bridge.reference``: keep, random, expert).
+    """
     from agrl_ros.training import make_env
     from sim_bridge.metrics import EpisodeMetrics
+    from sim_bridge.reference import make_policy
 
     env = make_env(scenario, env_config)
+    if isinstance(policy, str):
+        act = make_policy(policy, env, seed)
+    elif isinstance(policy, nn.Module):
+        act = greedy_policy(policy)
+    else:
+        act = policy
     rows = []
     iterator = range(episodes)
     if progress:
         from tqdm import tqdm
 
         iterator = tqdm(iterator, desc=f"eval {scenario}", unit="ep")
-    model.eval()
     try:
         for episode in iterator:
-            obs, _ = env.reset(seed=TEST_SEED_BASE + seed * 10_007 + episode)
+            obs, _ = env.reset(seed=held_out_seed(seed, episode))
             metrics = EpisodeMetrics()
             while True:
-                with torch.inference_mode():
-                    action = int(model(torch.as_tensor(obs, dtype=torch.float32).unsqueeze(0)).argmax())
-                obs, reward, terminated, truncated, info = env.step(action)
+                obs, reward, terminated, truncated, info = env.step(act(obs))
                 metrics.add(reward, info)
                 if terminated or truncated:
                     break
@@ -76,4 +100,12 @@ def evaluate_checkpoint(path, episodes: int, seed: int = 0, env_config: dict[str
     ckpt = load_checkpoint(path)
     rows = run_episodes(ckpt.model, ckpt.scenario, episodes, seed, env_config, progress)
     return {"checkpoint": str(path), "scenario": ckpt.scenario, "method": ckpt.method, "episodes": episodes,
+            "env_config": env_config or {}, "metrics": summarise(rows), "per_episode": rows}  # fmt: skip
+
+
+def evaluate_reference(policy: str, scenario: str, episodes: int, seed: int = 0,
+                       env_config: dict[str, Any] | None = None, progress: bool = False) -> dict[str, Any]:  # fmt: skip
+    """A reference policy (keep, random, expert) on the same held-out episodes, in ``evaluate_checkpoint``'s format."""
+    rows = run_episodes(policy, scenario, episodes, seed, env_config, progress)
+    return {"policy": policy, "scenario": scenario, "method": policy, "episodes": episodes, "seed": seed,
             "env_config": env_config or {}, "metrics": summarise(rows), "per_episode": rows}  # fmt: skip

@@ -1,6 +1,6 @@
 """The AGRL driving scenarios (paper §4) as Gymnasium environments on highway-env 1.12.
 
-``import sim_bridge`` registers ``agrl/LaneChange-v0``, ``agrl/Yielding-v0`` and ``agrl/Merging-v0``. Observation
+``import sim_bridge`` registers ``agrl/LaneChange-v1``, ``agrl/Yielding-v1`` and ``agrl/Merging-v1``. Observation
 layout, action indices and step info follow docs/CONVENTIONS.md; docs/scenarios.md documents the config.
 """
 
@@ -15,11 +15,13 @@ from sim_bridge.observation import FEATURES, SLOTS, feature_names
 
 FEATURES_PER_VEHICLE = FEATURES
 SAFE_ACTION = 1  # lane keep
-SCENARIOS = {"lane-change": "agrl/LaneChange-v0", "yielding": "agrl/Yielding-v0", "merging": "agrl/Merging-v0"}
+# v1 (the calibrated scenarios of docs/scenarios.md: lanes that differ in speed, fixed-length episodes, new reward
+# weights) replaced v0; v0 ids are no longer registered, so gymnasium refuses them with "deprecated, use -v1".
+SCENARIOS = {"lane-change": "agrl/LaneChange-v1", "yielding": "agrl/Yielding-v1", "merging": "agrl/Merging-v1"}
 _ENTRY_POINTS = {
-    "agrl/LaneChange-v0": "sim_bridge.scenarios:LaneChangeEnv",
-    "agrl/Yielding-v0": "sim_bridge.scenarios:YieldingEnv",
-    "agrl/Merging-v0": "sim_bridge.scenarios:MergingEnv",
+    "agrl/LaneChange-v1": "sim_bridge.scenarios:LaneChangeEnv",
+    "agrl/Yielding-v1": "sim_bridge.scenarios:YieldingEnv",
+    "agrl/Merging-v1": "sim_bridge.scenarios:MergingEnv",
 }
 
 for _id, _entry in _ENTRY_POINTS.items():

@@ -110,9 +110,9 @@ class AgrlEnv(AbstractEnv):
         """Checked after every sub-step: a task failure other than a crash (merging: lane ran out)."""
         return False
 
-    def _success(self) -> bool:
-        """Checked after every decision: the task is complete (yielding, merging)."""
-        return False
+    def _goal_reached(self) -> bool:
+        """Checked at the time limit: the task is done (lane change: surviving; merge scenarios: past the area)."""
+        return True
 
     def _merging_speed(self) -> float | None:
         """Speed of the vehicle merging from the ramp, for eq. 32 (yielding only)."""
@@ -161,8 +161,9 @@ class AgrlEnv(AbstractEnv):
         perceived = self._observe()
 
         crashed = bool(ego.crashed)
-        success = not crashed and not self._failed and self._success()
-        terminated = crashed or self._failed or success
+        # Every episode lasts ``duration`` decisions unless it crashes or fails first: returns then measure how
+        # fast and safely the ego drove for a fixed time, not how soon it reached a line (see docs/scenarios.md).
+        terminated = crashed or self._failed
         truncated = not terminated and self.time >= cfg["duration"]
         acc = float(np.mean(abs_acc))
         # A failed task (merging: the acceleration lane ran out) is charged like a crash. The paper defines no
@@ -178,13 +179,9 @@ class AgrlEnv(AbstractEnv):
             "time": float(self.time),
         }
         if terminated or truncated:
-            # Lane change has no goal but survival: reaching the time limit uncrashed is the success.
-            info["success"] = bool(success or (truncated and self._survival_is_success()))
+            info["success"] = bool(truncated and self._goal_reached())
             info["failure"] = bool(self._failed)
         return perceived.obs, float(reward), bool(terminated), bool(truncated), info
-
-    def _survival_is_success(self) -> bool:
-        return False
 
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:

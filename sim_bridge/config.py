@@ -26,8 +26,9 @@ OBSERVATION: dict[str, float] = {
 }
 
 # Reward weights of eq. 27-32 (lane-change values; the merge scenarios override a few below). One step's speed
-# term is in [0, alpha1]; alpha1 is sized so that a good episode returns about the paper's converged return
-# (Table 3's R_th is ~90 % of it: 24 / 9.0 / 7.5). See docs/scenarios.md.
+# term is in [0, alpha1]; alpha1 is sized to each scenario's episode length so that a competent driver (the
+# rule-based expert of sim_bridge.reference) returns a little above Table 3's R_th (24 / 9.0 / 7.5, ~90 % of the
+# paper's converged return) and lane keeping well below it. See docs/scenarios.md.
 REWARD: dict[str, float] = {
     "alpha1": 0.15,  # speed reward weight (eq. 28): 200 steps -> at most 30
     "alpha2": 0.01,  # |acceleration| weight [per m/s2] (eq. 29)
@@ -35,8 +36,8 @@ REWARD: dict[str, float] = {
     "alpha4": 1.0,  # collision penalty (eq. 31 uses 1), also charged on task failure
     "alpha5": 0.2,  # safe-distance weight (eq. 30)
     "alpha6": 0.1,  # merge-speed weight (eq. 32), yielding only
-    "v_min": 10.0,  # [m/s] desired speed interval of eq. 28; IDM traffic at 30 m spacing settles near 17 m/s
-    "v_max": 20.0,
+    "v_min": 15.0,  # [m/s] desired speed interval of eq. 28: the slowest lane's speed ...
+    "v_max": 27.0,  # ... to what IDM reaches in the fastest lane
 }
 
 _COMMON: dict[str, Any] = {
@@ -44,7 +45,9 @@ _COMMON: dict[str, Any] = {
     "policy_frequency": 1,  # [Hz] one decision per second (paper §4.1)
     "road_engine": "fast",   # "stock" highway-env Road, or "fast" sim_bridge.fast_road.FastRoad
     "neighbour_vehicles_connected_lanes": True,  # see across segment joints, or IDM cars rear-end at joints
-    "traffic_speed": [20.0, 25.0],  # [m/s] initial and desired speed of other vehicles
+    "traffic_speed": [20.0, 25.0],  # [m/s] initial and desired speed of other vehicles when lane_speeds is None
+    "lane_speeds": None,  # [[lo, hi] m/s per main lane, left to right]: each lane's band of desired speeds
+    "traffic_politeness": 0.5,  # MOBIL politeness p of the traffic (highway-env 0): slow cars stay out of fast lanes
     "spacing_min": 15.0,  # [m] smallest initial gap (centre to centre) between two vehicles in a lane
     "traffic_window": [110.0, 160.0],  # [m] traffic is kept only this far behind/ahead of the ego
     "vehicles_count": 60,  # upper bound of other vehicles alive at once
@@ -68,9 +71,11 @@ _COMMON: dict[str, Any] = {
 SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
     "lane-change": {
         "lanes_count": 4,
-        "duration": 200,  # [s] = 200 decisions
-        "spacing_mean": 30.0,  # [m] paper: initial spacing 30 m (~133 veh/km on 4 lanes)
-        "spacing_min": 25.0,  # about 30 m: jitter only
+        "duration": 200,  # [s] = 200 decisions (paper §4.1)
+        # Lanes differ in speed, so that choosing a lane pays; IDM with these gaps settles 3-5 m/s below the band.
+        "lane_speeds": [[30.0, 34.0], [25.0, 29.0], [20.0, 24.0], [15.0, 19.0]],
+        "spacing_mean": 60.0,  # [m] per lane; the paper's 30 m spacing would hold IDM traffic under 18 m/s
+        "spacing_min": 40.0,
         "ego_longitudinal": "idm",  # 3 lateral actions, IDM follows traffic
         "ego_speed": 25.0,
         "ego_target_speed": 30.0,
@@ -81,17 +86,18 @@ SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
         "ramp_length": 80.0,
         "merge_length": 80.0,  # acceleration lane
         "after_length": 150.0,
-        "duration": 40,  # [s] the ego passes the merge area in ~15 s
-        "spacing_mean": 40.0,
+        "duration": 80,  # [s] fixed (see docs/scenarios.md); the ego passes the merge area in ~15 s
+        "lane_speeds": [[30.0, 34.0], [24.0, 28.0]],
+        "spacing_mean": 80.0,  # [m] per lane: the paper's 40 m between consecutive vehicles on 2 lanes
+        "spacing_min": 40.0,
         "ego_longitudinal": "idm",
         "ego_speed": 25.0,
         "ego_target_speed": 25.0,
         "ramp_speed": [18.0, 22.0],  # [m/s] initial speed of the ramp vehicle
         "ramp_target_speed": 30.0,
-        "ramp_max_braking_imposed": 4.0,  # [m/s2] MOBIL safety of the ramp vehicle (stock 2): it merges boldly
+        "ramp_max_braking_imposed": 4.0,  # [m/s2] gap acceptance of the ramp vehicle (stock MOBIL 2): it merges boldly
         "conflict_offset": [-20.0, 20.0],  # [m] ego start relative to where it meets the ramp vehicle
-        # ~20 decisions per episode: 0.6 * 20 = 12 at most (paper R_th 9.0)
-        "reward": {"alpha1": 0.6, "alpha5": 0.5, "alpha6": 0.3, "v_max": 25.0},
+        "reward": {"alpha1": 0.3, "alpha5": 0.5, "alpha6": 0.3, "v_min": 15.0, "v_max": 30.0},
     },
     "merging": {
         "lanes_count": 2,
@@ -99,13 +105,14 @@ SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
         "ramp_length": 80.0,
         "merge_length": 150.0,
         "after_length": 150.0,
-        "duration": 40,
-        "spacing_mean": 25.0,
+        "duration": 50,  # [s] fixed (see docs/scenarios.md); a good merge is done in ~10 s
+        "lane_speeds": [[30.0, 34.0], [24.0, 28.0]],
+        "spacing_mean": 50.0,  # [m] per lane: the paper's 25 m between consecutive vehicles on 2 lanes
+        "spacing_min": 30.0,
         "ego_longitudinal": "idm",
         "ego_speed": 20.0,
         "ego_target_speed": 20.0,
-        # ~25 decisions per successful episode: 0.4 * 25 = 10 at most (paper R_th 7.5)
-        "reward": {"alpha1": 0.4, "alpha5": 0.4, "v_max": 25.0},
+        "reward": {"alpha1": 0.5, "alpha5": 0.4, "v_min": 15.0, "v_max": 30.0},
     },
 }
 

@@ -115,3 +115,17 @@ def observe(
 
     obs = np.clip(out.reshape(-1), -1.0, 1.0).astype(np.float32)
     return Perceived(obs=obs, slots=slots)
+
+
+def decode(obs: np.ndarray, cfg: dict[str, Any]) -> np.ndarray:
+    """The inverse of ``observe``'s scaling: ``[slot, feature]`` in metres, m/s and m/s² (clipped values stay clipped).
+
+    Row 0 is the ego (x, y = distances to the left and right boundary, vx, vy its own velocity), the other rows
+    are relative to the ego, with presence 0 rows all zero. For policies that read only the observation.
+    """
+    rows = np.asarray(obs, dtype=np.float64).reshape(-1, len(FEATURES))
+    scale = np.array([1.0, cfg["x_range"], cfg["y_range"], cfg["speed_range"], cfg["vy_range"], cfg["acc_range"]])
+    out = rows * scale
+    out[0, 1:] = rows[0, 1:] * (cfg["boundary_range"], cfg["boundary_range"], cfg["ego_speed_range"],
+                                cfg["vy_range"], cfg["acc_range"])
+    return out

@@ -14,7 +14,7 @@ from highway_env.road.lane import AbstractLane, LineType, SineLane, StraightLane
 from highway_env.road.road import LaneIndex, RoadNetwork
 
 WIDTH = StraightLane.DEFAULT_WIDTH  # 4 m
-SPEED_LIMIT = 30.0  # [m/s] every lane; StraightLane's default of 20 would cap IDM target speeds
+SPEED_LIMIT = 40.0  # [m/s] every lane (highway-env MAX_SPEED): IDM caps target speeds at the lane's limit
 RAMP_AMPLITUDE = 3.25  # [m] the sine ramp rises 2 * amplitude, as in highway-env's merge-v0
 
 C, S, N = LineType.CONTINUOUS_LINE, LineType.STRIPED, LineType.NONE
@@ -56,7 +56,7 @@ def highway(lanes: int, length: float = 10_000.0) -> Layout:
                   columns={("0", "1", i): i for i in range(lanes)}, segments=[(0.0, ("0", "1"))])
 
 
-TAIL = 200.0  # [m] of road past the success line, so traffic ahead of the ego never reaches a road end
+TAIL = 1500.0  # [m] of road past the success line: episodes run for a fixed time, at up to 40 m/s
 
 
 def merge(lanes: int, before: float, ramp: float, merge_length: float, after: float) -> Layout:

@@ -12,7 +12,7 @@ RAMP = ("k", "b", 0)
 
 
 class LaneChangeEnv(AgrlEnv):
-    """Four-lane highway, IDM/MOBIL traffic ~30 m apart; the ego (IDM speed) only chooses lanes, 200 s."""
+    """Four-lane highway whose lanes differ in speed; the ego (IDM speed) only chooses lanes, 200 s."""
 
     scenario = "lane-change"
     n_actions = 3
@@ -25,9 +25,6 @@ class LaneChangeEnv(AgrlEnv):
         ego = self._make_ego(np.array([cfg["traffic_window"][0] + 50.0, lane * WIDTH]), float(cfg["ego_speed"]))
         self.traffic.populate(ego, lane)
 
-    def _survival_is_success(self) -> bool:
-        return True
-
 
 class _MergeAreaEnv(AgrlEnv):
     def _build(self) -> None:
@@ -35,7 +32,7 @@ class _MergeAreaEnv(AgrlEnv):
         self._build_road(merge(int(cfg["lanes_count"]), float(cfg["before_length"]), float(cfg["ramp_length"]),
                                float(cfg["merge_length"]), float(cfg["after_length"])))
 
-    def _success(self) -> bool:
+    def _goal_reached(self) -> bool:
         return bool(self.vehicle.position[0] >= self.layout.success_x and self._merged())
 
     def _merged(self) -> bool:
@@ -43,7 +40,7 @@ class _MergeAreaEnv(AgrlEnv):
 
 
 class YieldingEnv(_MergeAreaEnv):
-    """The ego drives on the main road toward a ramp vehicle that merges blind; success past the merge area."""
+    """The ego drives on the main road toward a ramp vehicle that merges blind; success: past the merge area."""
 
     scenario = "yielding"
     with_ramp = True
@@ -69,7 +66,7 @@ class YieldingEnv(_MergeAreaEnv):
         self.road.vehicles.append(ramp)
         self.traffic.populate(ego, lane)
 
-    def _success(self) -> bool:
+    def _goal_reached(self) -> bool:
         return bool(self.vehicle.position[0] >= self.layout.success_x)
 
     def _merging_speed(self) -> float | None:

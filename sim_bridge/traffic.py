@@ -3,7 +3,8 @@
 Cost grows with the number of vehicles (highway-env checks them in pairs), so only the window that can ever
 be perceived is simulated: vehicles that drop out of it are removed, and each lane is refilled at its ends
 with the same gap distribution it started with. The window reaches past the perception range, so vehicles
-never appear or vanish inside it.
+never appear or vanish inside it. Each lane may have its own band of desired speeds (``lane_speeds``), so that
+lanes differ in speed and choosing a lane matters.
 """
 
 from __future__ import annotations
@@ -23,9 +24,15 @@ class Traffic:
         self.road, self.layout, self.rng = road, layout, rng
         self.behind, self.ahead = config["traffic_window"]
         self.mean, self.min_gap = float(config["spacing_mean"]), float(config["spacing_min"])
-        self.speeds = config["traffic_speed"]
+        # Desired-speed band per main lane (left to right); without one every lane draws from traffic_speed.
+        bands = config.get("lane_speeds")
+        default = [tuple(config["traffic_speed"])] * layout.lanes_count
+        self.bands = default if bands is None else [tuple(b) for b in bands]
+        if len(self.bands) != layout.lanes_count:
+            raise ValueError(f"lane_speeds has {len(self.bands)} bands for {layout.lanes_count} lanes")
         self.max_count = int(config["vehicles_count"])
         self.collisions = bool(config["traffic_collisions"])
+        self.politeness = float(config.get("traffic_politeness", 0.0))  # MOBIL p; highway-env's default is 0
         self.vehicle_class = traffic_vehicle_class(config.get("road_engine", "stock"))  # IDM/MOBIL, same results
         self.vehicles: list[Vehicle] = []  # the ones this manager owns (never the ego or the ramp vehicle)
 
@@ -40,12 +47,14 @@ class Traffic:
     def spawn(self, lane: int, x: float, speed: float | None = None) -> Vehicle | None:
         if len(self.vehicles) >= self.max_count:
             return None
-        lo, hi = self.speeds
+        lo, hi = self.bands[lane]
         target = float(self.rng.uniform(lo, hi))
         # Main lanes are straight along +x at y = lane * WIDTH (roads.py), so this is on the lane centre.
         v = self.vehicle_class(self.road, np.array([x, lane * WIDTH]), speed=target if speed is None else speed,
                               target_speed=target)
         v.check_collisions = self.collisions
+        if self.politeness:
+            v.POLITENESS = self.politeness
         self.road.vehicles.append(v)
         self.vehicles.append(v)
         return v

@@ -7,6 +7,7 @@ from highway_env.road.road import LaneIndex, Road
 from highway_env.utils import Vector
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
+from highway_env.vehicle.objects import RoadObject
 
 LANE_LEFT, LANE_KEEP, LANE_RIGHT, ACCELERATE, DECELERATE = range(5)
 
@@ -87,12 +88,19 @@ class EgoVehicle(IDMVehicle):
 
 
 class RampVehicle(IDMVehicle):
-    """IDM/MOBIL vehicle that cannot see main-road traffic while on the ramp (paper §4.1, the brown area).
+    """The vehicle that merges from the ramp: blind on the ramp (paper §4.1, the brown area), then gap acceptance.
 
-    On a ``blind_roads`` road it follows only entities on ``visible_lanes`` (the ramp and the acceleration
-    lane); once on the acceleration lane it is a stock IDM/MOBIL vehicle and may merge into a gap it has had
-    little time to judge.
+    - On a ``blind_roads`` road it follows only entities on ``visible_lanes`` (the ramp and the acceleration lane).
+    - On the acceleration lane it sees the main road and merges into the first gap that costs neither it nor its
+      new follower more than ``LANE_CHANGE_MAX_BRAKING_IMPOSED`` of braking: a merging driver takes any safe
+      gap, it needs no speed advantage (stock MOBIL asks for one, so a ramp vehicle would rather wait at the
+      lane end forever). A gap it had no time to judge from the ramp may be a tight one.
+    - It brakes for the end of the acceleration lane only once that end is within its stopping distance, as a
+      driver who accelerates to merge does, and it never rolls backwards while it waits there.
+    After merging it is a stock IDM/MOBIL vehicle.
     """
+
+    END_MARGIN = 5.0  # [m] beyond the comfortable stopping distance at which the lane end starts to matter
 
     def __init__(
         self,
@@ -112,25 +120,60 @@ class RampVehicle(IDMVehicle):
     def blind(self) -> bool:
         return self.lane_index[:2] in self.blind_roads
 
-    def visible_leader(self) -> Vehicle | None:
-        """Nearest entity ahead on the ramp or acceleration lane (one pass over the road: one such vehicle)."""
+    @property
+    def merging(self) -> bool:
+        """On the ramp or the acceleration lane."""
+        return self.lane_index in self.visible_lanes
+
+    def visible_leader(self) -> RoadObject | None:
+        """Nearest entity ahead on the ramp or acceleration lane; the lane end only within stopping distance."""
+        stopping = self.speed**2 / (2 * -self.COMFORT_ACC_MIN) + self.END_MARGIN
         best, best_dx = None, np.inf
         for other in self.road.vehicles + self.road.objects:
             if other is self or other.lane_index not in self.visible_lanes:
                 continue
             dx = other.position[0] - self.position[0]
-            if 0.0 <= dx < best_dx:
+            if 0.0 <= dx < best_dx and (isinstance(other, Vehicle) or dx <= stopping):
                 best, best_dx = other, dx
         return best
 
+    def gap_acceptable(self, lane_index: LaneIndex) -> bool:
+        """Merging into ``lane_index`` brakes neither this vehicle nor its new follower beyond the bound."""
+        bound = -self.LANE_CHANGE_MAX_BRAKING_IMPOSED
+        leader, follower = self.road.neighbour_vehicles(self, lane_index)
+        if follower is not None and self.acceleration(ego_vehicle=follower, front_vehicle=self) < bound:
+            return False
+        return self.acceleration(ego_vehicle=self, front_vehicle=leader) >= bound
+
+    def merge_policy(self) -> None:
+        """From the acceleration lane, at every sub-step: take the main lane to the left if the gap is safe."""
+        if self.blind or self.lane_index != self.target_lane_index:
+            return
+        _from, _to, _id = self.lane_index
+        target = (_from, _to, _id - 1)
+        lanes = self.road.network.graph[_from][_to]
+        if 0 <= target[2] < len(lanes) and lanes[target[2]].is_reachable_from(self.position) \
+                and self.gap_acceptable(target):
+            self.target_lane_index = target
+
+    def step(self, dt: float) -> None:
+        # IDM brakes a standing vehicle further when its gap is short of the desired one; a driver waiting at the
+        # end of the acceleration lane stands still instead of rolling backwards.
+        self.action["acceleration"] = max(self.action["acceleration"], -self.speed / dt)
+        super().step(dt)
+
     def act(self, action: dict | str | None = None) -> None:
-        if not self.blind:
+        if not self.merging:
             super().act()
             return
         if self.crashed:
             return
         self.follow_road()
+        self.merge_policy()
         steering = float(np.clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
                                  self.MAX_STEERING_ANGLE))
         acc = self.acceleration(ego_vehicle=self, front_vehicle=self.visible_leader())
+        if self.target_lane_index != self.lane_index:  # merging: mind the new leader too
+            leader, _ = self.road.neighbour_vehicles(self, self.target_lane_index)
+            acc = min(acc, self.acceleration(ego_vehicle=self, front_vehicle=leader))
         Vehicle.act(self, {"steering": steering, "acceleration": float(np.clip(acc, -self.ACC_MAX, self.ACC_MAX))})

@@ -183,7 +183,7 @@ def test_crash_terminates_without_success() -> None:
     assert info["collision_cost"] == pytest.approx(1.0) and reward < 0
 
 
-def test_merging_fails_when_it_never_merges_and_yielding_succeeds_past_the_merge_area() -> None:
+def test_merging_fails_when_it_never_merges_and_merge_scenarios_succeed_at_the_time_limit() -> None:
     env = sim_bridge.make("merging")
     env.reset(seed=0)
     empty(env)
@@ -197,22 +197,34 @@ def test_merging_fails_when_it_never_merges_and_yielding_succeeds_past_the_merge
     env = sim_bridge.make("merging")
     env.reset(seed=0)
     base = empty(env)
-    for _ in range(40):  # lane left as soon as the acceleration lane allows it
+    steps = 0
+    while True:  # lane left as soon as the acceleration lane allows it
         _, _, terminated, truncated, info = env.step(0)
+        steps += 1
         if terminated or truncated:
             break
-    assert terminated and info["success"], info
-    assert base.vehicle.position[0] >= base.layout.success_x
+    # Fixed-length episodes: success is judged at the time limit (merged, and past the merge area by then).
+    assert truncated and not terminated and info["success"], info
+    assert steps == base.config["duration"] and base.vehicle.position[0] >= base.layout.success_x
 
     env = sim_bridge.make("yielding")
     env.reset(seed=0)
     base = empty(env)
     base.ramp_vehicle.position[1] += 100.0  # out of the way
-    for _ in range(40):
+    steps = 0
+    while True:
         _, _, terminated, truncated, info = env.step(sim_bridge.SAFE_ACTION)
+        steps += 1
         if terminated or truncated:
             break
-    assert terminated and not truncated and info["success"]
+    assert truncated and not terminated and info["success"] and steps == base.config["duration"]
+
+    env = sim_bridge.make("yielding", duration=5)  # too short to get past the merge area: no success
+    env.reset(seed=0)
+    empty(env).ramp_vehicle.position[1] += 100.0
+    for _ in range(5):
+        _, _, terminated, truncated, info = env.step(sim_bridge.SAFE_ACTION)
+    assert truncated and not info["success"] and not info["collision"]
 
 
 @pytest.mark.parametrize("name", NAMES)
@@ -237,7 +249,8 @@ def test_same_seed_same_episode(name: str) -> None:
 
 
 def test_config_routes() -> None:
-    env = gym.make("agrl/LaneChange-v0", config={"lanes_count": 3, "reward": {"alpha1": 0.3}})
+    bands = [[28.0, 30.0], [22.0, 24.0], [16.0, 18.0]]
+    env = gym.make("agrl/LaneChange-v1", config={"lanes_count": 3, "lane_speeds": bands, "reward": {"alpha1": 0.3}})
     cfg = env.unwrapped.config
     assert cfg["lanes_count"] == 3 and cfg["reward"]["alpha1"] == 0.3 and cfg["reward"]["alpha5"] == 0.2
     stock = sim_bridge.make("lane-change", road_engine="stock")

@@ -36,7 +36,7 @@ def test_speed_comfort_collision_merge_terms() -> None:
     assert collision_cost(True) == 1.0 and collision_cost(False) == 0.0
     assert merge_speed_cost(15.0, 25.0, 0.3) == pytest.approx(0.12)
     assert merge_speed_cost(None, 25.0, 0.3) == 0.0
-    weights = sim_bridge.make("lane-change").unwrapped.config["reward"]
+    weights = {**sim_bridge.make("lane-change").unwrapped.config["reward"], "v_min": 10.0, "v_max": 20.0}
     reward, terms = step_reward(weights, 15.0, -3.0, True, 7.0, True, None)
     assert reward == pytest.approx(0.075 - 0.08 - 0.12 - 1.0)
     assert terms["safety_cost"] == pytest.approx(0.12)
@@ -68,7 +68,8 @@ def test_yielding_merge_cost_follows_the_ramp_vehicle() -> None:
     env.reset(seed=0)
     _, _, _, _, info = env.step(sim_bridge.SAFE_ACTION)
     ramp = env.unwrapped.ramp_vehicle
-    assert info["merge_cost"] == pytest.approx(merge_speed_cost(ramp.speed, 25.0, 0.3))
+    weights = env.unwrapped.config["reward"]
+    assert info["merge_cost"] == pytest.approx(merge_speed_cost(ramp.speed, weights["v_max"], weights["alpha6"]))
 
 
 def test_episode_metrics() -> None:

@@ -1,16 +1,23 @@
 """Greedy test episodes of a policy and the paper's test metrics (Tables 8-10).
 
-The checkpoint defaults to the shipped lane-change policy. ``--json`` prints one JSON object as the last line.
+The checkpoint defaults to the shipped lane-change policy; ``--policy keep|random|expert --scenario S`` runs a
+reference policy (sim_bridge.reference) instead, with the same metrics. ``--json`` prints one JSON object as the
+last line.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import sys
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="policy checkpoint (default: the shipped policy)")
+    parser.add_argument("--policy", choices=("keep", "random", "expert"), default=None,
+                        help="a reference policy instead of a checkpoint (needs --scenario)")
+    parser.add_argument("--scenario", choices=("lane-change", "yielding", "merging"), default="lane-change",
+                        help="scenario of a reference policy (a checkpoint knows its own)")
     parser.add_argument("--episodes", type=int, default=20)
     parser.add_argument("--seed", type=int, default=0, help="picks the test episodes (never the training ones)")
     parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
@@ -23,15 +30,23 @@ def main(args: argparse.Namespace) -> int:
 
     from agrl_ros.checkpoint import CheckpointError, shipped_policy_path
     from agrl_ros.commands.train import parse_assignments
-    from agrl_ros.evaluation import evaluate_checkpoint
+    from agrl_ros.evaluation import evaluate_checkpoint, evaluate_reference
 
     torch.set_num_threads(1)
-    path = args.checkpoint or shipped_policy_path()
-    try:
-        result = evaluate_checkpoint(path, args.episodes, args.seed, parse_assignments(args.env), progress=True)
-    except CheckpointError as err:
-        print(f"agrl eval: {err}")
-        return 1
+    if args.policy and args.checkpoint:
+        print("agrl eval: give --checkpoint or --policy, not both", file=sys.stderr)
+        return 2
+    env = parse_assignments(args.env)
+    if args.policy:
+        path = args.policy
+        result = evaluate_reference(args.policy, args.scenario, args.episodes, args.seed, env, progress=True)
+    else:
+        path = args.checkpoint or shipped_policy_path()
+        try:
+            result = evaluate_checkpoint(path, args.episodes, args.seed, env, progress=True)
+        except CheckpointError as err:
+            print(f"agrl eval: {err}", file=sys.stderr)
+            return 1
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)

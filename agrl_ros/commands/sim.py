@@ -15,8 +15,9 @@ import sys
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", choices=("lane-change", "yielding", "merging"), default="lane-change")
     parser.add_argument("--episodes", type=int, default=1)
-    parser.add_argument("--policy", choices=("keep", "random"), default="keep",
-                        help="keep: always lane keep (the safe action); random: uniform over the actions")
+    parser.add_argument("--policy", choices=("keep", "random", "expert"), default="keep",
+                        help="keep: always lane keep (the safe action); random: uniform over the actions; "
+                             "expert: the scenario's rule-based driver (sim_bridge.reference)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--video", default=None,
                         help="write the episodes here: .gif (always), .mp4 only if imageio can without ffmpeg")
@@ -45,19 +46,19 @@ def main(args: argparse.Namespace) -> int:
 
     import sim_bridge
     from sim_bridge.metrics import EpisodeMetrics
+    from sim_bridge.reference import make_policy
 
     env = sim_bridge.make(args.scenario, render_mode="rgb_array" if args.video else None, **_overrides(args.set))
     base = env.unwrapped
     frames: list[np.ndarray] | None = [] if args.video else None
     base.frame_sink = frames
-    rng = np.random.default_rng(args.seed)
+    policy = make_policy(args.policy, env, args.seed)
     for episode in range(args.episodes):
-        env.reset(seed=args.seed + episode)
+        obs, _ = env.reset(seed=args.seed + episode)
         metrics = EpisodeMetrics()
         done, steps = False, 0
         while not done:
-            action = sim_bridge.SAFE_ACTION if args.policy == "keep" else int(rng.integers(env.action_space.n))
-            _, reward, terminated, truncated, info = env.step(action)
+            obs, reward, terminated, truncated, info = env.step(policy(obs))
             metrics.add(reward, info)
             steps += 1
             done = terminated or truncated or (args.max_steps is not None and steps >= args.max_steps)
