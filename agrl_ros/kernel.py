@@ -3,10 +3,12 @@
 A decision is ~11,600 flops (forward at s and s̃, LRP-KAN for every action at both, D_a): a few µs of
 arithmetic, on which the NumPy path (``agrl_ros.inference.NumpyPAEKAN``, the reference the tests compare
 with) spends ~80 µs, nearly all of it per-call overhead on tiny arrays. Here the same maths is plain loops,
-compiled with explicit signatures and ``cache=True``: the first import compiles (~10 s) and writes the
-machine code beside this file (``__pycache__``); later imports only load it (~0.2 s). Where the package is
-installed read-only numba caches in ``~/.cache/numba`` (or ``NUMBA_CACHE_DIR``), and where that cannot be
-written either, in a per-user temporary directory (``_cache_dir_fallback``).
+compiled with explicit signatures and ``cache=True``: the first import compiles (15-25 s here) and writes
+the machine code beside this file (``__pycache__``); later imports only load it (~0.4 s, after numba's own
+~0.3 s import). Where the package is installed read-only numba caches in ``~/.cache/numba`` (or in
+``NUMBA_CACHE_DIR``), and where that cannot be written either, in a per-user temporary directory
+(``_cache_dir_fallback``). A fresh install compiles at its first start: run ``python -c "import
+agrl_ros.kernel"`` once after installing to take that off the first node start.
 
 Precision: float64 inside (LRP divides by hidden activations, which amplifies rounding), the weights read
 as they are (float32 views of the live torch parameters), results stored as float32 like the NumPy path.
@@ -60,8 +62,8 @@ _cache_dir_fallback()
 
 _V, _M, _T = float32[::1], float32[:, ::1], float32[:, :, ::1]  # C-contiguous float32 vector, matrix, tensor
 # The model: gate logits (empty without a gate) and λ, then per layer (shared, heads): base weight
-# [out, in], spline coefficients [out, in, n_basis], spline scale [out, in], cell polynomials
-# [order+1, order+1], grid (per_unit, offset, cells). ``FusedPAEKAN.weights`` is this tuple.
+# [out, in], spline coefficients [out, in, n_basis], spline scale [out, in], cubic cell polynomials
+# [4, 4], grid (per_unit, offset, cells). ``FusedPAEKAN.weights`` is this tuple.
 _MODEL = (_V, float64, _M, _T, _M, _M, float64[::1], _M, _T, _M, _M, float64[::1])
 
 
