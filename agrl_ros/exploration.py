@@ -130,7 +130,7 @@ class AttributionGuidedPolicy:
         self.engine = make_engine(model) if isinstance(model, PAEKAN) else None
 
     def q_values(self, state: np.ndarray) -> np.ndarray:
-        """Q-values ``[A]`` of one state: the NumPy path for KAN models, torch for the MLP baselines."""
+        """Q-values ``[A]`` of one state: the per-step engine for KAN models (``make_engine``), torch for the MLPs."""
         state = np.asarray(state, dtype=np.float32).reshape(1, -1)
         if self.engine is not None:
             return self.engine.q_values(state)[0]
