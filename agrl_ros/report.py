@@ -61,6 +61,17 @@ def find_runs(dirs: Sequence[str | Path]) -> list[Run]:
     return list(found.values())
 
 
+def load_references(dirs: Sequence[str | Path]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Reference-policy eval files (``agrl headroom --out``, ``agrl eval --policy --out``): scenario → policy → eval."""
+    found: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
+    for d in map(Path, dirs):
+        for path in sorted(d.glob("*.json")) if d.is_dir() else [d]:
+            data = json.loads(path.read_text())
+            if isinstance(data, dict) and "policy" in data and "metrics" in data:
+                found[data["scenario"]][data["policy"]] = data
+    return dict(found)
+
+
 def moving_average(x: np.ndarray, window: int) -> np.ndarray:
     """Eq. 33: R̄_e = (1/W) Σ_{i=e−W+1..e} R_i, defined from episode W on (shorter prefixes are NaN)."""
     out = np.full(len(x), np.nan)
@@ -82,6 +93,10 @@ def mean_std(values: Sequence[float]) -> tuple[float, float]:
     if v.size == 0:
         return float("nan"), float("nan")
     return float(v.mean()), float(v.std(ddof=1)) if v.size > 1 else 0.0
+
+
+def _pm(mean: float, std: float, digits: int) -> str:
+    return f"{mean:.{digits}f} ± {std:.{digits}f}"
 
 
 def _fmt(values: Sequence[float], scale: float = 1.0, digits: int = 2) -> str:
@@ -109,7 +124,8 @@ def training_table(runs: Sequence[Run], window: int | None = None, threshold: fl
         w, th = window or conv.window, threshold if threshold is not None else conv.threshold
         if not lines:
             header = ("Scenario", "Method", "Seeds", "Episodes", "Decisions", "Training collisions",
-                      "Convergence episodes", "Reached", "Final return (last W)")  # fmt: skip
+                      "Collisions / 1,000 decisions", "Convergence episodes", "Convergence decisions", "Reached",
+                      "Final return (last W)")  # fmt: skip
             lines += [f"Convergence: first episode whose {w}-episode moving average return reaches {th} (eq. 33–34).",
                       "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]  # fmt: skip
         collisions = [r.column("collision").sum() for r in group_runs]
@@ -118,15 +134,91 @@ def training_table(runs: Sequence[Run], window: int | None = None, threshold: fl
         final = [np.nanmean(r.column("return")[-w:]) for r in group_runs]
         n_eps = "/".join(map(str, sorted({len(r.rows) for r in group_runs})))
         decisions = [r.column("total_steps")[-1] for r in group_runs]
+        per_k = [1000 * c / d for c, d in zip(collisions, decisions, strict=True)]
+        hit_steps = [r.column("total_steps")[e - 1] for r, e in zip(group_runs, reached, strict=True) if e is not None]
         cells = (scenario, label(method), len(group_runs), n_eps, _fmt(decisions, digits=0),
-                 _fmt(collisions, digits=1), _fmt(hit, digits=1) if hit else "not reached",
-                 f"{len(hit)}/{len(group_runs)}", _fmt(final))  # fmt: skip
+                 _fmt(collisions, digits=1), _fmt(per_k, digits=1), _fmt(hit, digits=1) if hit else "not reached",
+                 _fmt(hit_steps, digits=0) if hit else "—", f"{len(hit)}/{len(group_runs)}", _fmt(final))  # fmt: skip
         lines.append("| " + " | ".join(map(str, cells)) + " |")
     return "\n".join(lines) + "\n"
 
 
-def test_table(runs: Sequence[Run]) -> str:
-    """Markdown like Tables 8–10 from each run's eval.json: the mean over seeds of each seed's test mean ± std."""
+def permutation_p(a: Sequence[float], b: Sequence[float], draws: int = 20_000, seed: int = 0) -> float:
+    """Two-sided permutation test of mean(a) − mean(b): exact over all splits when there are few, else sampled."""
+    from itertools import combinations
+    from math import comb
+
+    x = np.concatenate([np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)])
+    n, observed = len(a), abs(np.mean(a) - np.mean(b))
+    if comb(len(x), n) <= draws:
+        splits = (np.array(c) for c in combinations(range(len(x)), n))
+    else:
+        rng = np.random.default_rng(seed)
+        splits = (rng.permutation(len(x))[:n] for _ in range(draws))
+    total = hits = 0
+    for idx in splits:
+        mask = np.zeros(len(x), dtype=bool)
+        mask[idx] = True
+        hits += abs(x[mask].mean() - x[~mask].mean()) >= observed - 1e-12
+        total += 1
+    return hits / total
+
+
+def bootstrap_ci(a: Sequence[float], b: Sequence[float], level: float = 0.95, draws: int = 10_000,
+                 seed: int = 0) -> tuple[float, float]:  # fmt: skip
+    """Percentile bootstrap interval of mean(a) − mean(b), resampling each group's seeds with replacement."""
+    rng = np.random.default_rng(seed)
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    diffs = rng.choice(a, (draws, len(a))).mean(1) - rng.choice(b, (draws, len(b))).mean(1)
+    lo, hi = np.quantile(diffs, [(1 - level) / 2, (1 + level) / 2])
+    return float(lo), float(hi)
+
+
+def _seed_measures(runs: Sequence[Run]) -> dict[str, tuple[list[float], int]]:
+    """Per seed: convergence episodes (censored at one past the last episode; with the count) and collisions."""
+    conv = CONVERGENCE[runs[0].scenario]
+    reached = [convergence_episode(r.column("return"), conv.window, conv.threshold) for r in runs]
+    episodes = [float(e if e is not None else len(r.rows) + 1) for r, e in zip(runs, reached, strict=True)]
+    collisions = [float(r.column("collision").sum()) for r in runs]
+    return {"convergence episodes": (episodes, sum(e is None for e in reached)), "training collisions": (collisions, 0)}
+
+
+def comparison_table(runs: Sequence[Run], focus: str = "agrl") -> str:
+    """AGRL against each baseline per scenario: convergence episodes and training collisions over seeds.
+
+    A seed that never reaches R_th is counted at one episode past its last (a censored value, which favours
+    it), and the table says how many were. The difference of means has a 95 % bootstrap interval and a
+    two-sided permutation p-value (exact over the C(10, 5) = 252 splits of two 5-seed groups).
+    """
+    lines = ["| Scenario | Measure | AGRL | Baseline | Baseline value | Difference (AGRL − baseline) [95 % CI] | "
+             "p (permutation) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    groups = group(runs)
+    for (scenario, method), mine in groups.items():
+        if method != focus:
+            continue
+        ours = _seed_measures(mine)
+        for (other_scenario, other), theirs_runs in groups.items():
+            if other_scenario != scenario or other == focus or len(theirs_runs) < 2 or len(mine) < 2:
+                continue
+            theirs = _seed_measures(theirs_runs)
+            for name, (a, censored_a) in ours.items():
+                b, censored_b = theirs[name]
+                lo, hi = bootstrap_ci(a, b)
+                note = lambda c, n: f" ({c}/{n} never reached)" if c else ""  # noqa: E731
+                lines.append(
+                    f"| {scenario} | {name} | {np.mean(a):.1f}{note(censored_a, len(a))} | {label(other)} | "
+                    f"{np.mean(b):.1f}{note(censored_b, len(b))} | {np.mean(a) - np.mean(b):+.1f} "
+                    f"[{lo:+.1f}, {hi:+.1f}] | {permutation_p(a, b):.3f} |"
+                )
+    return "\n".join(lines) + "\n" if len(lines) > 2 else "(no AGRL run with baselines to compare)\n"
+
+
+def test_table(runs: Sequence[Run], references: dict[str, dict[str, dict[str, Any]]] | None = None) -> str:
+    """Markdown like Tables 8–10 from each run's eval.json: the mean over seeds of each seed's test mean ± std.
+
+    Reference policies (``references``) follow each scenario's methods as rows of their own: mean ± std over
+    their test episodes.
+    """
     lines = ["| Scenario | Method | Seeds | " + " | ".join(c[1] for c in TEST_COLUMNS) + " |",
              "|---|---|---|" + "---|" * len(TEST_COLUMNS)]  # fmt: skip
     any_eval = False
@@ -139,6 +231,13 @@ def test_table(runs: Sequence[Run]) -> str:
                  for key, _, scale in TEST_COLUMNS]  # fmt: skip
         episodes = evals[0]["episodes"]
         lines.append(f"| {scenario} | {label(method)} | {len(evals)} × {episodes} ep | " + " | ".join(cells) + " |")
+    for scenario, by_policy in sorted((references or {}).items()):
+        for policy, ref in sorted(by_policy.items()):
+            any_eval = True
+            m = ref["metrics"]
+            cells = [_pm(scale * m[key]["mean"], scale * m[key]["std"], 3 if scale == 1.0 else 1)
+                     for key, _, scale in TEST_COLUMNS]  # fmt: skip
+            lines.append(f"| {scenario} | reference: {policy} | {ref['episodes']} ep | " + " | ".join(cells) + " |")
     if not any_eval:
         return "(no eval.json in these runs: run `agrl eval --out RUN/eval.json`)\n"
     return "\n".join(lines) + "\n"
@@ -153,7 +252,8 @@ def _curve(run: Run, key: str, smooth: int, by: str, n: int, grid: np.ndarray | 
     return np.interp(grid, x[ok], y[ok], left=np.nan, right=np.nan) if ok.sum() > 1 else np.full(len(grid), np.nan)
 
 
-def plot_learning_curves(runs: Sequence[Run], out: Path, smooth: int = 10, by: str = "episode") -> list[Path]:
+def plot_learning_curves(runs: Sequence[Run], out: Path, smooth: int = 10, by: str = "episode",
+                         references: dict[str, dict[str, dict[str, Any]]] | None = None) -> list[Path]:  # fmt: skip
     """One PNG per scenario: panels (a)–(e) of Fig. 4, each method's mean over seeds with a ±std band.
 
     ``by="episode"`` is the paper's x axis; ``by="decisions"`` puts runs with equal sample budgets but
@@ -184,6 +284,8 @@ def plot_learning_curves(runs: Sequence[Run], out: Path, smooth: int = 10, by: s
                     m, s = np.nanmean(curves, 0), np.nanstd(curves, 0)
                 ax.plot(x, m, label=f"{label(method)} ({len(group_runs)} seeds)")
                 ax.fill_between(x, m - s, m + s, alpha=0.2)
+            for k, (policy, ref) in enumerate(sorted((references or {}).get(scenario, {}).items())):
+                ax.axhline(ref["metrics"][key]["mean"], color=f"C{7 + k}", ls="--", lw=1, label=f"reference: {policy}")
             ax.set_title(title)
             ax.set_xlabel("episode" if by == "episode" else "decisions")
             ax.grid(alpha=0.3)

@@ -21,6 +21,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--state-seed", type=int, default=7, help="episode seed of the heatmap's state")
     parser.add_argument("--state-step", type=int, default=20, help="greedy decisions before the heatmap's state")
     parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
+    parser.add_argument("--reference", nargs="*", default=[],
+                        help="reference-policy eval files or folders (agrl headroom --out): rows and curve lines")
 
 
 def main(args: argparse.Namespace) -> int:
@@ -34,18 +36,22 @@ def main(args: argparse.Namespace) -> int:
     if not runs:
         print(f"agrl report: no run directories (run.json + episodes.csv) under {args.dirs}")
         return 1
+    references = report.load_references(args.reference)
     training = report.training_table(runs, args.window, args.threshold)
-    test = report.test_table(runs)
+    test = report.test_table(runs, references)
+    comparison = report.comparison_table(runs)
     (out / "training.md").write_text(training)
     (out / "test.md").write_text(test)
-    written = report.plot_learning_curves(runs, out, args.smooth)
-    written += report.plot_learning_curves(runs, out, args.smooth, by="decisions")
+    (out / "comparison.md").write_text(comparison)
+    written = report.plot_learning_curves(runs, out, args.smooth, references=references)
+    written += report.plot_learning_curves(runs, out, args.smooth, by="decisions", references=references)
     if args.heatmap:
         ckpt = load_checkpoint(args.heatmap)
         state = report.state_after(ckpt, args.state_seed, args.state_step, parse_assignments(args.env))
         written.append(report.plot_attribution_heatmap(ckpt, state, out / "attribution_heatmap.png"))
     print(training)
     print(test)
+    print(comparison)
     for path in written:
         print(f"wrote {path}")
     return 0

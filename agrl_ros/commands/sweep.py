@@ -1,0 +1,137 @@
+"""Run an experiment grid (scenarios × methods × seeds): train, evaluate on held-out seeds, report; resumable.
+
+Example: ``agrl sweep grids/paper.toml`` (local worker processes, one per core) or ``agrl sweep grids/paper.toml
+--backend ray [--address auto]``. Every run not yet finished is run (interrupted ones resume exactly when their
+replay buffer is there, else restart); a finished grid only rewrites its report. Ctrl-C stops cleanly: rerun the
+same command to go on. The grid file format is in docs/training.md.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import signal
+import sys
+from concurrent.futures import Future, ProcessPoolExecutor
+from multiprocessing import get_context
+from typing import Any
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("grid", help="grid file (TOML)")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local")
+    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
+                        help="local: worker processes; ray without --address: CPUs of the local instance")
+    parser.add_argument("--address", default=None, help="ray: cluster to join ('auto' = the running one)")
+    parser.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
+    parser.add_argument("--no-report", action="store_true", help="skip the report at the end")
+
+
+def _exit_with_parent(parent: int) -> None:
+    """Worker initialiser: a worker whose driver is gone (killed, not Ctrl-C'd) stops instead of running on."""
+    import threading
+    import time
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(1.0)
+        os._exit(1)
+
+    threading.Thread(target=watch, daemon=True).start()
+
+
+def _local_backend(workers: int) -> tuple[Any, Any]:
+    # spawn: each worker imports torch afresh (forking a process that already runs torch threads can deadlock)
+    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_exit_with_parent,
+                               initargs=(os.getpid(),))
+    return pool.submit, lambda: pool.shutdown(wait=False, cancel_futures=True)
+
+
+def _ray_backend(workers: int, address: str | None) -> tuple[Any, Any]:
+    try:
+        import ray
+    except ImportError:
+        raise SystemExit("agrl sweep: --backend ray needs ray (pip install -r requirements-ray.txt)") from None
+    if address:
+        ray.init(address=address, log_to_driver=False)
+    else:
+        ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    remote = {}
+
+    def submit(fn: Any, *args: Any) -> Future:
+        task = remote.setdefault(fn, ray.remote(num_cpus=1, max_retries=0)(fn))
+        return task.remote(*args).future()
+
+    return submit, ray.shutdown
+
+
+def _episodes(run: Any) -> int:
+    try:
+        with (run.out / "episodes.csv").open() as f:
+            return max(sum(1 for _ in f) - 1, 0)
+    except OSError:
+        return 0
+
+
+def main(args: argparse.Namespace) -> int:
+    from tqdm import tqdm
+
+    from agrl_ros.sweep import GridError, is_done, load_grid, resumable, run_grid
+
+    if args.workers < 1:
+        print("agrl sweep: --workers must be at least 1", file=sys.stderr)
+        return 2
+    try:
+        grid = load_grid(args.grid)
+    except GridError as err:
+        print(f"agrl sweep: {err}", file=sys.stderr)
+        return 2
+    todo = [r for r in grid.runs if not is_done(r)]
+    if args.dry_run:
+        for run in grid.runs:
+            state = "done" if is_done(run) else "resume" if resumable(run) else "new"
+            print(f"{state:7s} {run.name}  episodes {run.episodes}  max_steps {run.max_steps}")
+        return 0
+    failed: dict[str, str] = {}
+    signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill` stops the grid like Ctrl-C does
+    if todo:
+        submit, close = (_ray_backend(args.workers, args.address) if args.backend == "ray"
+                         else _local_backend(args.workers))  # fmt: skip
+        bar = tqdm(total=len(grid.runs), initial=len(grid.runs) - len(todo), desc="grid", unit="run")
+
+        def on_event(kind: str, what: Any) -> None:
+            if kind == "start":
+                tqdm.write(f"start   {what.name}  (log {what.out / 'train.log'})")
+            elif kind == "prior":
+                tqdm.write(f"prior   {what}")
+            elif kind == "done":
+                run, result = what
+                bar.update(1)
+                tqdm.write(f"done    {run.name}: {result['episodes']} episodes, {result['steps']} decisions, "
+                           f"{result['collisions']} collisions, {result['wall_s']} s ({result['decisions_per_s']}/s)")
+            elif kind == "failed":
+                tqdm.write(f"FAILED  {what[0]}: {what[1]}")
+            elif kind == "tick":  # the episodes each running run has finished so far
+                bar.set_postfix_str("  ".join(f"{run.name} ep {_episodes(run)}/{run.episodes}" for run in what))
+
+        try:
+            outcome = run_grid(grid, submit, on_event)
+        except KeyboardInterrupt:
+            close()
+            bar.close()
+            print("agrl sweep: interrupted; finished episodes are in each run's episodes.csv, and the same command "
+                  "resumes", file=sys.stderr)
+            return 130
+        close()
+        bar.close()
+        failed = outcome["failed"]
+        for name in outcome["blocked"]:
+            print(f"blocked {name}: its prior's source run failed", file=sys.stderr)
+    if grid.report_out and not args.no_report:
+        from agrl_ros.commands import report
+
+        report.main(argparse.Namespace(dirs=[str(grid.out)], out=str(grid.report_out), window=None, threshold=None,
+                                       smooth=10, heatmap=None, state_seed=7, state_step=20, env=[],
+                                       reference=[str(grid.reference)] if grid.reference else []))  # fmt: skip
+    print(f"agrl sweep: {sum(is_done(r) for r in grid.runs)}/{len(grid.runs)} runs finished, {len(failed)} failed")
+    return 1 if failed else 0

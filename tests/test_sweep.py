@@ -1,0 +1,120 @@
+"""``agrl sweep``: a tiny grid through the real CLI, local processes and a local Ray instance.
+
+Two stages (the KAN-IDRL run → its prior → the AGRL run that uses it), held-out evaluation, the report, a
+re-run that does nothing, and a failing run that is reported without stopping the others.
+"""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from agrl_ros.report import bootstrap_ci, permutation_p
+from agrl_ros.sweep import GridError, load_grid
+
+TINY = """
+out = "grid"
+scenarios = ["lane-change"]
+methods = ["kan-idrl", "agrl"]
+seeds = [0]
+eval_episodes = 1
+checkpoint_every = 1
+
+[budget.lane-change]
+episodes = 2
+max_steps = 30
+
+[prior]
+method = "kan-idrl"
+seed = 0
+states = 10
+
+[env]
+duration = 12
+
+[train]
+buffer_size = 500
+batch_size = 8
+learning_starts = 8
+
+[report]
+out = "report"
+"""
+
+
+def _sweep(grid: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "agrl_ros.cli", "sweep", str(grid), *args], capture_output=True,
+                          text=True, timeout=timeout, cwd=grid.parent)  # fmt: skip
+
+
+def test_local_grid_runs_both_stages_then_does_nothing(tmp_path: Path) -> None:
+    grid = tmp_path / "tiny.toml"
+    grid.write_text(TINY)
+    first = _sweep(grid, "--workers", "2")
+    assert first.returncode == 0, first.stdout + first.stderr
+    runs = tmp_path / "grid" / "lane-change"
+    for name in ("kan-idrl-s0", "agrl-s0"):
+        done = json.loads((runs / name / "done.json").read_text())
+        assert (done["episodes"] == 2 or done["steps"] >= 30) and (runs / name / "eval.json").exists()
+    prior = (runs / "prior.pt").stat().st_mtime
+    assert (runs / "prior.pt").stat().st_mtime_ns < (runs / "agrl-s0" / "run.json").stat().st_mtime_ns
+    assert json.loads((runs / "agrl-s0" / "run.json").read_text())["prior"] == str(runs / "prior.pt")
+    assert (tmp_path / "report" / "training.md").exists() and (tmp_path / "report" / "test.md").exists()
+    assert "2/2 runs finished, 0 failed" in first.stdout
+
+    again = _sweep(grid, "--workers", "2", "--no-report")
+    assert again.returncode == 0 and "start" not in again.stdout + again.stderr
+    assert (runs / "prior.pt").stat().st_mtime == prior
+
+
+def test_a_failing_run_is_reported_and_the_others_finish(tmp_path: Path) -> None:
+    grid = tmp_path / "bad.toml"
+    text = TINY.replace('methods = ["kan-idrl", "agrl"]', 'methods = ["dueling"]').replace("seeds = [0]", "seeds = [0, 1]")
+    # seed 1 gets a scenario config that the env refuses at its first reset (3 lanes, 4 speed bands)
+    grid.write_text(text.replace("[env]\nduration = 12", "[env]\nduration = 12\n[env.lane-change]\nlanes_count = 3"))
+    broken = _sweep(grid, "--workers", "2", "--no-report")
+    assert broken.returncode == 1
+    assert "FAILED  lane-change/dueling-s0: ValueError: lane_speeds has 4 bands for 3 lanes" in broken.stdout
+    assert "train.log" in broken.stdout and "Traceback" not in broken.stdout + broken.stderr
+
+    grid.write_text(text)
+    fixed = _sweep(grid, "--workers", "2", "--no-report")
+    assert fixed.returncode == 0 and "2/2 runs finished" in fixed.stdout
+
+
+def test_grid_files_are_checked_against_the_real_names(tmp_path: Path) -> None:
+    grid = tmp_path / "g.toml"
+    cases = {
+        "methods": TINY.replace('"kan-idrl", "agrl"', '"agrl", "ppo"'),
+        "unknown keys": "seedz = [0]\n" + TINY,
+        "lrr": TINY.replace("buffer_size = 500", "lrr = 1e-3"),
+        "durationn": TINY.replace("duration = 12", "durationn = 12"),
+    }
+    for message, text in cases.items():
+        grid.write_text(text)
+        with pytest.raises(GridError, match=message):
+            load_grid(grid)
+    bad_cli = _sweep(grid)
+    assert bad_cli.returncode == 2 and bad_cli.stderr.startswith("agrl sweep: ") and "Traceback" not in bad_cli.stderr
+
+
+def test_ray_backend_lands_in_the_same_layout(tmp_path: Path) -> None:
+    pytest.importorskip("ray", reason="ray is installed by scripts/setup from requirements-ray.txt")
+    grid = tmp_path / "tiny.toml"
+    grid.write_text(TINY)
+    result = _sweep(grid, "--backend", "ray", "--workers", "2", "--no-report", timeout=400)
+    assert result.returncode == 0, result.stdout + result.stderr
+    for name in ("kan-idrl-s0", "agrl-s0"):
+        assert (tmp_path / "grid" / "lane-change" / name / "done.json").exists()
+
+
+def test_statistics_of_the_comparison() -> None:
+    a, b = [1.0, 2.0, 3.0, 4.0, 5.0], [6.0, 7.0, 8.0, 9.0, 10.0]
+    assert permutation_p(a, b) == pytest.approx(2 / 252)  # only the two extreme splits are as far apart
+    assert permutation_p(a, a) == 1.0
+    lo, hi = bootstrap_ci(a, b)
+    assert lo < -5.0 < hi < 0.0
