@@ -120,8 +120,11 @@ def main(args: argparse.Namespace) -> int:
             close()
             bar.close()
             print("agrl sweep: interrupted; finished episodes are in each run's episodes.csv, and the same command "
-                  "resumes", file=sys.stderr)
-            return 130
+                  "resumes", file=sys.stderr, flush=True)
+            sys.stdout.flush()
+            # Not a normal exit: that would join the workers, which run on until their runs end. Without the driver
+            # they stop within a second (_exit_with_parent); each run resumes from its last checkpoint.
+            os._exit(130)
         close()
         bar.close()
         failed = outcome["failed"]
