@@ -272,9 +272,9 @@ class TransitionCodec(ArrayCodec):
         key, row = self.decode(msg)
         f = self.n_features
         check_finite_in_range(row, "transition", bound=None)
+        check_finite_in_range(row[:f], "transition obs")  # in float64, before the cast could overflow
+        check_finite_in_range(row[f + 2 : 2 * f + 2], "transition next_obs")
         obs, next_obs = row[:f].astype(np.float32), row[f + 2 : 2 * f + 2].astype(np.float32)
-        check_finite_in_range(obs, "transition obs")
-        check_finite_in_range(next_obs, "transition next_obs")
         action = int(row[f])
         if action != row[f] or not 0 <= action < self.n_actions:
             raise SpecError(f"transition action {row[f]} is not an index below {self.n_actions}")
