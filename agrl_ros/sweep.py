@@ -199,11 +199,14 @@ def make_prior(source: Path, prior_file: Path, states: int, env: dict[str, Any],
 Submit = Callable[..., Future]
 
 
-def run_grid(grid: Grid, submit: Submit, on_event: Callable[[str, Any], None] = lambda *_: None) -> dict[str, Any]:
+def run_grid(grid: Grid, submit: Submit, slots: int,
+             on_event: Callable[[str, Any], None] = lambda *_: None) -> dict[str, Any]:  # fmt: skip
     """Run every unfinished run of ``grid`` through ``submit(fn, *args) -> Future``; returns what happened.
 
-    A failed run is reported with its log and does not stop the others (nor its dependants' siblings); runs
-    waiting for a prior whose source failed are reported as blocked.
+    At most ``slots`` jobs are in flight, taken in grid order as they become ready (a prior as soon as its
+    source run is done), so a scenario's AGRL runs start as soon as they can instead of queueing behind every
+    other scenario. A failed run is reported with its log and does not stop the others; runs waiting for a
+    prior whose source failed are reported as blocked.
     """
     pending = [r for r in grid.runs if not is_done(r)]
     finished = [r.name for r in grid.runs if is_done(r)]
@@ -217,21 +220,23 @@ def run_grid(grid: Grid, submit: Submit, on_event: Callable[[str, Any], None] = 
     started: set[Future] = set()
 
     def launch() -> None:
-        for run in [r for r in pending if ready(r)]:
-            pending.remove(run)
-            futures[submit(train_and_evaluate, run)] = ("run", run)
         for scenario, (source, prior_file, states, env) in grid.priors.items():
+            if len(futures) >= slots:
+                return
             if scenario in prior_jobs or prior_file.exists() or not (source / DONE).exists():
                 continue
             prior_jobs.add(scenario)
             futures[submit(make_prior, source, prior_file, states, env)] = ("prior", scenario)
             on_event("prior", scenario)
+        for run in [r for r in pending if ready(r)][: max(slots - len(futures), 0)]:
+            pending.remove(run)
+            futures[submit(train_and_evaluate, run)] = ("run", run)
 
     launch()
     while futures:
         done, _ = wait(list(futures), timeout=5.0, return_when=FIRST_COMPLETED)
         for future, (kind, what) in futures.items():
-            if kind == "run" and future not in started and (future.running() or future.done()):
+            if kind == "run" and future not in started:  # at most ``slots`` in flight: each one is running
                 started.add(future)
                 on_event("start", what)
         on_event("tick", [what for f, (kind, what) in futures.items() if kind == "run" and f in started])

@@ -82,8 +82,16 @@ def test_eval_and_report(tmp_path, smoke):
     runs = report.find_runs([out])
     assert [(r.method, r.seed, len(r.rows)) for r in runs] == [("kan-idrl", 0, 4)]
     table = report.training_table(runs, window=2, threshold=-1e9)
-    assert "KAN-IDRL" in table and "| 2.0 ± 0.0 | 1/1 |" in table  # reached at the first full window
+    # reached at the first full window: episode 2, and the decisions made by its end
+    steps_at_2 = int(runs[0].column("total_steps")[1])
+    assert "KAN-IDRL" in table and f"| 2.0 ± 0.0 | {steps_at_2} ± 0 | 1/1 |" in table
+    collisions = runs[0].column("collision").sum()
+    assert f"| {1000 * collisions / runs[0].column('total_steps')[-1]:.1f} ± 0.0 |" in table  # per 1,000 decisions
     assert "KAN-IDRL" in report.test_table(runs)
+    reference = {"policy": "expert", "scenario": "lane-change", "episodes": 2, "metrics": m}
+    (tmp_path / "expert-lane-change.json").write_text(json.dumps(reference))
+    references = report.load_references([tmp_path])
+    assert "| lane-change | reference: expert | 2 ep |" in report.test_table(runs, references)
     paths = report.plot_learning_curves(runs, tmp_path, smooth=2)
     paths += report.plot_learning_curves(runs, tmp_path, smooth=2, by="decisions")
     paths.append(report.plot_attribution_heatmap(ckpt, np.zeros(36, np.float32), tmp_path / "h.png"))

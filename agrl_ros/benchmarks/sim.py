@@ -44,7 +44,9 @@ def lane_change_traffic(vehicles: int) -> dict[str, Any]:
     """Lane-change config with about ``vehicles`` vehicles alive: the window holds them at SPACING."""
     length = vehicles * SPACING / LANE_CHANGE_LANES
     behind = length * 110.0 / 270.0  # keep the scenario's default 110:160 split around the ego
-    return {"vehicles_count": vehicles, "traffic_window": [behind, length - behind]}
+    # the paper's dense 30 m spacing (the calibrated scenario uses 60 m), so that many vehicles fit a short window
+    return {"vehicles_count": vehicles, "traffic_window": [behind, length - behind], "spacing_mean": SPACING,
+            "spacing_min": 25.0}
 
 
 def run_env(env: gym.Env, decisions: int, seed: int) -> tuple[float, float]:

@@ -40,14 +40,14 @@ def _exit_with_parent(parent: int) -> None:
     threading.Thread(target=watch, daemon=True).start()
 
 
-def _local_backend(workers: int) -> tuple[Any, Any]:
+def _local_backend(workers: int) -> tuple[Any, Any, int]:
     # spawn: each worker imports torch afresh (forking a process that already runs torch threads can deadlock)
     pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_exit_with_parent,
                                initargs=(os.getpid(),))
-    return pool.submit, lambda: pool.shutdown(wait=False, cancel_futures=True)
+    return pool.submit, lambda: pool.shutdown(wait=False, cancel_futures=True), workers
 
 
-def _ray_backend(workers: int, address: str | None) -> tuple[Any, Any]:
+def _ray_backend(workers: int, address: str | None) -> tuple[Any, Any, int]:
     try:
         import ray
     except ImportError:
@@ -56,13 +56,14 @@ def _ray_backend(workers: int, address: str | None) -> tuple[Any, Any]:
         ray.init(address=address, log_to_driver=False)
     else:
         ray.init(num_cpus=workers, include_dashboard=False, log_to_driver=False)
+    slots = max(int(ray.cluster_resources().get("CPU", workers)), 1)  # one run per CPU of the cluster
     remote = {}
 
     def submit(fn: Any, *args: Any) -> Future:
         task = remote.setdefault(fn, ray.remote(num_cpus=1, max_retries=0)(fn))
         return task.remote(*args).future()
 
-    return submit, ray.shutdown
+    return submit, ray.shutdown, slots
 
 
 def _episodes(run: Any) -> int:
@@ -95,8 +96,8 @@ def main(args: argparse.Namespace) -> int:
     failed: dict[str, str] = {}
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill` stops the grid like Ctrl-C does
     if todo:
-        submit, close = (_ray_backend(args.workers, args.address) if args.backend == "ray"
-                         else _local_backend(args.workers))  # fmt: skip
+        submit, close, slots = (_ray_backend(args.workers, args.address) if args.backend == "ray"
+                                else _local_backend(args.workers))  # fmt: skip
         bar = tqdm(total=len(grid.runs), initial=len(grid.runs) - len(todo), desc="grid", unit="run")
 
         def on_event(kind: str, what: Any) -> None:
@@ -115,7 +116,7 @@ def main(args: argparse.Namespace) -> int:
                 bar.set_postfix_str("  ".join(f"{run.name} ep {_episodes(run)}/{run.episodes}" for run in what))
 
         try:
-            outcome = run_grid(grid, submit, on_event)
+            outcome = run_grid(grid, submit, slots, on_event)
         except KeyboardInterrupt:
             close()
             bar.close()
