@@ -250,4 +250,5 @@ def test_bench_sim_json(capsys: pytest.CaptureFixture[str]) -> None:
     result = json.loads(capsys.readouterr().out.strip().splitlines()[-1])
     for key in ("lane-change", "yielding", "merging", "stock_highway_v0", "fast_vs_stock_50"):
         assert result[key] > 0
-    assert set(result["vector"]) == {"1"}
+    assert set(result["vector"]) == set(result["parallel"]) == {"1"}
+    assert result["vector"]["1"] > 0 and result["parallel"]["1"] > 0

@@ -7,16 +7,20 @@ All with random actions, in one run, as medians over repeats (resets are not tim
 - lane change with ``road_engine`` "fast" (FastRoad + sim_bridge.fast_vehicles) and "stock" at 20, 50 and 100
   vehicles (the traffic window is stretched so that that many vehicles fit at the paper's ~30 m spacing), with the
   ratio; fast and stock alternate within each repeat so that they see the same machine load;
-- lane change (fast) in ``sim_bridge.vector.make_vector_env`` with 1 and 2 workers: total decisions/s.
+- lane change (fast) in ``sim_bridge.vector.make_vector_env`` with 1 and 2 workers: total decisions/s, and
+  beside it the machine's own ceiling: the same number of plain processes, each stepping its own env with no
+  vector env, pipes or shared memory (``parallel``). ``vector_2_vs_1`` can only be as good as
+  ``parallel_2_vs_1``: where both are ~1, the cores were not free (other work on them), not the workers slow.
 
-The JSON line has one key per scenario, ``stock_highway_v0``, ``fast_vs_stock_50`` (lane change, 50 vehicles)
-and the details under ``engines`` and ``vector``.
+The JSON line has one key per scenario, ``stock_highway_v0``, ``fast_vs_stock_50`` (lane change, 50 vehicles),
+``vector_2_vs_1``, ``parallel_2_vs_1`` and the details under ``engines``, ``vector`` and ``parallel``.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import multiprocessing as mp
 import statistics
 import time
 from collections.abc import Callable
@@ -85,6 +89,39 @@ def run_vector(workers: int, decisions: int, seed: int) -> float:
         envs.close()
 
 
+def _plain_worker(decisions: int, seed: int, ready, results) -> None:
+    """One process stepping one lane-change env: the work of a vector-env worker without the vector env."""
+    import sim_bridge
+
+    env = sim_bridge.make("lane-change", road_engine="fast")
+    env.reset(seed=seed)
+    env.action_space.seed(seed)
+    env.step(env.action_space.sample())
+    ready.wait()  # all processes start timing together
+    start = time.perf_counter()
+    for _ in range(decisions):
+        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        if terminated or truncated:
+            env.reset()
+    results.put(time.perf_counter() - start)
+    env.close()
+
+
+def run_parallel(processes: int, decisions: int, seed: int) -> float:
+    """Total decisions/s of ``processes`` independent plain processes (the machine's parallel ceiling)."""
+    ctx = mp.get_context("fork")  # the vector env's default start method on Linux
+    ready, results = ctx.Barrier(processes + 1), ctx.Queue()
+    workers = [ctx.Process(target=_plain_worker, args=(decisions, seed + i, ready, results), daemon=True)
+               for i in range(processes)]  # fmt: skip
+    for w in workers:
+        w.start()
+    ready.wait()
+    elapsed = max(results.get(timeout=600) for _ in workers)  # until the slowest is done, like a vector step
+    for w in workers:
+        w.join()
+    return processes * decisions / elapsed
+
+
 def main(args: argparse.Namespace) -> int:
     import highway_env  # noqa: F401  (registers highway-v0)
 
@@ -102,6 +139,7 @@ def main(args: argparse.Namespace) -> int:
                                                                                args.decisions, seed)))
     for k in args.workers:
         jobs.append((f"vector@{k}", lambda seed, k=k: (run_vector(k, args.decisions, seed), float("nan"))))
+        jobs.append((f"parallel@{k}", lambda seed, k=k: (run_parallel(k, args.decisions, seed), float("nan"))))
 
     samples: dict[str, list[tuple[float, float]]] = {key: [] for key, _ in jobs}
     with tqdm(total=len(jobs) * args.repeats, desc="bench sim", unit="figure") as bar:
@@ -119,6 +157,7 @@ def main(args: argparse.Namespace) -> int:
         for n in args.vehicles
     }
     vector = {str(k): rate[f"vector@{k}"] for k in args.workers}
+    parallel = {str(k): rate[f"parallel@{k}"] for k in args.workers}
     print(f"decisions/s, random actions, median of {args.repeats} x {args.decisions} decisions")
     for key in (*SCENARIOS, "stock_highway_v0"):
         print(f"  {key:<18} {rate[key]:8.1f}   ({count[key]:.0f} vehicles)")
@@ -126,13 +165,19 @@ def main(args: argparse.Namespace) -> int:
     for n, row in engines.items():
         print(f"  {n:>4} vehicles (~{row['vehicles']:.0f} alive)  fast {row['fast']:7.1f}  stock {row['stock']:7.1f}"
               f"  ratio {row['ratio']:5.2f}")
-    print("lane change (fast) vectorised, total decisions/s:")
+    print("lane change (fast) vectorised, total decisions/s (plain processes: the machine's ceiling):")
     for k, value in vector.items():
-        print(f"  {k} worker(s)  {value:7.1f}")
+        print(f"  {k} worker(s)  {value:7.1f}   {k} plain process(es) {parallel[k]:7.1f}")
+    scaling = {}
+    if "1" in vector and "2" in vector:
+        scaling = {"vector_2_vs_1": vector["2"] / vector["1"], "parallel_2_vs_1": parallel["2"] / parallel["1"]}
+        print(f"  2 vs 1: vector env {scaling['vector_2_vs_1']:.2f}x, "
+              f"plain processes {scaling['parallel_2_vs_1']:.2f}x")
     if args.json:
         result: dict[str, Any] = {key: rate[key] for key in (*SCENARIOS, "stock_highway_v0")}
         if "50" in engines:
             result["fast_vs_stock_50"] = engines["50"]["ratio"]
-        result.update(engines=engines, vector=vector, decisions=args.decisions, repeats=args.repeats)
+        result.update(scaling, engines=engines, vector=vector, parallel=parallel, decisions=args.decisions,
+                      repeats=args.repeats)
         print(json.dumps(result))
     return 0
