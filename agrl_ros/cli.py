@@ -4,14 +4,19 @@ One general mechanism: ``agrl NAME ...`` runs ``agrl_ros.commands.NAME`` and ``a
 ``agrl_ros.benchmarks.NAME``. Each such module has a docstring (its first line is the help text),
 ``add_arguments(parser)`` and ``main(args) -> int``. Modules are imported only when chosen, so the
 command starts fast and a broken optional module cannot break the others.
+
+One error boundary: a usage error, a bad file (checkpoint, prior, grid) or a refused setting prints one line,
+``agrl NAME: what is wrong``, on stderr and exits 2; ``AGRL_DEBUG=1`` shows the traceback instead.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib
+import os
 import pkgutil
 import sys
+import typing
 from types import ModuleType
 
 GROUPS = {"": "agrl_ros.commands", "bench": "agrl_ros.benchmarks"}
@@ -47,6 +52,11 @@ def main(argv: list[str] | None = None) -> int:
     group = ""
     if argv and argv[0] == "bench":
         group, argv = "bench", argv[1:]
+    if not group and argv[:1] == ["--version"]:
+        from agrl_ros import __version__
+
+        print(f"agrl {__version__}")
+        return 0
     if not argv or argv[0] in {"-h", "--help"}:
         print(_usage(group))
         return 0 if argv else 2
@@ -57,9 +67,33 @@ def main(argv: list[str] | None = None) -> int:
         return 2
     module = _load(package, name)
     prog = f"agrl {group} {name}".replace("  ", " ")
-    parser = argparse.ArgumentParser(prog=prog, description=module.__doc__)
+    parser = _OneLineParser(prog=prog, description=module.__doc__)
     module.add_arguments(parser)
-    return int(module.main(parser.parse_args(rest)) or 0)
+    args = parser.parse_args(rest)
+    try:
+        return int(module.main(args) or 0)
+    except _user_errors() as err:
+        if os.environ.get("AGRL_DEBUG"):
+            raise
+        print(f"{prog}: {err}", file=sys.stderr)
+        return 2
+
+
+class _OneLineParser(argparse.ArgumentParser):
+    """argparse, but a bad option is one line (``agrl NAME: ...``), not the usage block (``--help`` has that)."""
+
+    def error(self, message: str) -> typing.NoReturn:
+        self.exit(2, f"{self.prog}: {message} (--help lists the options)\n")
+
+
+def _user_errors() -> tuple[type[BaseException], ...]:
+    """Errors that mean bad input, not a bug: shown as one line (imported late: the CLI starts fast)."""
+    from agrl_ros.checkpoint import CheckpointError
+    from agrl_ros.commands._args import UsageError
+    from agrl_ros.sweep import GridError
+
+    return (UsageError, CheckpointError, GridError, FileNotFoundError, IsADirectoryError, NotADirectoryError,
+            PermissionError, ValueError)
 
 
 if __name__ == "__main__":

@@ -95,9 +95,16 @@ def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
 
 def evaluate_checkpoint(path, episodes: int, seed: int = 0, env_config: dict[str, Any] | None = None,
                         progress: bool = False) -> dict[str, Any]:  # fmt: skip
-    from agrl_ros.checkpoint import load_checkpoint
+    from agrl_ros.checkpoint import CheckpointError, load_checkpoint
+    from agrl_ros.training import env_names, make_env
 
     ckpt = load_checkpoint(path)
+    env = make_env(ckpt.scenario, env_config)
+    features, actions = env_names(env)
+    env.close()
+    if (tuple(ckpt.feature_names), tuple(ckpt.action_names)) != (features, actions):
+        raise CheckpointError(f"{path}: its {len(ckpt.feature_names)} features and {len(ckpt.action_names)} actions "
+                              f"are not those of {ckpt.scenario} ({len(features)}, {len(actions)})")
     rows = run_episodes(ckpt.model, ckpt.scenario, episodes, seed, env_config, progress)
     return {"checkpoint": str(path), "scenario": ckpt.scenario, "method": ckpt.method, "episodes": episodes,
             "env_config": env_config or {}, "metrics": summarise(rows), "per_episode": rows}  # fmt: skip

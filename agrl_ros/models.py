@@ -70,16 +70,19 @@ class KANLayer(nn.Module):
     def basis(self, x: Tensor) -> Tensor:
         """B-spline basis values ``[B, in, n_basis]``.
 
-        On a uniform grid every cubic B-spline is the same polynomial of the position inside its cell, so
-        instead of the Cox–de Boor recursion (dozens of tiny tensor ops, which dominate at batch 1) the four
-        non-zero bases of a point are one small matmul, scattered into place. ``cox_de_boor`` is the
+        On a uniform grid every B-spline of the order is the same polynomial of the position inside its cell,
+        so instead of the Cox–de Boor recursion (dozens of tiny tensor ops, which dominate at batch 1) the
+        order + 1 non-zero bases of a point are one small matmul, scattered into place. ``cox_de_boor`` is the
         general recursion that the tests compare this with.
         """
         lo, hi = self.grid_range
         u = (x.clamp(lo, hi) - lo) * (self.grid_size / (hi - lo))
         cell = u.floor().clamp_(max=self.grid_size - 1)  # x == hi belongs to the last cell, at f = 1
         f = (u - cell).unsqueeze(-1)
-        powers = torch.cat([torch.ones_like(f), f, f * f, f * f * f], -1)
+        powers = [torch.ones_like(f), f]
+        for _ in range(self.spline_order - 1):  # f^k by repeated products: for cubics exactly f * f * f
+            powers.append(powers[-1] * f)
+        powers = torch.cat(powers[: self.spline_order + 1], -1)
         weights = powers @ self.cell_polynomials  # [B, in, order + 1]
         index = cell.long().unsqueeze(-1) + self.window
         return weights.new_zeros(*x.shape, self.n_basis).scatter_(-1, index, weights)

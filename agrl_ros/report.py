@@ -57,7 +57,9 @@ def find_runs(dirs: Sequence[str | Path]) -> list[Run]:
     for d in map(Path, dirs):
         for run_json in [d / "run.json", *sorted(d.rglob("run.json"))]:
             if run_json.exists() and (run_json.parent / "episodes.csv").exists():
-                found.setdefault(run_json.parent.resolve(), load_run(run_json.parent))
+                run = load_run(run_json.parent)
+                if run.rows:  # a run that has not finished an episode yet has nothing to report
+                    found.setdefault(run_json.parent.resolve(), run)
     return list(found.values())
 
 

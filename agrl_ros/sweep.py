@@ -171,11 +171,21 @@ def train_and_evaluate(run: RunSpec) -> dict[str, Any]:
                         max_steps=run.max_steps, progress=False, tensorboard=False, **run.train)  # fmt: skip
     result = evaluate_checkpoint(run.out / "last.pt", run.eval_episodes, run.eval_seed, run.env)
     (run.out / "eval.json").write_text(json.dumps(result, indent=1) + "\n")
-    wall = time.perf_counter() - start
-    done = {**summary, "run": run.name, "wall_s": round(wall, 1), "resumed": resume,
-            "decisions_per_s": round(summary["steps"] / wall, 1) if wall > 0 else None}  # fmt: skip
+    # training's own clock (episodes.csv wall_s) adds up every resumed segment; this call's clock includes eval
+    train_wall = _last_wall(run.out / "episodes.csv")
+    done = {**summary, "run": run.name, "train_wall_s": train_wall, "resumed": resume,
+            "call_wall_s": round(time.perf_counter() - start, 1),
+            "decisions_per_s": round(summary["steps"] / train_wall, 1) if train_wall else None}  # fmt: skip
     (run.out / DONE).write_text(json.dumps(done, indent=1) + "\n")
     return done
+
+
+def _last_wall(csv_path: Path) -> float | None:
+    import csv
+
+    with csv_path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    return float(rows[-1]["wall_s"]) if rows else None
 
 
 def make_prior(source: Path, prior_file: Path, states: int, env: dict[str, Any], seed: int = 12345) -> str:

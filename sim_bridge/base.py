@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 from highway_env.envs.common.abstract import AbstractEnv
 from highway_env.envs.common.graphics import EnvViewer
+from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.objects import Obstacle
 
 from sim_bridge.config import default_config, make_road, merge_config
@@ -37,7 +38,7 @@ class AgrlEnv(AbstractEnv):
         self.layout: Layout | None = None
         self.traffic: Traffic | None = None
         self.perceived: Perceived | None = None
-        self.frame_sink: list[np.ndarray] | None = None  # set by a recorder: one rgb frame per sub-step
+        self.frame_sink: Any = None  # set by a recorder: anything with append(), gets one rgb frame per sub-step
         self._failed = False
         super().__init__(config, render_mode)
 
@@ -88,6 +89,7 @@ class AgrlEnv(AbstractEnv):
         ego = EgoVehicle(self.road, position, heading, speed, target_speed=cfg["ego_target_speed"],
                          longitudinal=cfg["ego_longitudinal"], main_lanes=self.layout.lanes_count,
                          target_speeds=tuple(cfg["ego_target_speeds"]), speed_step=cfg["ego_speed_step"])
+        ego.color = VehicleGraphics.EGO_COLOR  # highway-env colours by class, and the ego is an IDMVehicle subclass
         self.road.vehicles.append(ego)
         self.vehicle = ego
         return ego

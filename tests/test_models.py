@@ -119,3 +119,24 @@ def test_build_model_round_trip():
         torch.testing.assert_close(rebuilt(s), model(s))
     with pytest.raises(ValueError, match="unknown model kind"):
         build_model({"kind": "transformer"})
+
+
+@pytest.mark.parametrize("order", [1, 2, 4])
+def test_other_spline_orders_are_real_b_splines_and_explainable(order):
+    """spline_order is a real option: the closed-form basis equals the recursion, and LRP-KAN the slow loop."""
+    from agrl_ros.attribution import lrp, lrp_reference
+    from agrl_ros.inference import NumpyPAEKAN
+
+    layer = KANLayer(3, 2, spline_order=order)
+    x = torch.linspace(-1.3, 1.3, 97).reshape(-1, 1).repeat(1, 3)
+    torch.testing.assert_close(layer.basis(x), layer.cox_de_boor(x), atol=1e-6, rtol=0)
+    torch.testing.assert_close(layer.basis(x).sum(-1), torch.ones(97, 3), atol=1e-6, rtol=0)
+    assert layer.spline_weight.shape[-1] == 5 + order
+    torch.manual_seed(order)
+    model = PAEKAN(6, 3, spline_order=order)
+    state = torch.rand(6) * 2 - 1
+    slow = lrp_reference(model, state).float()
+    torch.testing.assert_close(lrp(model, state.unsqueeze(0))[0], slow, atol=1e-4, rtol=1e-3)
+    fast = NumpyPAEKAN(model).q_values(state.numpy()[None])
+    q = model(state.unsqueeze(0))[0].detach()
+    torch.testing.assert_close(torch.as_tensor(fast, dtype=torch.float32).reshape(-1), q, atol=1e-5, rtol=1e-5)

@@ -73,8 +73,9 @@ def test_local_grid_runs_both_stages_then_does_nothing(tmp_path: Path) -> None:
 
 def test_a_failing_run_is_reported_and_the_others_finish(tmp_path: Path) -> None:
     grid = tmp_path / "bad.toml"
-    text = TINY.replace('methods = ["kan-idrl", "agrl"]', 'methods = ["dueling"]').replace("seeds = [0]", "seeds = [0, 1]")
-    # seed 1 gets a scenario config that the env refuses at its first reset (3 lanes, 4 speed bands)
+    text = TINY.replace('methods = ["kan-idrl", "agrl"]', 'methods = ["dueling"]')
+    text = text.replace("seeds = [0]", "seeds = [0, 1]")
+    # a scenario config that the env refuses at its first reset (3 lanes, 4 speed bands): both runs fail
     grid.write_text(text.replace("[env]\nduration = 12", "[env]\nduration = 12\n[env.lane-change]\nlanes_count = 3"))
     broken = _sweep(grid, "--workers", "2", "--no-report")
     assert broken.returncode == 1

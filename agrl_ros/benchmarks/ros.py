@@ -145,7 +145,7 @@ def closed_loops(policy: Any, env_config: dict[str, Any], episodes: int) -> dict
 
 
 def main(args: argparse.Namespace) -> int:
-    from agrl_ros.commands.train import parse_assignments
+    from agrl_ros.commands._args import parse_assignments
     from agrl_ros.nodes.processes import NodeProcesses, ensure_ros_env
 
     ros_env = ensure_ros_env()

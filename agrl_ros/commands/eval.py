@@ -9,16 +9,18 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
+
+from agrl_ros.commands._args import at_least
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="policy checkpoint (default: the shipped policy)")
     parser.add_argument("--policy", choices=("keep", "random", "expert"), default=None,
                         help="a reference policy instead of a checkpoint (needs --scenario)")
-    parser.add_argument("--scenario", choices=("lane-change", "yielding", "merging"), default="lane-change",
-                        help="scenario of a reference policy (a checkpoint knows its own)")
-    parser.add_argument("--episodes", type=int, default=20)
+    parser.add_argument("--scenario", choices=("lane-change", "yielding", "merging"), default=None,
+                        help="scenario of a reference policy or of the shipped policy to run (default lane-change); "
+                             "a checkpoint knows its own")
+    parser.add_argument("--episodes", type=at_least(1), default=20)
     parser.add_argument("--seed", type=int, default=0, help="picks the test episodes (never the training ones)")
     parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
     parser.add_argument("--out", default=None, help="also write the result (with per-episode rows) to this JSON file")
@@ -28,25 +30,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     import torch
 
-    from agrl_ros.checkpoint import CheckpointError, shipped_policy_path
-    from agrl_ros.commands.train import parse_assignments
+    from agrl_ros.checkpoint import load_checkpoint, shipped_policy_path
+    from agrl_ros.commands._args import UsageError, env_overrides
     from agrl_ros.evaluation import evaluate_checkpoint, evaluate_reference
 
     torch.set_num_threads(1)
     if args.policy and args.checkpoint:
-        print("agrl eval: give --checkpoint or --policy, not both", file=sys.stderr)
-        return 2
-    env = parse_assignments(args.env)
+        raise UsageError("give --checkpoint or --policy, not both")
     if args.policy:
+        scenario = args.scenario or "lane-change"
         path = args.policy
-        result = evaluate_reference(args.policy, args.scenario, args.episodes, args.seed, env, progress=True)
+        env = env_overrides(scenario, args.env)
+        result = evaluate_reference(args.policy, scenario, args.episodes, args.seed, env, progress=True)
     else:
-        path = args.checkpoint or shipped_policy_path()
-        try:
-            result = evaluate_checkpoint(path, args.episodes, args.seed, env, progress=True)
-        except CheckpointError as err:
-            print(f"agrl eval: {err}", file=sys.stderr)
-            return 1
+        path = args.checkpoint or shipped_policy_path(args.scenario or "lane-change")
+        ckpt = load_checkpoint(path)  # a CheckpointError is one line at the CLI boundary
+        if args.scenario and ckpt.scenario != args.scenario:
+            raise UsageError(f"{path} is a {ckpt.scenario} policy, not a {args.scenario} one")
+        env = env_overrides(ckpt.scenario, args.env)
+        result = evaluate_checkpoint(path, args.episodes, args.seed, env, progress=True)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)

@@ -15,11 +15,13 @@ from pathlib import Path
 import numpy as np
 import torch
 
+from agrl_ros.commands._args import at_least
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a trained KAN-IDRL (or PAE-KAN) checkpoint")
     parser.add_argument("--out", required=True, help="prior file to write")
-    parser.add_argument("--states", type=int, default=2000, help="M, the number of states")
+    parser.add_argument("--states", type=at_least(1), default=2000, help="M, the number of states")
     parser.add_argument("--source", choices=("rollout", "replay"), default="rollout")
     parser.add_argument("--seed", type=int, default=12345)
     parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
@@ -50,20 +52,20 @@ def collect_states(checkpoint, n_states: int, seed: int, env_config: dict) -> np
 def main(args: argparse.Namespace) -> int:
     from agrl_ros.attribution import global_importance_of_policy
     from agrl_ros.checkpoint import load_checkpoint, save_prior
-    from agrl_ros.commands.train import parse_assignments
+    from agrl_ros.commands._args import UsageError, env_overrides
     from agrl_ros.models import PAEKAN
     from agrl_ros.replay import ReplayBuffer
 
     torch.set_num_threads(1)
     ckpt = load_checkpoint(args.checkpoint)
     if not isinstance(ckpt.model, PAEKAN):
-        raise SystemExit(f"{args.checkpoint}: LRP-KAN needs a KAN policy, this is a {ckpt.config['kind']} network")
+        raise UsageError(f"{args.checkpoint}: LRP-KAN needs a KAN policy, this is a {ckpt.config['kind']} network")
     if args.source == "replay":
         replay = ReplayBuffer.load(Path(args.checkpoint).with_suffix(".replay.npz"))
         idx = np.random.default_rng(args.seed).choice(len(replay), size=min(args.states, len(replay)), replace=False)
         states = replay.obs[idx]
     else:
-        states = collect_states(ckpt, args.states, args.seed, parse_assignments(args.env))
+        states = collect_states(ckpt, args.states, args.seed, env_overrides(ckpt.scenario, args.env))
     importance = global_importance_of_policy(ckpt.model, torch.from_numpy(states))
     extra = {"source_checkpoint": str(args.checkpoint), "source_method": ckpt.method, "n_states": int(len(states)),
              "state_source": args.source, "seed": args.seed}  # fmt: skip

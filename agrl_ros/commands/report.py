@@ -10,13 +10,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from agrl_ros.commands._args import at_least
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("dirs", nargs="+", help="run directories, or folders holding them")
     parser.add_argument("--out", required=True)
-    parser.add_argument("--window", type=int, default=None, help="override Table 3's W")
+    parser.add_argument("--window", type=at_least(1), default=None, help="override Table 3's W")
     parser.add_argument("--threshold", type=float, default=None, help="override Table 3's R_th")
-    parser.add_argument("--smooth", type=int, default=10, help="moving-average window of the learning curves")
+    parser.add_argument("--smooth", type=at_least(1), default=10, help="moving-average window of the learning curves")
     parser.add_argument("--heatmap", default=None, help="KAN checkpoint for the attribution heatmap")
     parser.add_argument("--state-seed", type=int, default=7, help="episode seed of the heatmap's state")
     parser.add_argument("--state-step", type=int, default=20, help="greedy decisions before the heatmap's state")
@@ -28,14 +30,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def main(args: argparse.Namespace) -> int:
     from agrl_ros import report
     from agrl_ros.checkpoint import load_checkpoint
-    from agrl_ros.commands.train import parse_assignments
+    from agrl_ros.commands._args import UsageError, parse_assignments
 
-    out = Path(args.out)
-    out.mkdir(parents=True, exist_ok=True)
+    heatmap = load_checkpoint(args.heatmap) if args.heatmap else None  # a bad file fails before any work
     runs = report.find_runs(args.dirs)
     if not runs:
-        print(f"agrl report: no run directories (run.json + episodes.csv) under {args.dirs}")
-        return 1
+        raise UsageError(f"no run with a finished episode (run.json + episodes.csv) under {' '.join(args.dirs)}")
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
     references = report.load_references(args.reference)
     training = report.training_table(runs, args.window, args.threshold)
     test = report.test_table(runs, references)
@@ -45,10 +47,9 @@ def main(args: argparse.Namespace) -> int:
     (out / "comparison.md").write_text(comparison)
     written = report.plot_learning_curves(runs, out, args.smooth, references=references)
     written += report.plot_learning_curves(runs, out, args.smooth, by="decisions", references=references)
-    if args.heatmap:
-        ckpt = load_checkpoint(args.heatmap)
-        state = report.state_after(ckpt, args.state_seed, args.state_step, parse_assignments(args.env))
-        written.append(report.plot_attribution_heatmap(ckpt, state, out / "attribution_heatmap.png"))
+    if heatmap is not None:
+        state = report.state_after(heatmap, args.state_seed, args.state_step, parse_assignments(args.env))
+        written.append(report.plot_attribution_heatmap(heatmap, state, out / "attribution_heatmap.png"))
     print(training)
     print(test)
     print(comparison)

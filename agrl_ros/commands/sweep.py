@@ -109,7 +109,8 @@ def main(args: argparse.Namespace) -> int:
                 run, result = what
                 bar.update(1)
                 tqdm.write(f"done    {run.name}: {result['episodes']} episodes, {result['steps']} decisions, "
-                           f"{result['collisions']} collisions, {result['wall_s']} s ({result['decisions_per_s']}/s)")
+                           f"{result['collisions']} collisions, {result['train_wall_s']} s training "
+                           f"({result['decisions_per_s']} decisions/s)")
             elif kind == "failed":
                 tqdm.write(f"FAILED  {what[0]}: {what[1]}")
             elif kind == "tick":  # the episodes each running run has finished so far

@@ -9,35 +9,25 @@ from __future__ import annotations
 import argparse
 import json
 
+from agrl_ros.commands._args import at_least, env_overrides, parse_assignments, train_overrides
 from agrl_ros.hyperparams import METHODS, SCENARIOS
 
-
-def parse_assignments(items: list[str]) -> dict:
-    """``KEY=VALUE`` pairs; VALUE is read as JSON when it parses (numbers, true, lists), else as a string."""
-    out = {}
-    for item in items:
-        key, sep, value = item.partition("=")
-        if not sep:
-            raise SystemExit(f"expected KEY=VALUE, got {item!r}")
-        try:
-            out[key] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key] = value
-    return out
+__all__ = ["add_arguments", "main", "parse_assignments"]  # parse_assignments: kept importable from here
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", choices=sorted(SCENARIOS), default="lane-change")
     parser.add_argument("--method", choices=list(METHODS), default="agrl")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--episodes", type=int, default=None, help="default: Table 2's count for the scenario")
+    parser.add_argument("--episodes", type=at_least(1), default=None, help="default: Table 2's count for the scenario")
     parser.add_argument("--out", required=True, help="run directory")
     parser.add_argument("--prior", default=None, help="global prior file (agrl prior) for the gated AGRL methods")
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt and its replay buffer")
-    parser.add_argument("--checkpoint-every", type=int, default=10, help="episodes between checkpoints")
+    parser.add_argument("--force", action="store_true", help="start afresh in an OUT that holds a run (deletes it)")
+    parser.add_argument("--checkpoint-every", type=at_least(1), default=10, help="episodes between checkpoints")
     parser.add_argument(
         "--max-steps",
-        type=int,
+        type=at_least(1),
         default=None,
         help="also stop after the episode in which this many decisions are reached",
     )
@@ -53,13 +43,27 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def main(args: argparse.Namespace) -> int:
+    import shutil
+    from pathlib import Path
+
+    from agrl_ros.commands._args import UsageError
+    from agrl_ros.hyperparams import method_spec
     from agrl_ros.training import train
 
+    env, settings = env_overrides(args.scenario, args.env), train_overrides(args.set)
+    if method_spec(args.method).prior and not args.prior and not args.resume:
+        raise UsageError(f"--method {args.method} needs --prior PRIOR (make one with `agrl prior`)")
+    if args.prior and not Path(args.prior).is_file():
+        raise UsageError(f"--prior {args.prior}: no such file")
+    out = Path(args.out)
+    if (out / "run.json").exists() and not args.resume:
+        if not args.force:
+            raise UsageError(f"--out {out} already holds a run: add --resume to continue it or --force to replace it")
+        shutil.rmtree(out)
     summary = train(
         args.scenario, args.method, args.seed, args.out, episodes=args.episodes, prior=args.prior,
-        resume=args.resume, env_config=parse_assignments(args.env), checkpoint_every=args.checkpoint_every,
-        max_steps=args.max_steps,
-        progress=not args.no_progress, **parse_assignments(args.set),
+        resume=args.resume, env_config=env, checkpoint_every=args.checkpoint_every,
+        max_steps=args.max_steps, progress=not args.no_progress, **settings,
     )  # fmt: skip
     print(json.dumps(summary))
     return 0

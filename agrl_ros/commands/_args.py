@@ -1,0 +1,101 @@
+"""What every command shares: ``KEY=VALUE`` parsing, checks of names and values, and the usage-error type.
+
+A ``UsageError`` (or another error the CLI boundary knows, see ``agrl_ros.cli``) becomes one line on stderr
+and exit code 2. Checks run before any work starts, against the real config keys and field types, so a typo
+is refused up front instead of being ignored or crashing an hour in.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import types
+import typing
+from dataclasses import fields
+from typing import Any
+
+
+class UsageError(Exception):
+    """A command-line mistake: the message names the bad value and what is allowed."""
+
+
+def parse_assignments(items: list[str]) -> dict[str, Any]:
+    """``KEY=VALUE`` pairs; VALUE is read as JSON when it parses (numbers, true, lists, objects), else as a string."""
+    out: dict[str, Any] = {}
+    for item in items:
+        key, sep, value = item.partition("=")
+        if not sep or not key:
+            raise UsageError(f"expected KEY=VALUE, got {item!r}")
+        try:
+            out[key] = json.loads(value)
+        except json.JSONDecodeError:
+            out[key] = value
+    return out
+
+
+def env_overrides(scenario: str, items: list[str]) -> dict[str, Any]:
+    """``--env`` pairs checked against the scenario's config keys (sim_bridge.config.default_config)."""
+    from sim_bridge.config import default_config
+
+    pairs = parse_assignments(items)
+    known = default_config(scenario)
+    unknown = sorted(set(pairs) - set(known))
+    if unknown:
+        raise UsageError(f"--env {', '.join(unknown)}: not {scenario} config keys (docs/scenarios.md lists them)")
+    for key, value in pairs.items():
+        default = known[key]
+        if isinstance(default, dict) and not isinstance(value, dict):
+            raise UsageError(f"--env {key}={value!r}: expected a JSON object like {json.dumps(default)[:60]}")
+        if isinstance(default, bool) != isinstance(value, bool) and default is not None:
+            raise UsageError(f"--env {key}={value!r}: expected true or false")
+        if isinstance(default, int | float) and not isinstance(default, bool) and not isinstance(value, int | float):
+            raise UsageError(f"--env {key}={value!r}: expected a number")
+    return pairs
+
+
+def train_overrides(items: list[str]) -> dict[str, Any]:
+    """``--set`` pairs checked against ``hyperparams.TrainConfig``'s fields and their types."""
+    from agrl_ros.hyperparams import TrainConfig
+
+    pairs = parse_assignments(items)
+    hints = typing.get_type_hints(TrainConfig)
+    types_by_name = {f.name: hints[f.name] for f in fields(TrainConfig)}
+    for key, value in pairs.items():
+        if key not in types_by_name:
+            raise UsageError(f"--set {key}: not a training setting; known: {', '.join(sorted(types_by_name))}")
+        want = types_by_name[key]
+        ok = isinstance(value, int) and not isinstance(value, bool) if want is int else \
+            isinstance(value, int | float) and not isinstance(value, bool) if want is float else True  # fmt: skip
+        if not ok:
+            raise UsageError(f"--set {key}={value!r}: expected {'an integer' if want is int else 'a number'}")
+        if isinstance(value, int | float) and value < 0:
+            raise UsageError(f"--set {key}={value!r}: must not be negative")
+        pairs[key] = float(value) if want is float else value
+    return pairs
+
+
+def at_least(minimum: int | float) -> typing.Callable[[str], int | float]:
+    """argparse type: a number ≥ ``minimum`` (int if ``minimum`` is an int)."""
+    kind: types.FunctionType | type = int if isinstance(minimum, int) else float
+
+    def parse(text: str) -> int | float:
+        try:
+            value = kind(text)
+        except ValueError:
+            raise argparse.ArgumentTypeError(f"{text!r} is not {'an integer' if kind is int else 'a number'}") from None
+        if value < minimum:
+            raise argparse.ArgumentTypeError(f"{text} is below the minimum {minimum}")
+        return value
+
+    return parse
+
+
+def positive_number(text: str) -> float:
+    """argparse type: a number > 0."""
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r} is not a number") from None
+    if not value > 0:
+        raise argparse.ArgumentTypeError(f"{text} must be greater than 0")
+    return value
