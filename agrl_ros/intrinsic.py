@@ -12,7 +12,7 @@ adapted to a 36-value vector observation instead of Atari frames:
 - ICM (Pathak et al. 2017, pathak22/noreward-rl): encoder to a 288-d feature (the reference's conv output
   size), inverse model [φ(s), φ(s')] → a and forward model [φ(s), a] → φ(s'), loss 0.8·L_inv + 0.2·L_fwd
   (``FORWARD_LOSS_WT`` 0.2), bonus η·½‖φ̂(s') − φ(s')‖² with η = 0.01 (``PREDICTION_BETA``), module lr
-  10× the policy's (``PREDICTION_LR_SCALE``).
+  5e-3, i.e. 10× the default policy lr (``PREDICTION_LR_SCALE``); a constant that does not follow ``--set lr``.
 - SimHash (Tang et al. 2017, #Exploration): φ(s) = sign(A s) with A ~ N(0, 1) of k = 32 bits, counts n(φ),
   bonus β/√n(φ(s')) with β = 0.01 (the paper's settings for its low-dimensional control tasks).
 """
@@ -120,7 +120,7 @@ class RND(IntrinsicModule):
 
 
 class ICM(IntrinsicModule):
-    name, lr = "icm", 5e-3  # 10 × the policy's lr (reference PREDICTION_LR_SCALE)
+    name, lr = "icm", 5e-3  # a constant: 10 × the default policy lr 5e-4 (reference PREDICTION_LR_SCALE), not --set lr
 
     def __init__(self, n_features: int, n_actions: int, feature_dim: int = 288, hidden: int = 256,
                  forward_weight: float = 0.2, eta: float = 0.01) -> None:  # fmt: skip
