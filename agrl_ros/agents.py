@@ -57,9 +57,11 @@ def td_target(
 
 
 def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
-    with torch.no_grad():
-        for t, o in zip(target.parameters(), online.parameters(), strict=True):
-            t.lerp_(o, tau)
+    targets, onlines = list(target.parameters()), list(online.parameters())
+    if len(targets) != len(onlines):
+        raise ValueError("target and online networks differ in their parameters")
+    with torch.no_grad():  # one multi-tensor lerp: the same bits as a lerp_ per tensor, one dispatch
+        torch._foreach_lerp_(targets, onlines, tau)
 
 
 def _rng_state(rng: np.random.Generator) -> str:
@@ -98,7 +100,8 @@ class Agent:
         groups: list[dict[str, Any]] = [{"params": list(model.parameters()), "lr": self.config.lr}]
         if intrinsic is not None and intrinsic.lr > 0:
             groups.append({"params": [p for p in intrinsic.parameters() if p.requires_grad], "lr": intrinsic.lr})
-        self.optimizer = torch.optim.Adam(groups)
+        # foreach: Adam's multi-tensor path, bit-identical to the per-tensor loop here (checked), fewer dispatches
+        self.optimizer = torch.optim.Adam(groups, foreach=True)
         self.replay = ReplayBuffer(self.config.buffer_size, len(self.feature_names), seed)
         self.policy = AttributionGuidedPolicy(model, self.feature_names, self.spec.metric, seed)
         self.schedule = EpsilonSchedule(self.config.eps_start, self.config.eps_end, self.config.eps_decay)
@@ -144,12 +147,34 @@ class Agent:
             self.intrinsic.observe(next_obs)
         self.step_count += 1
 
-    def learn(self) -> dict[str, float] | None:
-        """One gradient step on a replay batch, or None before the buffer holds enough (or off-cycle)."""
+    def plan_learn(self) -> np.ndarray | None:
+        """The replay slots of the ``learn()`` that follows the next ``observe``, drawn now; None if none then.
+
+        Same draw, same RNG as ``learn()`` itself would make (nothing else draws from the replay's RNG), so a
+        loop that plans and then calls ``learn(slots)`` computes exactly what ``observe``; ``learn()`` does.
+        """
         cfg = self.config
-        if len(self.replay) < max(cfg.batch_size, cfg.learning_starts) or self.step_count % cfg.train_every:
+        size = min(len(self.replay) + 1, self.replay.capacity)  # after the next observe
+        if size < max(cfg.batch_size, cfg.learning_starts) or (self.step_count + 1) % cfg.train_every:
             return None
-        batch = self.replay.sample(cfg.batch_size)
+        return self.replay.draw(cfg.batch_size, size)
+
+    def learns_without_next(self, slots: np.ndarray) -> bool:
+        """Whether ``learn(slots)`` may run before the next ``observe``: it reads neither the slot that the next
+        transition will fill (or overwrite) nor, with an intrinsic bonus, state that ``observe`` updates."""
+        return self.intrinsic is None and not bool((slots == self.replay.pos).any())
+
+    def learn(self, slots: np.ndarray | None = None) -> dict[str, float] | None:
+        """One gradient step on a replay batch, or None before the buffer holds enough (or off-cycle).
+
+        ``slots`` (from ``plan_learn``) are the batch's slots, drawn in advance; the update is then due.
+        """
+        cfg = self.config
+        if slots is None:
+            if len(self.replay) < max(cfg.batch_size, cfg.learning_starts) or self.step_count % cfg.train_every:
+                return None
+            slots = self.replay.draw(cfg.batch_size)
+        batch = self.replay.gather(slots)
         bonus = self.intrinsic.bonus(batch) if self.intrinsic is not None else None
         y = td_target(self.model, self.target, batch, cfg.gamma, self.spec.double, bonus)
         q = self.model(batch.obs).gather(-1, batch.action.unsqueeze(-1)).squeeze(-1)
@@ -160,7 +185,7 @@ class Agent:
             loss = loss + aux
         self.optimizer.zero_grad(set_to_none=True)
         loss.backward()
-        grad_norm = nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip)
+        grad_norm = nn.utils.clip_grad_norm_(self.model.parameters(), cfg.grad_clip, foreach=True)  # same bits
         self.optimizer.step()
         soft_update(self.target, self.model, cfg.tau)
         self.update_count += 1

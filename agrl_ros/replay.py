@@ -67,10 +67,18 @@ class ReplayBuffer:
 
     def sample(self, batch_size: int) -> Batch:
         """Uniform sample with replacement of stored transitions, as tensors sharing no memory with the buffer."""
-        if self.size == 0:
+        return self.gather(self.draw(batch_size))
+
+    def draw(self, batch_size: int, size: int | None = None) -> np.ndarray:
+        """The slots ``sample`` takes: uniform over the first ``size`` (default: the stored) transitions.
+
+        ``sample`` is ``gather(draw(...))``; drawing apart lets a caller learn which slots the next update
+        reads before the newest transition is stored (``Agent.plan_learn``): the same draw from the same RNG.
+        """
+        size = self.size if size is None else size
+        if size == 0:
             raise ValueError("cannot sample from an empty replay buffer")
-        idx = self.rng.integers(0, self.size, size=batch_size)
-        return self.gather(idx)
+        return self.rng.integers(0, size, size=batch_size)
 
     def gather(self, idx: np.ndarray) -> Batch:
         return Batch(

@@ -41,6 +41,30 @@ def make_env(scenario: str, env_config: dict[str, Any] | None = None):  # -> gym
     return sim_bridge.make(scenario, **(env_config or {}))
 
 
+def loop_env(scenario: str, env_config: dict[str, Any] | None = None) -> tuple[Any, bool]:
+    """(env, whether it steps in its own process) for the training loop.
+
+    With a second core (and fork, and not inside a daemonic process, which may not have children) the env
+    runs in a child process (``sim_bridge.vector.EnvProcess``), so that the loop's update can run while the
+    env steps; results are the same either way. ``AGRL_ENV_PROCESS=0`` keeps it in-process, ``=1`` asks for
+    the child wherever fork exists.
+    """
+    import multiprocessing as mp
+    import sys
+
+    setting = os.environ.get("AGRL_ENV_PROCESS", "auto")
+    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+    wanted = setting == "1" or (setting == "auto" and cores >= 2)
+    if wanted and sys.platform.startswith("linux") and not mp.current_process().daemon:
+        from sim_bridge.vector import EnvProcess
+
+        try:
+            return EnvProcess(scenario, **(env_config or {})), True
+        except (OSError, RuntimeError) as exc:  # e.g. no process left to fork: the in-process env does the same
+            print(f"training: env process unavailable ({exc}); stepping the env in-process", file=sys.stderr)
+    return make_env(scenario, env_config), False
+
+
 def _read_rows(path: Path) -> list[dict[str, str]]:
     if not path.exists():
         return []
@@ -86,7 +110,7 @@ def train(
             "max_steps": max_steps,
             "prior": str(prior) if prior else None, "env_config": env_config or {}, "overrides": overrides}  # fmt: skip
 
-    env = make_env(scenario, env_config)
+    env, env_apart = loop_env(scenario, env_config)
     if resume and last.exists():
         agent = Agent.load(last)
         extra = agent_extra(last)
@@ -122,9 +146,21 @@ def train(
             metrics, losses, explored, epsilon = EpisodeMetrics(), [], 0, agent.epsilon
             while True:
                 decision = agent.act(obs, explore=True)
-                next_obs, reward, terminated, truncated, info = env.step(decision.action)
-                agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
-                stats = agent.learn()
+                # The update after this decision reads slots drawn now. If none is the one this transition will
+                # fill, it does not need the env's answer: it runs while the env process steps. Same order of
+                # random draws and the same arithmetic as step, observe, learn; only the wall clock differs.
+                slots = agent.plan_learn()
+                stats = None
+                if env_apart and slots is not None and agent.learns_without_next(slots):
+                    env.step_async(decision.action)
+                    stats = agent.learn(slots)
+                    next_obs, reward, terminated, truncated, info = env.step_wait()
+                    agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
+                else:
+                    next_obs, reward, terminated, truncated, info = env.step(decision.action)
+                    agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
+                    if slots is not None:
+                        stats = agent.learn(slots)
                 if stats is not None:
                     losses.append(stats["loss"])
                 metrics.add(reward, info)

@@ -63,3 +63,97 @@ def make_vector_env(
         envs = AsyncVectorEnv(fns, context=context, autoreset_mode=mode)
     envs.action_space.seed(seed)  # random-action baselines are reproducible too
     return envs
+
+
+class EnvProcess:
+    """One scenario env stepped in a child process, so that its caller can compute while it steps.
+
+    ``step_async(action)`` sends the action and returns at once; ``step_wait()`` returns what ``env.step``
+    returned. ``reset``, ``step`` and ``close`` are the env's. The child is forked (no re-import, ~10 ms) and
+    builds the env with ``make_env(scenario, **config)``, so it runs exactly the env the caller would have
+    run in-process: same seeds, same results. ``feature_names`` / ``action_names`` (and ``unwrapped``, which
+    carries them) are read once at start. An exception in the child is raised again in the caller.
+    """
+
+    def __init__(self, scenario: str, **config: Any) -> None:
+        import multiprocessing as mp
+
+        ctx = mp.get_context("fork")
+        self._pipe, child = ctx.Pipe()
+        self._process = ctx.Process(target=_env_process_main, args=(child, scenario, config), daemon=True,
+                                    name=f"env-{scenario}")  # fmt: skip
+        self._process.start()
+        child.close()
+        self.feature_names, self.action_names = self._answer()
+        self.unwrapped = self  # what training.env_names reads
+        self._pending = False
+
+    def _answer(self) -> Any:
+        status, value = self._pipe.recv()
+        if status == "error":
+            raise RuntimeError(f"env process: {value}")
+        return value
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        self._pipe.send(("reset", (seed, options)))
+        return self._answer()
+
+    def step_async(self, action: int) -> None:
+        self._pipe.send(("step", action))
+        self._pending = True
+
+    def step_wait(self) -> tuple[Any, float, bool, bool, dict]:
+        self._pending = False
+        return self._answer()
+
+    def step(self, action: int) -> tuple[Any, float, bool, bool, dict]:
+        self.step_async(action)
+        return self.step_wait()
+
+    def close(self) -> None:
+        if self._process.is_alive():
+            try:
+                if self._pending:
+                    self._pipe.recv()
+                self._pipe.send(("close", None))
+                self._pipe.recv()
+            except (BrokenPipeError, EOFError, OSError):
+                pass
+            self._process.join(timeout=5)
+            if self._process.is_alive():
+                self._process.kill()
+                self._process.join()
+        self._pipe.close()
+
+
+def _env_process_main(pipe: Any, scenario: str, config: dict[str, Any]) -> None:
+    """The child of ``EnvProcess``: build the env, then answer reset/step/close until told to stop."""
+    import signal
+    import traceback
+
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle; it closes this process
+    try:
+        env = make_env(scenario, **config)
+        pipe.send(("ok", (tuple(env.unwrapped.feature_names), tuple(env.unwrapped.action_names))))
+    except BaseException:
+        pipe.send(("error", traceback.format_exc()))
+        return
+    try:
+        while True:
+            try:
+                command, arg = pipe.recv()
+            except EOFError:  # the caller went away
+                return
+            try:
+                if command == "step":
+                    pipe.send(("ok", env.step(arg)))
+                elif command == "reset":
+                    seed, options = arg
+                    pipe.send(("ok", env.reset(seed=seed, options=options)))
+                else:
+                    pipe.send(("ok", None))
+                    return
+            except Exception:
+                pipe.send(("error", traceback.format_exc()))
+    finally:
+        env.close()

@@ -34,3 +34,12 @@ def test_bench_ros_json():
         assert result[key] > 0, key
     assert len(result["ros_vs_inprocess_pairs"]) == 2
     assert result["closed_loop_steps"] >= 2  # an episode ends early only on a collision
+
+
+def test_bench_train_json():
+    """agrl train and (when installed) SB3 DQN, shrunk to a few updates; SB3's absence is a line, not a failure."""
+    result = run_json("train", "--decisions", "300", "--parts", "5")
+    assert result["agrl_decisions_per_s"] > 0 and result["agrl_updates"] > 0
+    assert result["env_step_ms"] > 0 and result["agrl_update_ms"] > 0
+    if result["sb3"]:
+        assert result["sb3_decisions_per_s"] > 0 and result["agrl_vs_sb3"] > 0 and result["sb3_update_ms"] > 0

@@ -1,0 +1,77 @@
+"""The training loop's speed-ups change nothing: the env in its own process and the update run while it steps
+give the same episodes and the same weights, bit for bit, as the plain step → observe → learn loop."""
+
+import csv
+
+import numpy as np
+import pytest
+import torch
+
+from agrl_ros.checkpoint import load_checkpoint
+from agrl_ros.replay import ReplayBuffer
+from agrl_ros.training import loop_env, train
+from sim_bridge.vector import EnvProcess
+
+SMALL = {"buffer_size": 2_000, "batch_size": 16, "learning_starts": 16}
+ENV = {"road_engine": "fast"}
+
+
+def _run(tmp_path, monkeypatch, method: str, env_process: str):
+    monkeypatch.setenv("AGRL_ENV_PROCESS", env_process)
+    out = tmp_path / f"{method}-{env_process}"
+    train("lane-change", method, 0, out, episodes=50, env_config=ENV, max_steps=120, progress=False,
+          tensorboard=False, **SMALL)  # fmt: skip
+    with open(out / "episodes.csv", newline="") as f:
+        rows = [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)]
+    return rows, load_checkpoint(out / "last.pt").model.state_dict()
+
+
+@pytest.mark.parametrize("method", ["dueling", "rnd"])  # rnd: an intrinsic bonus, so every update waits
+def test_env_process_and_early_updates_change_nothing(tmp_path, monkeypatch, method):
+    rows_inline, weights_inline = _run(tmp_path, monkeypatch, method, "0")
+    rows_apart, weights_apart = _run(tmp_path, monkeypatch, method, "1")
+    assert rows_apart == rows_inline and int(rows_inline[-1]["updates"]) > 50
+    assert weights_apart.keys() == weights_inline.keys()
+    assert all(torch.equal(weights_apart[k], weights_inline[k]) for k in weights_inline)
+
+
+def test_loop_env_follows_the_setting(monkeypatch):
+    monkeypatch.setenv("AGRL_ENV_PROCESS", "0")
+    env, apart = loop_env("yielding", ENV)
+    assert not apart and not isinstance(env, EnvProcess)
+    env.close()
+    monkeypatch.setenv("AGRL_ENV_PROCESS", "1")
+    env, apart = loop_env("yielding", ENV)
+    assert apart and isinstance(env, EnvProcess) and len(env.unwrapped.feature_names) == 42
+    env.close()
+
+
+def test_env_process_steps_the_same_env_and_reports_its_errors():
+    import sim_bridge
+
+    local, apart = sim_bridge.make("merging", **ENV), EnvProcess("merging", **ENV)
+    try:
+        a, b = local.reset(seed=3)[0], apart.reset(seed=3)[0]
+        np.testing.assert_array_equal(a, b)
+        for action in [1, 3, 4, 1, 0, 2]:
+            ra, rb = local.step(action), apart.step(action)
+            np.testing.assert_array_equal(ra[0], rb[0])
+            assert ra[1:4] == rb[1:4]
+        with pytest.raises(RuntimeError, match="env process"):
+            apart.step(99)  # not an action: the child's exception comes back
+        apart.step_async(1)  # still serving after an error; close() collects a pending step
+    finally:
+        local.close()
+        apart.close()
+
+
+def test_replay_sample_is_gather_of_draw():
+    a, b = ReplayBuffer(100, 3, seed=5), ReplayBuffer(100, 3, seed=5)
+    for buffer in (a, b):
+        rng = np.random.default_rng(0)
+        for _ in range(40):
+            buffer.add(rng.normal(size=3), 1, 0.5, rng.normal(size=3), False, False)
+    for _ in range(3):
+        sampled, drawn = a.sample(8), b.gather(b.draw(8))
+        np.testing.assert_array_equal(sampled.index, drawn.index)
+        assert torch.equal(sampled.obs, drawn.obs)
