@@ -27,7 +27,16 @@ from highway_env.road.lane import AbstractLane, CircularLane, SineLane, Straight
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
 from highway_env.vehicle.objects import Landmark, RoadObject
 
-from sim_bridge.fast_vehicles import _TWO_PI, _axis_geometry, local_coordinates
+from sim_bridge.fast_vehicles import (
+    _TWO_PI,
+    FastEgoVehicle,
+    FastIDMVehicle,
+    _axis_geometry,
+    _FastIDM,
+    batch_slip,
+    batch_steering,
+    local_coordinates,
+)
 
 if TYPE_CHECKING:
     from highway_env.vehicle.kinematics import Vehicle
@@ -137,6 +146,30 @@ class _LaneEntry:
         self.members = dict(zip(order, s, strict=True))  # order -> s: membership, and the s stock would compute for it
 
 
+_SPLIT_ACT: dict[type, bool] = {}
+_SPLIT_STEP: dict[type, bool] = {}
+
+
+def _splits_act(kind: type) -> bool:
+    """Whether ``kind.act`` is the fast vehicles' own (longitudinal part, then ``steering_control``)."""
+    value = _SPLIT_ACT.get(kind)
+    if value is None:
+        value = _SPLIT_ACT[kind] = (
+            issubclass(kind, _FastIDM) and kind.act in (FastIDMVehicle.act, FastEgoVehicle.act)
+            and kind.steering_control is _FastIDM.steering_control
+            and kind.set_action in (FastIDMVehicle.set_action, FastEgoVehicle.set_action)
+            and kind.longitudinal_act in (FastIDMVehicle.longitudinal_act, FastEgoVehicle.longitudinal_act))
+    return value
+
+
+def _splits_step(kind: type) -> bool:
+    """Whether ``kind.step`` is ``_FastIDM.step`` (timer, clip_actions, slip angle, ``_move``)."""
+    value = _SPLIT_STEP.get(kind)
+    if value is None:
+        value = _SPLIT_STEP[kind] = issubclass(kind, _FastIDM) and kind.step is _FastIDM.step
+    return value
+
+
 class FastRoad(Road):
     """``Road`` with indexed neighbour search and a broad phase for collisions; same constructor, same results."""
 
@@ -162,7 +195,19 @@ class FastRoad(Road):
         # Vehicle.act only stores commands and targets; nothing moves until step(), so one snapshot serves
         # every query made while the vehicles decide.
         with self.indexed():
-            super().act()
+            # Road.act in stock's order, except that the fast vehicles' steering (which only reads the vehicle's
+            # own frozen state and target lane, and which nothing reads before step()) is computed for all of
+            # them at the end, with its transcendental functions over arrays.
+            deferred: list[tuple[_FastIDM, float]] = []
+            for vehicle in self.vehicles:
+                if _splits_act(type(vehicle)):
+                    if not vehicle.crashed:
+                        deferred.append((vehicle, vehicle.longitudinal_act()))
+                else:
+                    vehicle.act()
+            steering = batch_steering([v for v, _ in deferred])
+            for (vehicle, acceleration), angle in zip(deferred, steering, strict=True):
+                vehicle.set_action(angle, acceleration)
 
     @contextmanager
     def indexed(self) -> Iterator[None]:
@@ -322,8 +367,19 @@ class FastRoad(Road):
     def step(self, dt: float) -> None:
         """Move every vehicle, then run stock's collision test on the pairs that the broad phase keeps."""
         self._use_fast_network()
+        # Vehicle.step in stock's order; each reads only its own state, so the fast vehicles' slip angles can
+        # be computed first, over arrays (same bits per element), after their timer and action clipping.
+        batched = [v for v in self.vehicles if _splits_step(type(v))]
+        for vehicle in batched:
+            vehicle.timer += dt
+            vehicle.clip_actions()
+        slip = dict(zip(map(id, batched), batch_slip([v.action["steering"] for v in batched]), strict=True))
         for vehicle in self.vehicles:
-            vehicle.step(dt)
+            beta = slip.get(id(vehicle))
+            if beta is None:
+                vehicle.step(dt)
+            else:
+                vehicle._move(dt, beta)
         entities = self.vehicles + self.objects
         n_vehicles = len(self.vehicles)
         if len(entities) < 2 or any(

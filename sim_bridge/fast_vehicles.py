@@ -225,8 +225,11 @@ class _FastIDM(IDMVehicle):
         """Mirrors ``IDMVehicle.step`` + ``Vehicle.step`` on Python floats; the position array is updated in place."""
         self.timer += dt
         self.clip_actions()
+        self._move(dt, _atan(1 / 2 * _tan(self.action["steering"])))
+
+    def _move(self, dt: float, beta: float) -> None:
+        """The rest of ``step`` once the slip angle ``beta`` is known (``FastRoad.step`` batches it)."""
         action = self.action
-        beta = _atan(1 / 2 * _tan(action["steering"]))
         speed, heading = self.speed, self.heading
         vx, vy = speed * _cos(heading + beta), speed * _sin(heading + beta)  # v = speed * [cos, sin]
         position = self.position
@@ -241,6 +244,32 @@ class _FastIDM(IDMVehicle):
         self.heading = heading + speed * _sin(beta) / (self.LENGTH / 2) * dt
         self.speed = speed + action["acceleration"] * dt
         self.on_state_update()
+
+
+def batch_steering(vehicles: list[_FastIDM]) -> list[float]:
+    """``[v.steering_control(v.target_lane_index) for v in vehicles]`` with the four transcendental calls made
+    once over all vehicles: numpy's array call gives every element the bits of its scalar call (checked on
+    this machine's SVML: arcsin, arctan, tan at lengths 1-200), the rest is ``steering_control`` line by line."""
+    first, second, future = [], [], []
+    for v in vehicles:
+        target_lane = v.road.network.get_lane(v.target_lane_index)
+        s, lateral = local_coordinates(target_lane, v.position)
+        speed = v.speed
+        future.append(target_lane.heading_at(s + speed * v.TAU_PURSUIT))
+        first.append(min(max(-v.KP_LATERAL * lateral / utils.not_zero(speed), -1), 1))
+    heading_commands = np.arcsin(np.array(first, dtype=float)).tolist()
+    for v, lane_future_heading, heading_command in zip(vehicles, future, heading_commands, strict=True):
+        heading_ref = lane_future_heading + min(max(heading_command, -np.pi / 4), np.pi / 4)
+        heading_rate_command = v.KP_HEADING * (((heading_ref - v.heading + np.pi) % _TWO_PI) - np.pi)
+        second.append(min(max(v.LENGTH / 2 / utils.not_zero(v.speed) * heading_rate_command, -1), 1))
+    steering = np.arctan(2 * np.tan(np.arcsin(np.array(second, dtype=float)))).tolist()
+    return [float(min(max(a, -v.MAX_STEERING_ANGLE), v.MAX_STEERING_ANGLE)) for v, a in zip(vehicles, steering,
+                                                                                            strict=True)]
+
+
+def batch_slip(steering: list[float]) -> list[float]:
+    """``[atan(1 / 2 * tan(x)) for x in steering]`` (the kinematic step's slip angle), one array call each."""
+    return np.arctan(1 / 2 * np.tan(np.array(steering, dtype=float))).tolist()
 
 
 def _is_reachable_from(lane: AbstractLane, position: np.ndarray) -> bool:
@@ -260,19 +289,27 @@ class FastIDMVehicle(_FastIDM):
         """Mirrors ``IDMVehicle.act``; ``np.clip`` on scalars -> ``min(max())``."""
         if self.crashed:
             return
+        acceleration = self.longitudinal_act()
+        self.set_action(self.steering_control(self.target_lane_index), acceleration)
+
+    def set_action(self, steering: float, acceleration: float) -> None:
+        """The end of ``act``: the action from ``steering_control``'s value and ``longitudinal_act``'s."""
+        steering = min(max(steering, -self.MAX_STEERING_ANGLE), self.MAX_STEERING_ANGLE)
+        self.action = {"steering": steering, "acceleration": acceleration}  # Vehicle.act (a non-empty dict)
+
+    def longitudinal_act(self) -> float:
+        """``act`` up to the steering: route, lane change, IDM acceleration (clipped). Steering only reads what
+        this sets and nothing reads the steering during ``Road.act``, so it may be computed afterwards."""
         self.follow_road()
         if self.enable_lane_change:
             self.change_lane_policy()
-        steering = self.steering_control(self.target_lane_index)
-        steering = min(max(steering, -self.MAX_STEERING_ANGLE), self.MAX_STEERING_ANGLE)
         road = self.road
         front_vehicle, rear_vehicle = road.neighbour_vehicles(self, self.lane_index)
         acceleration = self.acceleration(self, front_vehicle, rear_vehicle)
         if self.lane_index != self.target_lane_index:
             front_vehicle, rear_vehicle = road.neighbour_vehicles(self, self.target_lane_index)
             acceleration = min(acceleration, self.acceleration(self, front_vehicle, rear_vehicle))
-        acceleration = min(max(acceleration, -self.ACC_MAX), self.ACC_MAX)
-        self.action = {"steering": steering, "acceleration": acceleration}  # Vehicle.act (a non-empty dict)
+        return min(max(acceleration, -self.ACC_MAX), self.ACC_MAX)
 
 
 class FastEgoVehicle(_FastIDM, EgoVehicle):
@@ -282,13 +319,21 @@ class FastEgoVehicle(_FastIDM, EgoVehicle):
         """Mirrors ``EgoVehicle.act``; ``np.clip`` on scalars -> ``min(max())``."""
         if self.crashed:
             return
+        acceleration = self.longitudinal_act()
+        self.set_action(self.steering_control(self.target_lane_index), acceleration)
+
+    def longitudinal_act(self) -> float:
+        """``act`` up to the steering (see ``FastIDMVehicle.longitudinal_act``)."""
         self.follow_road()
-        max_steering = self.MAX_STEERING_ANGLE
-        steering = float(min(max(self.steering_control(self.target_lane_index), -max_steering), max_steering))
         if self.longitudinal == "idm":
             acc = self.acceleration(ego_vehicle=self, front_vehicle=self._leader(self.lane_index))
             if self.lane_index != self.target_lane_index:
                 acc = min(acc, self.acceleration(ego_vehicle=self, front_vehicle=self._leader(self.target_lane_index)))
         else:
             acc = self.speed_control(self.target_speed)
-        Vehicle.act(self, {"steering": steering, "acceleration": float(min(max(acc, -self.ACC_MAX), self.ACC_MAX))})
+        return float(min(max(acc, -self.ACC_MAX), self.ACC_MAX))
+
+    def set_action(self, steering: float, acceleration: float) -> None:
+        max_steering = self.MAX_STEERING_ANGLE
+        Vehicle.act(self, {"steering": float(min(max(steering, -max_steering), max_steering)),
+                           "acceleration": acceleration})  # fmt: skip
