@@ -15,6 +15,7 @@ buffers are not committed) is started again from scratch. Re-running a finished 
 from __future__ import annotations
 
 import json
+import os
 import shutil
 import time
 import tomllib
@@ -159,6 +160,9 @@ def train_and_evaluate(run: RunSpec) -> dict[str, Any]:
     from agrl_ros.training import train
 
     torch.set_num_threads(1)
+    # A grid run gets one core (one worker per core, or a Ray task's num_cpus=1): the env steps in-process
+    # rather than in a second process of its own (training.loop_env), which would only contend with other runs.
+    os.environ.setdefault("AGRL_ENV_PROCESS", "0")
     resume = resumable(run)
     if not resume and run.out.exists():
         shutil.rmtree(run.out)  # a partial run without its replay buffer cannot be continued exactly
