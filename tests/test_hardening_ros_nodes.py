@@ -66,13 +66,19 @@ def decider():
             before = len(maneuvers)
             pub.publish(msg)
             assert client.spin_until(lambda: len(maneuvers) > before, 10.0), procs.log("decision_node")[-2000:]
+            d.answered += 1
             return [int(v) for v in maneuvers[-1].data]
 
         def status(done=lambda s: True):
-            client.spin_until(lambda: bool(statuses) and done(decode_json(statuses[-1])), 10.0)
+            """The latest status once it counts every observation answered so far (it lags by up to 0.25 s)."""
+            def fresh(s):
+                return s["observations"] >= d.answered and done(s)
+
+            client.spin_until(lambda: bool(statuses) and fresh(decode_json(statuses[-1])), 10.0)
             return decode_json(statuses[-1])
 
-        yield SimpleNamespace(client=client, procs=procs, proc=proc, pub=pub, ask=ask, status=status)
+        d = SimpleNamespace(client=client, procs=procs, proc=proc, pub=pub, ask=ask, status=status, answered=0)
+        yield d
 
 
 def test_any_header_is_answered_and_the_node_lives(decider):
@@ -101,6 +107,7 @@ def test_a_burst_is_answered_in_part_and_the_drops_are_counted(decider):
 
     status = decider.status(settled)
     assert settled(status), (start, status)
+    decider.answered = status["observations"]
     assert status["dropped"] > start["dropped"]
     assert "never reached this node" in decider.procs.log("decision_node")
 
