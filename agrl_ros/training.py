@@ -41,28 +41,28 @@ def make_env(scenario: str, env_config: dict[str, Any] | None = None):  # -> gym
     return sim_bridge.make(scenario, **(env_config or {}))
 
 
-def loop_env(scenario: str, env_config: dict[str, Any] | None = None) -> tuple[Any, bool]:
-    """(env, whether it steps in its own process) for the training loop.
+def loop_env(scenario: str, env_config: dict[str, Any] | None = None):  # -> sim_bridge.vector.EpisodeEnvs
+    """The loop's env: in-process and, with a second core, a copy in a child process (``EpisodeEnvs``).
 
-    With a second core (and fork, and not inside a daemonic process, which may not have children) the env
-    runs in a child process (``sim_bridge.vector.EnvProcess``), so that the loop's update can run while the
-    env steps; results are the same either way. ``AGRL_ENV_PROCESS=0`` keeps it in-process, ``=1`` asks for
-    the child wherever fork exists.
+    On the child's episodes the update runs while the env steps; results are the same on either copy.
+    ``AGRL_ENV_PROCESS=0`` keeps only the in-process env, ``=1`` only the child (where fork exists), ``auto``
+    (default) both, each episode on whichever has been faster lately. No child inside a daemonic process
+    (it may not have children) or where fork is missing.
     """
     import multiprocessing as mp
     import sys
 
+    from sim_bridge.vector import EpisodeEnvs
+
     setting = os.environ.get("AGRL_ENV_PROCESS", "auto")
     cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    wanted = setting == "1" or (setting == "auto" and cores >= 2)
-    if wanted and sys.platform.startswith("linux") and not mp.current_process().daemon:
-        from sim_bridge.vector import EnvProcess
-
-        try:
-            return EnvProcess(scenario, **(env_config or {})), True
-        except (OSError, RuntimeError) as exc:  # e.g. no process left to fork: the in-process env does the same
-            print(f"training: env process unavailable ({exc}); stepping the env in-process", file=sys.stderr)
-    return make_env(scenario, env_config), False
+    can_fork = sys.platform.startswith("linux") and not mp.current_process().daemon
+    apart = can_fork and (setting == "1" or (setting == "auto" and cores >= 2))
+    try:
+        return EpisodeEnvs(scenario, env_config or {}, local=not (apart and setting == "1"), apart=apart)
+    except (OSError, RuntimeError) as exc:  # e.g. no process left to fork: the in-process env does the same
+        print(f"training: env process unavailable ({exc}); stepping the env in-process", file=sys.stderr)
+        return EpisodeEnvs(scenario, env_config or {}, apart=False)
 
 
 def _read_rows(path: Path) -> list[dict[str, str]]:
@@ -110,7 +110,7 @@ def train(
             "max_steps": max_steps,
             "prior": str(prior) if prior else None, "env_config": env_config or {}, "overrides": overrides}  # fmt: skip
 
-    env, env_apart = loop_env(scenario, env_config)
+    envs = loop_env(scenario, env_config)
     if resume and last.exists():
         agent = Agent.load(last)
         extra = agent_extra(last)
@@ -119,7 +119,7 @@ def train(
         if (agent.scenario, agent.method) != (scenario, method):
             raise ValueError(f"{last} is a {agent.method} run on {agent.scenario}, not {method} on {scenario}")
     else:
-        features, actions = env_names(env)
+        features, actions = env_names(envs)
         agent = build_agent(method, features, actions, scenario, seed, prior=prior, **overrides)
         done, wall_offset, rows = 0, 0.0, []
     (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
@@ -142,6 +142,8 @@ def train(
         for episode in range(done, episodes):
             if max_steps is not None and agent.step_count >= max_steps:
                 break
+            env, env_apart = envs.pick()
+            episode_start = time.perf_counter()
             obs, _ = env.reset(seed=episode_seed(seed, episode))
             metrics, losses, explored, epsilon = EpisodeMetrics(), [], 0, agent.epsilon
             while True:
@@ -168,6 +170,7 @@ def train(
                 obs = next_obs
                 if terminated or truncated:
                     break
+            envs.record(env_apart, time.perf_counter() - episode_start, metrics.steps)
             summary = metrics.summary()
             row = {key: summary[key] for key in CSV_COLUMNS if key in summary}
             wall = round(wall_offset + time.perf_counter() - start, 2)
@@ -192,7 +195,7 @@ def train(
             if (episode + 1) % checkpoint_every == 0 or episode + 1 == episodes or budget_spent:
                 agent.save(last, extra={"episodes_done": episode + 1, "wall_s": row["wall_s"]})
     finally:
-        env.close()
+        envs.close()
         if bar is not None:
             bar.close()
         if writer is not None:

@@ -157,3 +157,56 @@ def _env_process_main(pipe: Any, scenario: str, config: dict[str, Any]) -> None:
                 pipe.send(("error", traceback.format_exc()))
     finally:
         env.close()
+
+
+class EpisodeEnvs:
+    """A scenario env in-process and (``apart=True``) a copy in a child process; each episode runs on one.
+
+    For a loop that starts every episode with ``reset(seed=...)``: that reset fixes the whole episode (the
+    scenarios rebuild road, traffic and RNG from the seed; ``tests/test_speed_training.py`` checks it), so
+    which copy runs an episode changes nothing but the wall clock. The child lets the caller compute while
+    the env steps (``step_async`` / ``step_wait``); the in-process env has no hand-over, which is what wins on
+    a machine whose cores are all busy (each hand-over then waits for the scheduler). ``pick`` chooses per
+    episode: with both copies, one episode on each, then the one with the lower recent time per decision,
+    measuring the other again every ``probe_every`` episodes, as the machine's load changes.
+    """
+
+    WINDOW = 5  # recent episodes per copy that the choice looks at
+
+    def __init__(self, scenario: str, config: dict[str, Any], local: bool = True, apart: bool = True,
+                 probe_every: int = 10) -> None:  # fmt: skip
+        if not (local or apart):
+            raise ValueError("EpisodeEnvs needs at least one of the two copies")
+        self.local = make_env(scenario, **config) if local else None
+        self.apart = EnvProcess(scenario, **config) if apart else None
+        self.probe_every = probe_every
+        self._times: dict[bool, list[tuple[float, int]]] = {False: [], True: []}  # apart? -> (seconds, decisions)
+        self._episodes = 0
+        names = self.local if self.local is not None else self.apart
+        self.unwrapped = names.unwrapped  # feature_names, action_names
+
+    def _rate(self, apart: bool) -> float:
+        recent = self._times[apart][-self.WINDOW:]
+        return sum(t for t, _ in recent) / max(1, sum(n for _, n in recent))
+
+    def pick(self) -> tuple[Any, bool]:
+        """(env for the next episode, whether it is the child process)."""
+        episode, self._episodes = self._episodes, self._episodes + 1
+        if self.local is None or self.apart is None:
+            return (self.local, False) if self.apart is None else (self.apart, True)
+        if episode < 2:
+            return (self.apart, True) if episode else (self.local, False)
+        best = self._rate(True) < self._rate(False)
+        if episode % self.probe_every == 0:
+            best = not best
+        return (self.apart, True) if best else (self.local, False)
+
+    def record(self, apart: bool, seconds: float, decisions: int) -> None:
+        """The wall time of an episode's decisions on one copy (what ``pick`` compares)."""
+        self._times[apart].append((seconds, decisions))
+        del self._times[apart][: -self.WINDOW]
+
+    def close(self) -> None:
+        for env in (self.local, self.apart):
+            if env is not None:
+                env.close()

@@ -10,7 +10,7 @@ import torch
 from agrl_ros.checkpoint import load_checkpoint
 from agrl_ros.replay import ReplayBuffer
 from agrl_ros.training import loop_env, train
-from sim_bridge.vector import EnvProcess
+from sim_bridge.vector import EnvProcess, EpisodeEnvs
 
 SMALL = {"buffer_size": 2_000, "batch_size": 16, "learning_starts": 16}
 ENV = {"road_engine": "fast"}
@@ -28,22 +28,55 @@ def _run(tmp_path, monkeypatch, method: str, env_process: str):
 
 @pytest.mark.parametrize("method", ["dueling", "rnd"])  # rnd: an intrinsic bonus, so every update waits
 def test_env_process_and_early_updates_change_nothing(tmp_path, monkeypatch, method):
+    """In-process only, child only, and both (episodes on either copy): the same run, bit for bit."""
     rows_inline, weights_inline = _run(tmp_path, monkeypatch, method, "0")
-    rows_apart, weights_apart = _run(tmp_path, monkeypatch, method, "1")
-    assert rows_apart == rows_inline and int(rows_inline[-1]["updates"]) > 50
-    assert weights_apart.keys() == weights_inline.keys()
-    assert all(torch.equal(weights_apart[k], weights_inline[k]) for k in weights_inline)
+    assert int(rows_inline[-1]["updates"]) > 50 and len(rows_inline) >= 3  # "auto" runs episodes on both copies
+    for setting in ("1", "auto"):
+        rows, weights = _run(tmp_path, monkeypatch, method, setting)
+        assert rows == rows_inline, setting
+        assert weights.keys() == weights_inline.keys()
+        assert all(torch.equal(weights[k], weights_inline[k]) for k in weights_inline), setting
+
+
+def test_an_episode_is_fixed_by_its_reset_seed():
+    """What lets EpisodeEnvs run any episode on either copy: history before reset(seed) changes nothing."""
+    import sim_bridge
+
+    def trace(env, seed):
+        out = [env.reset(seed=seed)[0].tobytes()]
+        for action in [1, 2, 1, 0, 1, 1]:
+            obs, reward, terminated, truncated, _ = env.step(action)
+            out.append((obs.tobytes(), reward, terminated, truncated))
+            if terminated or truncated:
+                break
+        return out
+
+    for scenario in sorted(sim_bridge.SCENARIOS):
+        fresh, used = sim_bridge.make(scenario, **ENV), sim_bridge.make(scenario, **ENV)
+        trace(used, 11)
+        used.reset()
+        used.step(1)
+        assert trace(fresh, 5) == trace(used, 5), scenario
+
+
+def test_episode_envs_pick_the_faster_copy_and_probe_the_other():
+    envs = EpisodeEnvs("lane-change", ENV, probe_every=4)
+    try:
+        assert [envs.pick()[1] for _ in range(2)] == [False, True]  # one episode on each first
+        envs.record(False, 1.0, 10)
+        envs.record(True, 0.5, 10)  # the child was faster
+        assert [envs.pick()[1] for _ in range(3)] == [True, True, False]  # episode 4 probes the other
+    finally:
+        envs.close()
 
 
 def test_loop_env_follows_the_setting(monkeypatch):
-    monkeypatch.setenv("AGRL_ENV_PROCESS", "0")
-    env, apart = loop_env("yielding", ENV)
-    assert not apart and not isinstance(env, EnvProcess)
-    env.close()
-    monkeypatch.setenv("AGRL_ENV_PROCESS", "1")
-    env, apart = loop_env("yielding", ENV)
-    assert apart and isinstance(env, EnvProcess) and len(env.unwrapped.feature_names) == 42
-    env.close()
+    for setting, local, apart in (("0", True, False), ("1", False, True), ("auto", True, True)):
+        monkeypatch.setenv("AGRL_ENV_PROCESS", setting)
+        envs = loop_env("yielding", ENV)
+        assert (envs.local is not None, isinstance(envs.apart, EnvProcess)) == (local, apart), setting
+        assert len(envs.unwrapped.feature_names) == 42
+        envs.close()
 
 
 def test_env_process_steps_the_same_env_and_reports_its_errors():
