@@ -182,6 +182,7 @@ class FastRoad(Road):
     _lanes: dict[int, _LaneEntry]
     _offsets: dict[LaneIndex, list[tuple[AbstractLane, float]]]
     _kinematics: dict[int, tuple[np.ndarray, np.ndarray]] | None = None  # id -> (direction, velocity), in act()
+    _accelerations: dict[tuple, float] | None = None  # IDM results memoised in act() (fast_vehicles.acceleration)
 
     def _use_fast_network(self) -> None:
         # Vehicles find their lane through road.network every sub-step: switch a plain RoadNetwork to the
@@ -219,10 +220,11 @@ class FastRoad(Road):
         self._lanes = {}
         self._offsets = {}
         self._kinematics = {}
+        self._accelerations = {}
         try:
             yield
         finally:
-            self._entities = self._positions = self._kinematics = None
+            self._entities = self._positions = self._kinematics = self._accelerations = None
             self._order, self._lanes, self._offsets = {}, {}, {}
 
     def neighbour_vehicles(

@@ -160,10 +160,26 @@ class _FastIDM(IDMVehicle):
     def acceleration(
         self, ego_vehicle: ControlledVehicle, front_vehicle: Vehicle = None, rear_vehicle: Vehicle = None
     ) -> float:
-        """Mirrors ``IDMVehicle.acceleration``; ``np.power`` memoised, ``np.clip`` -> ``min(max())``."""
+        """Mirrors ``IDMVehicle.acceleration``; ``np.power`` memoised, ``np.clip`` -> ``min(max())``.
+
+        While the road is frozen (``FastRoad.act``) the result is memoised per (class, ego, front, ego's
+        target speed): a vehicle's own IDM and the MOBIL checks of its neighbours ask for the same pairs, and
+        nothing the result reads (positions, speeds, lanes, the class's IDM constants) changes until step().
+        """
         if not ego_vehicle or not isinstance(ego_vehicle, Vehicle):
             return 0
         ego_target_speed = getattr(ego_vehicle, "target_speed", 0)
+        memo = getattr(self.road, "_accelerations", None)
+        if memo is None:
+            return self._acceleration(ego_vehicle, front_vehicle, ego_target_speed)
+        key = (type(self), id(ego_vehicle), id(front_vehicle) if front_vehicle else None, ego_target_speed)
+        value = memo.get(key)
+        if value is None:
+            value = memo[key] = self._acceleration(ego_vehicle, front_vehicle, ego_target_speed)
+        return value
+
+    def _acceleration(self, ego_vehicle: Vehicle, front_vehicle: Vehicle | None, ego_target_speed: float) -> float:
+        """``IDMVehicle.acceleration`` from its second line on."""
         lane = ego_vehicle.lane
         if lane and lane.speed_limit is not None:
             ego_target_speed = min(max(ego_target_speed, 0), lane.speed_limit)
