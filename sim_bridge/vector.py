@@ -80,8 +80,8 @@ class EnvProcess:
 
         ctx = mp.get_context("fork")
         self._pipe, child = ctx.Pipe()
-        self._process = ctx.Process(target=_env_process_main, args=(child, scenario, config), daemon=True,
-                                    name=f"env-{scenario}")  # fmt: skip
+        self._process = ctx.Process(target=_env_process_main, args=(child, self._pipe, scenario, config),
+                                    daemon=True, name=f"env-{scenario}")  # fmt: skip
         self._process.start()
         child.close()
         self.feature_names, self.action_names = self._answer()
@@ -126,11 +126,12 @@ class EnvProcess:
         self._pipe.close()
 
 
-def _env_process_main(pipe: Any, scenario: str, config: dict[str, Any]) -> None:
+def _env_process_main(pipe: Any, callers_end: Any, scenario: str, config: dict[str, Any]) -> None:
     """The child of ``EnvProcess``: build the env, then answer reset/step/close until told to stop."""
     import signal
     import traceback
 
+    callers_end.close()  # the fork copied it: closed here, the caller's exit (even a kill) ends recv with EOF
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle; it closes this process
     try:
         env = make_env(scenario, **config)

@@ -108,3 +108,26 @@ def test_replay_sample_is_gather_of_draw():
         sampled, drawn = a.sample(8), b.gather(b.draw(8))
         np.testing.assert_array_equal(sampled.index, drawn.index)
         assert torch.equal(sampled.obs, drawn.obs)
+
+
+def test_env_process_ends_when_its_caller_is_killed(tmp_path):
+    """No orphan: a killed training run's env child sees its pipe close and exits."""
+    import os
+    import subprocess
+    import sys
+    import time
+
+    script = ("import os, signal\nfrom sim_bridge.vector import EnvProcess\n"
+              "env = EnvProcess('lane-change', road_engine='fast')\nenv.reset(seed=0)\n"
+              "print(env._process.pid, flush=True)\nos.kill(os.getpid(), signal.SIGKILL)\n")  # fmt: skip
+    done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
+    child = int(done.stdout.split()[0])
+    deadline = time.monotonic() + 30
+    while time.monotonic() < deadline:
+        try:
+            os.kill(child, 0)
+        except ProcessLookupError:
+            return
+        time.sleep(0.1)
+    os.kill(child, 9)
+    raise AssertionError("the env child outlived its killed caller")
