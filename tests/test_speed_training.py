@@ -125,8 +125,10 @@ def test_env_process_ends_when_its_caller_is_killed(tmp_path):
     deadline = time.monotonic() + 30
     while time.monotonic() < deadline:
         try:
-            os.kill(child, 0)
-        except ProcessLookupError:
+            with open(f"/proc/{child}/stat") as f:
+                if f.read().rsplit(")", 1)[1].split()[0] == "Z":  # exited; reaping is up to the container's init
+                    return
+        except FileNotFoundError:
             return
         time.sleep(0.1)
     os.kill(child, 9)
