@@ -283,6 +283,8 @@ def test_bridge_waits_for_a_recorder_started_after_it(tmp_path):
     with AgrlClient(ns, name="t_hard_rec_client") as client, NodeProcesses() as procs:
         client.collect("observation")
         procs.start("decision_node", {"namespace": ns})
+        maneuver = TOPICS["maneuver"].name(ns)  # the recorder matches the publishers in the graph when it starts
+        assert client.spin_until(lambda: client.node.count_publishers(maneuver) > 0, 60.0), procs.log("decision_node")
         bridge = procs.start("sim_bridge_node", {"namespace": ns, "episodes": 1, "wait_for_recorder": True,
                                                  "scenario_config": json.dumps(FAST)})  # fmt: skip
         assert client.wait_for_publishers(["observation"], 60.0), procs.log("sim_bridge_node")[-2000:]
@@ -293,7 +295,7 @@ def test_bridge_waits_for_a_recorder_started_after_it(tmp_path):
     steps = sum(e["steps"] for e in ends)
     topics = [m.topic for m in read_bag(tmp_path / "bag")]
     assert steps > 0 and len(ends) == 1
-    for key in ("observation", "step", "replay"):
+    for key in ("observation", "step", "replay", "maneuver"):  # maneuver: the decision node's, matched first
         assert topics.count(TOPICS[key].name(ns)) == steps, (key, topics.count(TOPICS[key].name(ns)), steps)
     assert topics.count(TOPICS["episode"].name(ns)) == 3  # start, end, done
 

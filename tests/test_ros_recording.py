@@ -67,6 +67,9 @@ def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("rec")
     with AgrlClient(NS, name="t_rec_client") as client, NodeProcesses() as procs:
         procs.start("decision_node", {"namespace": NS})
+        # The recorders match the publishers already in the graph (the decision node's maneuver) at start.
+        maneuver = TOPICS["maneuver"].name(NS)
+        assert client.spin_until(lambda: client.node.count_publishers(maneuver) > 0, 60.0), procs.log("decision_node")
         # `agrl record` (the command) for the complete bag; the recorder node itself for the one we kill.
         with open(root / "record.log", "wb") as log:
             cli = subprocess.Popen(

@@ -19,6 +19,7 @@ from agrl_ros.recording import BagWriter
 from msg_spec import DEFAULT_NAMESPACE, TOPICS, SpecError, decode_json, message_class, qos_profile
 
 DEFAULT_TOPICS = ("observation", "maneuver", "step", "replay", "episode", "spec", "checkpoint", "clock")
+MATCH_WAIT_S = 3.0  # at most this long at start for the publishers already in the graph to match
 
 
 class RecorderNode(Node):
@@ -40,12 +41,24 @@ class RecorderNode(Node):
             raise StartupError(f"recorder_node: cannot create {self.output}: {err}") from None
         self.done = False
         self.episode_topic = TOPICS["episode"].name(self.namespace)
+        # A bridge waits for this recorder's subscriptions to its own topics before its first step. Those are
+        # made last, once the others (the decision node's maneuver, say) have matched every publisher already
+        # in the graph, so that the bridge's wait covers them too and the bag misses no step.
+        others = [self._subscribe(k) for k in keys if TOPICS[k].publisher != "sim_bridge_node"]
+        deadline = time.monotonic() + MATCH_WAIT_S
+        while time.monotonic() < deadline and any(
+                sub.get_publisher_count() < self.count_publishers(sub.topic_name) for sub in others):  # fmt: skip
+            time.sleep(0.01)
         for key in keys:
-            topic = TOPICS[key]
-            name = topic.name(self.namespace)
-            self.create_subscription(message_class(topic.msg_type), name, self._writer_for(name),
-                                     qos_profile(topic.qos), raw=True)  # fmt: skip
+            if TOPICS[key].publisher == "sim_bridge_node":
+                self._subscribe(key)
         self.get_logger().info(f"recording {sorted(topics)} to {self.output}")
+
+    def _subscribe(self, key: str) -> Any:
+        topic = TOPICS[key]
+        name = topic.name(self.namespace)
+        return self.create_subscription(message_class(topic.msg_type), name, self._writer_for(name),
+                                        qos_profile(topic.qos), raw=True)  # fmt: skip
 
     def _writer_for(self, name: str) -> Any:
         def write(data: bytes) -> None:
