@@ -20,11 +20,11 @@ import math
 from bisect import bisect_left
 from collections.abc import Iterator
 from contextlib import contextmanager
-from typing import TYPE_CHECKING
 
 import numpy as np
 from highway_env.road.lane import AbstractLane, CircularLane, SineLane, StraightLane
 from highway_env.road.road import LaneIndex, Road, RoadNetwork
+from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import Landmark, RoadObject
 
 from sim_bridge.fast_vehicles import (
@@ -38,15 +38,13 @@ from sim_bridge.fast_vehicles import (
     local_coordinates,
 )
 
-if TYPE_CHECKING:
-    from highway_env.vehicle.kinematics import Vehicle
-
 # Widening of the vectorised filters [m]. Vectorised and scalar numpy round differently by a few ulps
 # (~1e-12 m here); this only lets a few more entities through to the exact check.
 _TOL = 1e-6
 _STOCK_COLLISIONS = RoadObject.handle_collisions
 _STOCK_IS_COLLIDING = RoadObject._is_colliding
 _STOCK_ON_LANE = AbstractLane.on_lane
+_STOCK_STATE_UPDATE = Vehicle.on_state_update
 
 
 class FastRoadNetwork(RoadNetwork):
@@ -70,6 +68,36 @@ class FastRoadNetwork(RoadNetwork):
                 (rank, (_from, _to, _id), lane, _axis_geometry(lane))
                 for rank, (_from, _to, _id, lane) in enumerate(flat)])
         return cached[1]
+
+    def closest_lane_indices(self, positions: np.ndarray, headings: np.ndarray) -> list[LaneIndex] | None:
+        """``get_closest_lane_index`` of each row (positions [N, 2], headings [N]) in array arithmetic, or None
+        unless every lane is axis-aligned straight and every value finite (then ask per position).
+
+        The same IEEE operations as the per-position path, element by element (numpy's ``remainder`` is the
+        one stock's ``wrap_to_pi`` uses), and ``argmin`` keeps the first of equal distances, like stock's.
+        """
+        table = self._axis_table()
+        if table is None or not (np.isfinite(positions).all() and np.isfinite(headings).all()):
+            return None
+        indexes, sx, sy, d0, d1, l0, l1, length, heading = table
+        dx, dy = positions[:, :1] - sx, positions[:, 1:] - sy
+        s = dx * d0 + dy * d1
+        distance = np.abs(dx * l0 + dy * l1) + np.maximum(s - length, 0) + np.maximum(0 - s, 0)
+        distance = distance + 1.0 * np.abs(((headings[:, None] - heading + np.pi) % _TWO_PI) - np.pi)
+        return [indexes[k] for k in np.argmin(distance, axis=1).tolist()]
+
+    def _axis_table(self) -> tuple | None:
+        """(indexes, then one [L] array per axis-geometry field) of the lanes in graph order, or None."""
+        lanes = self._flat_lanes()
+        cached = self.__dict__.get("_fast_axis_table")
+        if cached is not None and cached[0] is lanes:
+            return cached[1]
+        table = None
+        if lanes and all(g is not None for *_, g in lanes):
+            columns = np.array([g for *_, g in lanes], dtype=float).T
+            table = ([index for _, index, _, _ in lanes], *columns)
+        self.__dict__["_fast_axis_table"] = (lanes, table)
+        return table
 
     def add_lane(self, _from: str, _to: str, lane: AbstractLane) -> None:
         super().add_lane(_from, _to, lane)
@@ -376,12 +404,29 @@ class FastRoad(Road):
             vehicle.timer += dt
             vehicle.clip_actions()
         slip = dict(zip(map(id, batched), batch_slip([v.action["steering"] for v in batched]), strict=True))
+        network = self.network
+        # and their lane lookups (on_state_update reads only the vehicle's own new state) over arrays, where
+        # the network allows it (all lanes straight and axis-aligned)
+        batch_lanes = isinstance(network, FastRoadNetwork) and network._axis_table() is not None
+        moved = []
         for vehicle in self.vehicles:
             beta = slip.get(id(vehicle))
             if beta is None:
                 vehicle.step(dt)
+            elif batch_lanes and type(vehicle).on_state_update is _STOCK_STATE_UPDATE:
+                vehicle._move(dt, beta, update=False)
+                moved.append(vehicle)
             else:
                 vehicle._move(dt, beta)
+        if moved:
+            lanes = network.closest_lane_indices(np.array([v.position for v in moved], dtype=float).reshape(-1, 2),
+                                                 np.array([v.heading for v in moved], dtype=float))  # fmt: skip
+            for k, vehicle in enumerate(moved):  # Vehicle.on_state_update with the lane found above
+                vehicle.lane_index = lanes[k] if lanes is not None else network.get_closest_lane_index(
+                    vehicle.position, vehicle.heading)
+                vehicle.lane = network.get_lane(vehicle.lane_index)
+                if self.record_history:
+                    vehicle.history.appendleft(vehicle.create_from(vehicle))
         entities = self.vehicles + self.objects
         n_vehicles = len(self.vehicles)
         if len(entities) < 2 or any(

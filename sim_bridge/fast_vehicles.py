@@ -243,8 +243,9 @@ class _FastIDM(IDMVehicle):
         self.clip_actions()
         self._move(dt, _atan(1 / 2 * _tan(self.action["steering"])))
 
-    def _move(self, dt: float, beta: float) -> None:
-        """The rest of ``step`` once the slip angle ``beta`` is known (``FastRoad.step`` batches it)."""
+    def _move(self, dt: float, beta: float, update: bool = True) -> None:
+        """The rest of ``step`` once the slip angle ``beta`` is known (``FastRoad.step`` batches it, and with
+        ``update=False`` also the lane lookup of ``on_state_update``)."""
         action = self.action
         speed, heading = self.speed, self.heading
         vx, vy = speed * _cos(heading + beta), speed * _sin(heading + beta)  # v = speed * [cos, sin]
@@ -259,7 +260,8 @@ class _FastIDM(IDMVehicle):
         position[0], position[1] = px, py
         self.heading = heading + speed * _sin(beta) / (self.LENGTH / 2) * dt
         self.speed = speed + action["acceleration"] * dt
-        self.on_state_update()
+        if update:
+            self.on_state_update()
 
 
 def batch_steering(vehicles: list[_FastIDM]) -> list[float]:

@@ -224,6 +224,24 @@ def test_closest_lane_matches_stock_including_ties() -> None:
     assert isinstance(straight.get_lane(("0", "1", 0)), StraightLane)
 
 
+def test_batched_closest_lane_matches_stock_including_ties() -> None:
+    """FastRoad.step's array lane lookup (all lanes straight and axis-aligned) against stock, row by row."""
+    stock = RoadNetwork.straight_road_network(4, length=500.0)
+    fast = FastRoadNetwork()
+    fast.graph = stock.graph
+    rng = np.random.default_rng(1)
+    xs = np.concatenate([rng.uniform(-50, 600, 1500), np.repeat([0.0, 250.0, 500.0], 8)])
+    ys = np.concatenate([rng.uniform(-6, 18, 1500), np.tile([2.0, 6.0, 10.0, 0.0, 4.0, 8.0, 12.0, -2.0], 3)])
+    headings = np.concatenate([rng.normal(0, 0.5, 1500), np.zeros(24)])  # the fixed rows sit on lane borders
+    positions = np.stack([xs, ys], axis=1)
+    batched = fast.closest_lane_indices(positions, headings)
+    assert batched == [stock.get_closest_lane_index(p, h) for p, h in zip(positions, headings, strict=True)]
+    assert fast.closest_lane_indices(np.array([[np.nan, 0.0]]), np.zeros(1)) is None  # non-finite: per position
+    merge = FastRoadNetwork()
+    merge.graph = roads.merge(3, 100.0, 50.0, 50.0, 50.0).network.graph
+    assert merge.closest_lane_indices(positions[:3], headings[:3]) is None  # a sine lane: per position
+
+
 def test_vector_env_is_seeded_and_steps() -> None:
     obs = []
     for _ in range(2):
