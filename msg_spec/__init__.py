@@ -1,8 +1,7 @@
 """The agrl topic contract on common_interfaces types: topics, QoS, layouts, names, encoding and validation.
 
 The one home of the scenario names, vehicle slots, feature and action names and the safe action (plain data,
-no highway-env import, so a decision node on a robot needs none); tests/test_msg_spec.py holds sim_bridge's
-own copies equal to these until sim_bridge imports them from here.
+no highway-env import, so a decision node on a robot needs none); sim_bridge imports them from here.
 
 ``msg_spec.topics`` is plain data; ``msg_spec.codec`` encodes and decodes (importing std_msgs only when a
 message is built). docs/ros.md documents the same contract for subscribers that are not Python.

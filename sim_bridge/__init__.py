@@ -10,11 +10,9 @@ from typing import Any
 
 import gymnasium as gym
 
-from sim_bridge.base import ACTION_NAMES
-from sim_bridge.observation import FEATURES, SLOTS, feature_names
+from msg_spec.topics import ACTION_NAMES, FEATURES_PER_VEHICLE, SAFE_ACTION  # the names' one home
+from sim_bridge.observation import SLOTS, feature_names
 
-FEATURES_PER_VEHICLE = FEATURES
-SAFE_ACTION = 1  # lane keep
 # v1 (the calibrated scenarios of docs/scenarios.md: lanes that differ in speed, fixed-length episodes, new reward
 # weights) replaced v0; v0 ids are no longer registered, so gymnasium refuses them with "deprecated, use -v1".
 SCENARIOS = {"lane-change": "agrl/LaneChange-v1", "yielding": "agrl/Yielding-v1", "merging": "agrl/Merging-v1"}

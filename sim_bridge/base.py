@@ -16,14 +16,13 @@ from highway_env.envs.common.graphics import EnvViewer
 from highway_env.vehicle.graphics import VehicleGraphics
 from highway_env.vehicle.objects import Obstacle
 
+from msg_spec.topics import ACTION_NAMES
 from sim_bridge.config import default_config, make_road, merge_config
 from sim_bridge.observation import MAIN_SLOTS, Perceived, feature_names, observe
 from sim_bridge.reward import step_reward
 from sim_bridge.roads import Layout
 from sim_bridge.traffic import Traffic
 from sim_bridge.vehicles import EgoVehicle
-
-ACTION_NAMES = ("lane_left", "lane_keep", "lane_right", "accelerate", "decelerate")
 
 
 class AgrlEnv(AbstractEnv):

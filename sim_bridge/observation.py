@@ -16,11 +16,12 @@ import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
+from msg_spec.topics import FEATURES_PER_VEHICLE as FEATURES  # msg_spec: the names' one home
+from msg_spec.topics import RAMP_SLOT, VEHICLE_SLOTS
 from sim_bridge.roads import WIDTH, Layout
 
-FEATURES = ("presence", "x", "y", "vx", "vy", "ax")
-SLOTS = ("ego", "leader", "left_leader", "left_follower", "right_leader", "right_follower", "ramp")
-MAIN_SLOTS = 6
+SLOTS = (*VEHICLE_SLOTS, RAMP_SLOT)
+MAIN_SLOTS = len(VEHICLE_SLOTS)
 
 
 def feature_names(n_slots: int) -> tuple[str, ...]:

@@ -9,7 +9,11 @@ from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
-LANE_LEFT, LANE_KEEP, LANE_RIGHT, ACCELERATE, DECELERATE = range(5)
+from msg_spec.topics import ACTION_NAMES
+
+# Action indices by name from the topic contract (msg_spec), so the two cannot drift apart.
+LANE_LEFT, LANE_KEEP, LANE_RIGHT, ACCELERATE, DECELERATE = (
+    ACTION_NAMES.index(name) for name in ("lane_left", "lane_keep", "lane_right", "accelerate", "decelerate"))
 
 
 class EgoVehicle(IDMVehicle):

@@ -30,7 +30,8 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
-SCENARIOS = ("lane-change", "yielding", "merging")
+from msg_spec.topics import SCENARIOS
+
 STOCK_HIGHWAY = {"lanes_count": 4, "vehicles_count": 50, "simulation_frequency": 15, "policy_frequency": 1}
 SPACING = 30.0  # [m] the paper's initial spacing; lane change has 4 lanes
 LANE_CHANGE_LANES = 4
