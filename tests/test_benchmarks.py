@@ -34,6 +34,8 @@ def test_bench_ros_json():
         assert result[key] > 0, key
     assert len(result["ros_vs_inprocess_pairs"]) == 2
     assert result["closed_loop_steps"] >= 2  # an episode ends early only on a collision
+    # the decision node's own counts say every answer was the policy's (a fallback would fail the bench)
+    assert result["decision_node_status"] and result["fallbacks"] == 0 and result["rejected_maneuvers"] == 0
 
 
 def test_bench_train_json():

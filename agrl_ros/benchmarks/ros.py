@@ -111,10 +111,13 @@ def closed_loops(policy: Any, env_config: dict[str, Any], episodes: int) -> dict
             done, n = terminated or truncated, n + 1
         return n, time.perf_counter() - started
 
+    rejected = [0]
+
     def over_ros(episode: int) -> tuple[int, float]:
         summary = bridge.run_episode(executor, episode, 0.0)
         if summary["decision_timeouts"]:
             raise RuntimeError(f"episode {episode}: {summary['decision_timeouts']} decision timeouts")
+        rejected[0] += int(summary.get("rejected_maneuvers", 0))
         return int(summary["steps"]), float(summary["wall_s"])
 
     totals = {"ros": [0, 0.0], "inprocess": [0, 0.0]}
@@ -141,7 +144,8 @@ def closed_loops(policy: Any, env_config: dict[str, Any], episodes: int) -> dict
     ros_rate, inproc_rate = (totals[k][0] / totals[k][1] for k in ("ros", "inprocess"))
     return {"ros_decisions_per_s": ros_rate, "inprocess_decisions_per_s": inproc_rate,
             "ros_vs_inprocess": ros_rate / inproc_rate, "ros_vs_inprocess_pairs": pairs,
-            "ros_vs_inprocess_pair_median": float(np.median(pairs)), "closed_loop_steps": totals["ros"][0]}  # fmt: skip
+            "ros_vs_inprocess_pair_median": float(np.median(pairs)), "closed_loop_steps": totals["ros"][0],
+            "rejected_maneuvers": rejected[0]}  # fmt: skip
 
 
 def main(args: argparse.Namespace) -> int:
@@ -151,6 +155,7 @@ def main(args: argparse.Namespace) -> int:
     ros_env = ensure_ros_env()
     env_config = {"road_engine": "fast", "duration": args.duration, **parse_assignments(args.env)}
     from agrl_ros.nodes.client import AgrlClient
+    from msg_spec import decode_json
 
     print(f"collecting {args.probes} lane-change states ...", file=sys.stderr, flush=True)
     states = collect_states(env_config, min(args.probes, 400))
@@ -162,6 +167,7 @@ def main(args: argparse.Namespace) -> int:
     policy = shipped_policy()
     echo_blocks, decision_blocks, paced_blocks, whole_blocks, warm_blocks = [], [], [], [], []
     with AgrlClient(name="agrl_bench") as client, NodeProcesses() as procs:
+        statuses = client.collect("status")  # the decision node's counts: a fallback is not a measured decision
         procs.start("echo_node")
         procs.start("decision_node")
         for block in np.array_split(np.arange(len(probes)), args.blocks):
@@ -176,6 +182,8 @@ def main(args: argparse.Namespace) -> int:
         print(f"closed loop: {args.episodes} ROS and {args.episodes} in-process episodes in turn ...", file=sys.stderr,
               flush=True)  # fmt: skip
         loops = closed_loops(policy, env_config, args.episodes)
+        client.spin_until(lambda: bool(statuses), 2.0)
+        status = decode_json(statuses[-1]) if statuses else {}
     echo, decision = np.concatenate(echo_blocks), np.concatenate(decision_blocks)
     paced, whole, warm = (np.concatenate(b) for b in (paced_blocks, whole_blocks, warm_blocks))
     result = {
@@ -184,6 +192,8 @@ def main(args: argparse.Namespace) -> int:
         "decision_inprocess_p50_ms": _pct(paced, 50), "decision_inprocess_p99_ms": _pct(paced, 99),
         "decision_inprocess_back_to_back_p50_ms": _pct(warm, 50), "decision_inprocess_whole_p50_ms": _pct(whole, 50),
         **loops, "probes": args.probes, "domain_id": int(ros_env["ROS_DOMAIN_ID"]),
+        "fallbacks": int(status.get("fallbacks", 0)), "dropped_observations": int(status.get("dropped", 0)),
+        "decision_node_status": bool(status),
     }  # fmt: skip
     overhead = result["roundtrip_p50_ms"] - result["decision_inprocess_p50_ms"]
     result["ros_overhead_p50_ms"] = overhead
@@ -208,6 +218,12 @@ def main(args: argparse.Namespace) -> int:
           f"{result['ros_vs_inprocess_pair_median']:.3f} x)")  # fmt: skip
     for name, ok in targets.items():
         print(f"  target {name}: {'met' if ok else 'NOT met'}")
+    print(f"decision node: {result['fallbacks']} lane-keep fallbacks, {result['dropped_observations']} dropped "
+          f"observations; bridge: {result['rejected_maneuvers']} rejected maneuvers")
     if args.json:
         print(json.dumps(result))
+    if not status or result["fallbacks"] or result["rejected_maneuvers"]:
+        print("agrl bench ros: " + ("no status from the decision node: its fallbacks are unknown" if not status else
+              "some answers were fallbacks or rejected: the figures do not measure the policy"), file=sys.stderr)
+        return 1
     return 0
