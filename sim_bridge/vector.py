@@ -1,7 +1,8 @@
 """Vectorised scenario environments, so that a training loop can keep both cores busy.
 
-``make_vector_env("lane-change", 2, seed=0)`` runs two copies in worker processes (gymnasium's
-``AsyncVectorEnv``); with one env it stays in-process (``SyncVectorEnv``: no pickling, no process start).
+``make_vector_env("lane-change", 2, seed=0)`` runs two copies: the first in the calling process, the others in
+worker processes (gymnasium's ``AsyncVectorEnv``), stepped at the same time (``InlineFirstVectorEnv``); with
+one env it stays in-process (``SyncVectorEnv``: no pickling, no process start).
 Sub-env ``i`` is seeded with ``seed + i`` at its first reset unless ``reset(seed=...)`` says otherwise, so runs
 are reproducible without the caller remembering to seed.
 """
@@ -12,7 +13,9 @@ from functools import partial
 from typing import Any
 
 import gymnasium as gym
+import numpy as np
 from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+from gymnasium.vector.utils import batch_space
 
 
 class _SeedOnFirstReset(gym.Wrapper):
@@ -60,9 +63,75 @@ def make_vector_env(
     if num_envs == 1:
         envs: gym.vector.VectorEnv = SyncVectorEnv(fns, autoreset_mode=mode)
     else:
-        envs = AsyncVectorEnv(fns, context=context, autoreset_mode=mode)
+        envs = InlineFirstVectorEnv(fns, context=context, autoreset_mode=mode)
     envs.action_space.seed(seed)  # random-action baselines are reproducible too
     return envs
+
+
+class InlineFirstVectorEnv(gym.vector.VectorEnv):
+    """Env 0 in this process, envs 1.. in ``AsyncVectorEnv`` workers; a step runs all of them at once.
+
+    Why not all in workers: the caller would only wait (2 % of a core here) while every step pays a hand-over
+    to each worker and back, and a hand-over waits for the scheduler when the cores are busy. Here the caller's
+    own share steps env 0, with one hand-over fewer per step. Observations, rewards, flags and infos are those
+    of ``SyncVectorEnv`` on the same envs (``tests/test_fast_road.py``).
+    """
+
+    def __init__(self, env_fns: list, context: str | None = None,
+                 autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP) -> None:  # fmt: skip
+        if len(env_fns) < 2:
+            raise ValueError("InlineFirstVectorEnv needs at least two envs")
+        self.local = SyncVectorEnv(env_fns[:1], autoreset_mode=autoreset_mode)
+        self.remote = AsyncVectorEnv(env_fns[1:], context=context, autoreset_mode=autoreset_mode)
+        self.num_envs = len(env_fns)
+        self.metadata = {**self.local.metadata, "autoreset_mode": autoreset_mode}
+        self.render_mode = self.local.render_mode
+        self.single_observation_space = self.local.single_observation_space
+        self.single_action_space = self.local.single_action_space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+
+    def reset(self, *, seed: int | list | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        if seed is None or isinstance(seed, int):  # gymnasium's rule: an int seeds env i with seed + i
+            seed = [None if seed is None else seed + i for i in range(self.num_envs)]
+        self.remote.reset_async(seed=seed[1:], options=options)
+        obs0, info0 = self.local.reset(seed=seed[:1], options=options)
+        obs1, info1 = self.remote.reset_wait()
+        return np.concatenate([obs0, obs1]), _merge_infos(info0, 1, info1, self.num_envs - 1)
+
+    def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict]:
+        actions = np.asarray(actions)
+        self.remote.step_async(actions[1:])
+        first = self.local.step(actions[:1])
+        rest = self.remote.step_wait()
+        merged = tuple(np.concatenate([a, b]) for a, b in zip(first[:4], rest[:4], strict=True))
+        return (*merged, _merge_infos(first[4], 1, rest[4], self.num_envs - 1))
+
+    def close_extras(self, **kwargs: Any) -> None:
+        self.local.close()
+        self.remote.close(**kwargs)
+
+
+def _merge_infos(a: dict, na: int, b: dict, nb: int) -> dict:
+    """Two vector-env info dicts (arrays with ``_key`` masks) as one for ``na + nb`` envs, in env order."""
+    out: dict[str, Any] = {}
+    for key in [*a, *(k for k in b if k not in a)]:
+        if key.startswith("_") and key[1:] in a | b:
+            continue  # a mask: written with its key
+        va, vb = a.get(key), b.get(key)
+        if isinstance(va, dict) or isinstance(vb, dict):
+            out[key] = _merge_infos(va or {}, na, vb or {}, nb)
+        else:
+            like = va if va is not None else vb
+            dtype = like.dtype if isinstance(like, np.ndarray) else np.dtype(object)
+
+            def empty(n: int, dtype: Any = dtype) -> np.ndarray:  # what gymnasium's _add_info leaves unset
+                return np.full(n, None, dtype=object) if dtype.kind == "O" else np.zeros(n, dtype=dtype)
+
+            out[key] = np.concatenate([va if va is not None else empty(na), vb if vb is not None else empty(nb)])
+        out[f"_{key}"] = np.concatenate([a.get(f"_{key}", np.zeros(na, dtype=bool)),
+                                         b.get(f"_{key}", np.zeros(nb, dtype=bool))])  # fmt: skip
+    return out
 
 
 class EnvProcess:

@@ -258,6 +258,48 @@ def test_vector_env_is_seeded_and_steps() -> None:
     single.close()
 
 
+@pytest.mark.parametrize("mode", ["NextStep", "SameStep"])
+def test_two_worker_vector_env_equals_sync(mode: str) -> None:
+    """InlineFirstVectorEnv (env 0 in-process, env 1 in a worker) against SyncVectorEnv on the same envs:
+    observations, rewards, flags and infos at every step, through episode ends and autoresets."""
+    from functools import partial
+
+    from gymnasium.vector import AutoresetMode, SyncVectorEnv
+
+    from sim_bridge.vector import InlineFirstVectorEnv, make_env
+
+    mode = AutoresetMode(mode)
+    fns = [partial(make_env, "merging", 3 + i, road_engine="fast") for i in range(2)]
+    mixed, sync = InlineFirstVectorEnv(fns, autoreset_mode=mode), SyncVectorEnv(fns, autoreset_mode=mode)
+    try:
+        for a, b in zip(mixed.reset(), sync.reset(), strict=True):
+            _assert_same_tree(a, b)
+        rng, ends = np.random.default_rng(0), 0
+        for _ in range(40):
+            actions = rng.integers(0, 5, size=2)
+            stepped, expected = mixed.step(actions), sync.step(actions)
+            for a, b in zip(stepped, expected, strict=True):
+                _assert_same_tree(a, b)
+            ends += int((expected[2] | expected[3]).sum())
+        assert ends > 0  # random merging actions end episodes: autoreset was covered
+    finally:
+        mixed.close()
+        sync.close()
+
+
+def _assert_same_tree(a, b) -> None:
+    if isinstance(b, dict):
+        assert list(a) == list(b) or set(a) == set(b)
+        for key in b:
+            _assert_same_tree(a[key], b[key])
+    elif isinstance(b, np.ndarray) and b.dtype == object:  # e.g. same-step final observations, per env
+        assert isinstance(a, np.ndarray) and a.shape == b.shape
+        for x, y in zip(a.tolist(), b.tolist(), strict=True):
+            _assert_same_tree(x, y)
+    else:
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+
+
 def test_bench_sim_json(capsys: pytest.CaptureFixture[str]) -> None:
     from agrl_ros.benchmarks import sim
 
