@@ -85,11 +85,11 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from agrl_ros.commands.train import parse_assignments
+    from agrl_ros.commands._args import env_overrides
     from agrl_ros.nodes.processes import NodeProcesses, ensure_ros_env
 
+    env_config = {**DEFAULT_ENV, **env_overrides(args.scenario, args.env)}  # checked before any node starts
     ros_env = ensure_ros_env()
-    env_config = {**DEFAULT_ENV, **parse_assignments(args.env)}
     from agrl_ros.nodes.client import AgrlClient
     from msg_spec import decode_json
 

@@ -9,10 +9,8 @@ from __future__ import annotations
 import argparse
 import json
 
-from agrl_ros.commands._args import at_least, env_overrides, parse_assignments, train_overrides
+from agrl_ros.commands._args import at_least, env_overrides, train_overrides
 from agrl_ros.hyperparams import METHODS, SCENARIOS
-
-__all__ = ["add_arguments", "main", "parse_assignments"]  # parse_assignments: kept importable from here
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
