@@ -135,7 +135,11 @@ def main(args: argparse.Namespace) -> int:
     if grid.report_out and not args.no_report:
         from agrl_ros.commands import report
 
-        report.main(argparse.Namespace(dirs=[str(grid.out)], out=str(grid.report_out), window=None, threshold=None,
+        finished = [str(r.out) for r in grid.runs if is_done(r)]  # a run still under way is not a result
+        if not finished:
+            print("agrl sweep: no finished run to report yet", file=sys.stderr)
+            return 1 if failed else 0
+        report.main(argparse.Namespace(dirs=finished, out=str(grid.report_out), window=None, threshold=None,
                                        smooth=10, heatmap=None, state_seed=7, state_step=20, env=[],
                                        reference=[str(grid.reference)] if grid.reference else []))  # fmt: skip
     print(f"agrl sweep: {sum(is_done(r) for r in grid.runs)}/{len(grid.runs)} runs finished, {len(failed)} failed")
