@@ -193,20 +193,13 @@ def _last_wall(csv_path: Path) -> float | None:
 
 
 def make_prior(source: Path, prior_file: Path, states: int, env: dict[str, Any], seed: int = 12345) -> str:
-    """Eq. 14–15, stage 1 → 2: ``agrl prior`` on the finished source run's policy (M greedy states)."""
+    """Stage 1 → 2: ``agrl prior`` (eq. 14–15, M greedy states) on the finished source run's policy."""
     import torch
 
-    from agrl_ros.attribution import global_importance_of_policy
-    from agrl_ros.checkpoint import load_checkpoint, save_prior
-    from agrl_ros.commands.prior import collect_states
+    from agrl_ros.commands.prior import make_prior as prior_of
 
     torch.set_num_threads(1)
-    ckpt = load_checkpoint(source / "last.pt")
-    visited = torch.from_numpy(collect_states(ckpt, states, seed, env))
-    importance = global_importance_of_policy(ckpt.model, visited)
-    extra = {"source_checkpoint": str(source / "last.pt"), "source_method": ckpt.method, "n_states": states,
-             "state_source": "rollout", "seed": seed}  # fmt: skip
-    save_prior(prior_file, importance, feature_names=ckpt.feature_names, scenario=ckpt.scenario, extra=extra)
+    prior_of(source / "last.pt", prior_file, states, seed, env)
     return str(prior_file)
 
 

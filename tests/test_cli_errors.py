@@ -85,3 +85,10 @@ def test_no_traceback_when_debug_is_off(bad: str, tmp_path: Path) -> None:
     else:
         result = agrl("eval", "--episodes", "1", "--env", "duration=5", "--json")
         assert result.returncode == 0 and json.loads(result.stdout.strip().splitlines()[-1])["episodes"] == 1
+
+
+def test_demo_with_an_unknown_scenario_key_ends_with_the_bridges_line() -> None:
+    """The bridge checks scenario_config's keys (the demo process itself imports no simulator)."""
+    result = agrl("demo", "--episodes", "1", "--env", "durationn=5", timeout=120)
+    assert result.returncode == 1 and "durationn are not lane-change config keys" in result.stderr, result.stderr
+    assert "Traceback" not in result.stderr

@@ -75,7 +75,8 @@ def test_bad_checkpoint_keeps_the_old_policy(online, tmp_path):
     publisher(client.node, "checkpoint", NS).publish(announcement)
     assert client.spin_until(lambda: "keeping the current policy" in procs.log("decision_node"), 15.0)
     client.spin_until(lambda: False, 0.3)
-    assert len(online["policy"]) == before  # no new policy announced
+    # the corrupt file is never the policy in use (the trainer may still announce its own last checkpoint)
+    assert all(str(bad) not in p["path"] for p in _policies(online["policy"])[before:])
     # and it still decides
     maneuvers = client.collect("maneuver")
     pub = publisher(client.node, "observation", NS)

@@ -85,10 +85,12 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from agrl_ros.commands._args import env_overrides
+    from agrl_ros.commands._args import parse_assignments
     from agrl_ros.nodes.processes import NodeProcesses, ensure_ros_env
 
-    env_config = {**DEFAULT_ENV, **env_overrides(args.scenario, args.env)}  # checked before any node starts
+    # the keys are checked by the bridge (its scenario_config), which ends the demo with that one line; checking
+    # here would import highway-env (pygame, pandas) into this process, which only talks ROS
+    env_config = {**DEFAULT_ENV, **parse_assignments(args.env)}
     ros_env = ensure_ros_env()
     from agrl_ros.nodes.client import AgrlClient
     from msg_spec import decode_json

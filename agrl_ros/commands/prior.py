@@ -11,6 +11,7 @@ from __future__ import annotations
 import argparse
 import json
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -49,33 +50,44 @@ def collect_states(checkpoint, n_states: int, seed: int, env_config: dict) -> np
     return np.stack(states).astype(np.float32)
 
 
-def main(args: argparse.Namespace) -> int:
+def make_prior(checkpoint: str | Path, out: str | Path, n_states: int, seed: int, env_config: dict,
+               source: str = "rollout") -> tuple[Any, torch.Tensor, int]:  # fmt: skip
+    """Eq. 14–15 for a trained KAN checkpoint, saved as a prior file; (checkpoint, u, M). Also used by agrl sweep."""
     from agrl_ros.attribution import global_importance_of_policy
     from agrl_ros.checkpoint import load_checkpoint, save_prior
-    from agrl_ros.commands._args import UsageError, env_overrides
+    from agrl_ros.commands._args import UsageError
     from agrl_ros.models import PAEKAN
     from agrl_ros.replay import ReplayBuffer
 
-    torch.set_num_threads(1)
-    ckpt = load_checkpoint(args.checkpoint)
+    ckpt = load_checkpoint(checkpoint)
     if not isinstance(ckpt.model, PAEKAN):
-        raise UsageError(f"{args.checkpoint}: LRP-KAN needs a KAN policy, this is a {ckpt.config['kind']} network")
-    if args.source == "replay":
-        replay = ReplayBuffer.load(Path(args.checkpoint).with_suffix(".replay.npz"))
-        idx = np.random.default_rng(args.seed).choice(len(replay), size=min(args.states, len(replay)), replace=False)
+        raise UsageError(f"{checkpoint}: LRP-KAN needs a KAN policy, this is a {ckpt.config['kind']} network")
+    if source == "replay":
+        replay = ReplayBuffer.load(Path(checkpoint).with_suffix(".replay.npz"))
+        idx = np.random.default_rng(seed).choice(len(replay), size=min(n_states, len(replay)), replace=False)
         states = replay.obs[idx]
     else:
-        states = collect_states(ckpt, args.states, args.seed, env_overrides(ckpt.scenario, args.env))
+        states = collect_states(ckpt, n_states, seed, env_config)
     importance = global_importance_of_policy(ckpt.model, torch.from_numpy(states))
-    extra = {"source_checkpoint": str(args.checkpoint), "source_method": ckpt.method, "n_states": int(len(states)),
-             "state_source": args.source, "seed": args.seed}  # fmt: skip
-    save_prior(args.out, importance, feature_names=ckpt.feature_names, scenario=ckpt.scenario, extra=extra)
+    extra = {"source_checkpoint": str(checkpoint), "source_method": ckpt.method, "n_states": int(len(states)),
+             "state_source": source, "seed": seed}  # fmt: skip
+    save_prior(out, importance, feature_names=ckpt.feature_names, scenario=ckpt.scenario, extra=extra)
+    return ckpt, importance, len(states)
+
+
+def main(args: argparse.Namespace) -> int:
+    from agrl_ros.checkpoint import load_checkpoint
+    from agrl_ros.commands._args import env_overrides
+
+    torch.set_num_threads(1)
+    env = env_overrides(load_checkpoint(args.checkpoint).scenario, args.env)
+    ckpt, importance, n_states = make_prior(args.checkpoint, args.out, args.states, args.seed, env, args.source)
     top = torch.argsort(importance, descending=True)[:8].tolist()
     print(
         json.dumps(
             {
                 "out": args.out,
-                "n_states": len(states),
+                "n_states": n_states,
                 "top_features": [[ckpt.feature_names[i], round(float(importance[i]), 5)] for i in top],
             }
         )

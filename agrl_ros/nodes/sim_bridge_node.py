@@ -105,7 +105,12 @@ class SimBridgeNode(Node):
             raise ParameterError(f"sim_bridge_node: parameter scenario_config={config!r}: {err}") from None
 
         import sim_bridge  # lazy: highway-env is slow to import, and parameters are checked first
+        from sim_bridge.config import default_config
 
+        unknown = sorted(set(overrides) - set(default_config(self.scenario)))
+        if unknown:  # a typo would otherwise be ignored silently
+            raise ParameterError(f"sim_bridge_node: parameter scenario_config: {', '.join(unknown)} are not "
+                                 f"{self.scenario} config keys (docs/scenarios.md lists them)")  # fmt: skip
         try:
             self.env = sim_bridge.make(self.scenario, **overrides)
         except Exception as err:  # noqa: BLE001 - a bad override is a start-up error, not a traceback
