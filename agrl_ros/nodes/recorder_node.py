@@ -20,6 +20,7 @@ from msg_spec import DEFAULT_NAMESPACE, TOPICS, SpecError, decode_json, message_
 
 DEFAULT_TOPICS = ("observation", "maneuver", "step", "replay", "episode", "spec", "checkpoint", "clock")
 MATCH_WAIT_S = 3.0  # at most this long at start for the publishers already in the graph to match
+DRAIN_QUIET_S, DRAIN_MAX_S = 0.3, 2.0  # after "done": record until nothing arrived for this long (at most that)
 
 
 class RecorderNode(Node):
@@ -76,6 +77,12 @@ class RecorderNode(Node):
         deadline = time.monotonic() + self.duration_s if self.duration_s > 0 else float("inf")
         while not self.done and time.monotonic() < deadline:
             executor.spin_once(timeout_sec=0.1)
+        if self.done:  # the last maneuvers and steps travel other paths than "done": take what is in flight
+            quiet_since, count, stop = time.monotonic(), self.writer.count, time.monotonic() + DRAIN_MAX_S
+            while time.monotonic() - quiet_since < DRAIN_QUIET_S and time.monotonic() < stop:
+                executor.spin_once(timeout_sec=0.02)
+                if self.writer.count != count:
+                    quiet_since, count = time.monotonic(), self.writer.count
         return 0
 
     def close(self) -> None:

@@ -208,8 +208,10 @@ class SimBridgeNode(Node):
                 recorded = {topic for topic, _ in self.get_subscriber_names_and_types_by_node(name, ns)}
             except Exception:  # noqa: BLE001 - it left the graph between the two calls
                 return False
-            if not recorded:
-                return False  # its subscriptions are not discovered yet
+            if not recorded & {pub.topic_name for pub in publishers}:
+                # a recorder subscribes to this bridge's topics last, once it has matched everything else (the
+                # decision node's maneuvers): until then it is not ready, whatever else it already subscribed
+                return False
             for pub in publishers:
                 if pub.topic_name in recorded and pub.get_subscription_count() < self.count_subscribers(pub.topic_name):
                     return False
