@@ -51,6 +51,8 @@ from msg_spec import (
     spec_payload,
 )
 
+RECORDER_SETTLE_S = 0.3  # a recorder's subscriptions must have stopped appearing for this long
+
 
 class SimBridgeNode(Node):
     def __init__(self, **node_options: Any) -> None:
@@ -84,6 +86,7 @@ class SimBridgeNode(Node):
             'before the first step, also wait for matched subscribers: topic keys, "key" or "key:count" '
             '(e.g. ["episode", "replay:2"]); bounded by wait_for_decider_s',
         )  # fmt: skip
+        self._recorder_seen: tuple[Any, float] = (None, 0.0)  # (recorder, its subscriptions), since when
         self.wait_for_recorder = declare(
             self, "wait_for_recorder", False,
             f"before the first step, wait for a {RECORDER_NODE} (agrl record) to appear, bounded by "
@@ -211,6 +214,13 @@ class SimBridgeNode(Node):
             if not recorded & {pub.topic_name for pub in publishers}:
                 # a recorder subscribes to this bridge's topics last, once it has matched everything else (the
                 # decision node's maneuvers): until then it is not ready, whatever else it already subscribed
+                return False
+            # its subscriptions are discovered one by one: ready once the set has stopped growing for a moment
+            seen = (name, ns, frozenset(recorded))
+            if seen != self._recorder_seen[0]:
+                self._recorder_seen = (seen, time.monotonic())
+                return False
+            if time.monotonic() - self._recorder_seen[1] < RECORDER_SETTLE_S:
                 return False
             for pub in publishers:
                 if pub.topic_name in recorded and pub.get_subscription_count() < self.count_subscribers(pub.topic_name):
