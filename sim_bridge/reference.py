@@ -96,7 +96,7 @@ class Expert:
         return bool(o[0, 3] + relative < 0.5 or relative <= 0.99 * -self.cfg["speed_range"])
 
     def _lane_speed(self, o: np.ndarray, leader: str) -> float:
-        """Speed the lane lets the ego drive: its leader's, if near enough to matter, else the top speed."""
+        """Speed the lane lets the ego drive: its perceived leader's (within the sensor range), else the top speed."""
         if not self._present(o, leader) or self._is_lane_end(o, leader):
             return self.v_top
         return min(o[0, 3] + o[ROW[leader], 3], self.v_top)
