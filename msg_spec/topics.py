@@ -70,6 +70,9 @@ class QoS:
 LOCKSTEP = QoS(reliable=True, depth=10)
 REPLAY = QoS(reliable=True, depth=1000)  # the trainer may fall behind while it learns; keep the backlog
 LATCHED = QoS(reliable=True, transient_local=True, depth=1)
+# Viewer streams (image, markers): a frame lost or a slow viewer must never hold up the lock step, and
+# only the newest frame matters, so best effort, keep last 2.
+VIEWER = QoS(reliable=False, depth=2)
 
 
 @dataclass(frozen=True)
@@ -143,11 +146,21 @@ CLOCK = Topic(
     "clock", "/clock", "rosgraph_msgs/msg/Clock", LOCKSTEP, "sim_bridge_node",
     "simulation time (env time), published after every reset and step; use_sim_time nodes follow it",
 )  # fmt: skip
+IMAGE = Topic(
+    "image", "attribution/image", "sensor_msgs/msg/Image", VIEWER, "decision_node",
+    "rgb8, stamp of the observation: relevance [action, feature] as 12 x 12 px cells, a fixed signed-log "
+    "blue-white-red scale (docs/ros.md), grey gaps between vehicle slots, a black strip on the chosen row",
+)  # fmt: skip
+MARKERS = Topic(
+    "markers", "scene/markers", "visualization_msgs/msg/MarkerArray", VIEWER, "decision_node",
+    "frame <namespace>/ego: DELETEALL, a CUBE per present vehicle coloured by its summed relevance for the "
+    "chosen action (same scale), the road edges, TEXT_VIEW_FACING Q per action and the maneuver",
+)  # fmt: skip
 
 TOPICS: dict[str, Topic] = {
     t.key: t
     for t in (OBSERVATION, MANEUVER, RELEVANCE, SENSITIVITY, Q_VALUES, STEP, REPLAY_TOPIC, EPISODE, SPEC,
-              CHECKPOINT, POLICY, STATUS, CLOCK)
+              CHECKPOINT, POLICY, STATUS, CLOCK, IMAGE, MARKERS)
 }  # fmt: skip
 
 

@@ -33,6 +33,7 @@ from agrl_ros.nodes.common import (
     spin_lockstep,
     subscription,
 )
+from agrl_ros.nodes.viewer_msgs import ViewerPublisher
 from msg_spec import (
     DEFAULT_NAMESPACE,
     NO_KEY,
@@ -76,6 +77,8 @@ class DecisionNode(Node):
         self.publish_attribution = declare(
             self, "publish_attribution", True, "publish relevance, sensitivity and Q-values after each maneuver"
         )
+        self.publish_viewers = declare(self, "publish_viewers", True, "publish attribution/image and scene/markers "
+                                       "(best effort) after the attribution arrays")  # fmt: skip
         self.add_post_set_parameters_callback(self._on_parameters)  # `ros2 param set ... exploration` takes effect
         limit_torch_threads()
         self.decisions = 0
@@ -107,6 +110,7 @@ class DecisionNode(Node):
         self.pub_q = publisher(self, "q_values", ns)
         self.pub_policy = publisher(self, "policy", ns)
         self.pub_status = publisher(self, "status", ns)
+        self.viewers = ViewerPublisher(self) if self.publish_viewers else None
         self._announce_policy()
         self.status_dirty = True
         self.create_timer(STATUS_PERIOD_S, self._publish_status)
@@ -213,6 +217,8 @@ class DecisionNode(Node):
             self.pub_relevance.publish(self.relevance_codec.encode(key, decision.relevance))
             self.pub_sensitivity.publish(self.sensitivity_codec.encode(key, decision.sensitivity))
             self.pub_q.publish(self.q_codec.encode(key, decision.q))
+        if self.viewers is not None:  # last: what a person watches must not delay what the loop needs
+            self.viewers.publish(key, state, decision, self.checkpoint.action_names)
 
     def _count_gap(self, key: Any) -> None:
         if key == NO_KEY:
