@@ -1,46 +1,86 @@
-"""Launch the AGRL loop on a ROS 2 install: sim bridge, decision node and (optionally) the online trainer.
+"""Launch AGRL on a ROS 2 install: the closed loop, or a fleet of N actors feeding one trainer.
 
-    ros2 launch agrl_ros agrl.launch.py
-    ros2 launch agrl_ros agrl.launch.py scenario:=lane-change episodes:=5 exploration:=true trainer:=true
+    ros2 launch agrl_ros agrl.launch.py                                   # bridge + decision node in /agrl
+    ros2 launch agrl_ros agrl.launch.py scenario:=merging episodes:=5 trainer:=true method:=dueling
+    ros2 launch agrl_ros agrl.launch.py actors:=4 steps:=5000 method:=agrl seed:=1   # /agrl/actor0..3 + trainer
 
-Needs ``launch`` and ``launch_ros`` (part of every ROS 2 desktop install; not on PyPI, so the pip set-up
-uses ``agrl demo`` instead, which starts the same executables as processes).
+The nodes, their namespaces, parameters and remaps come from ``agrl_ros.nodes.fleet.plan``, the same plan
+``agrl fleet`` starts as processes. Namespaces are ``Node(namespace=...)`` (every topic name is relative);
+``use_sim_time`` (default true) makes each node follow its own bridge's clock (``/clock`` remapped to
+``<ns>/clock``), except a fleet's trainer, which hears N clocks and keeps wall time. When the bridge exits (all
+bridges, in a fleet) the whole launch shuts down, so no node is left running.
+
+Needs ``launch`` and ``launch_ros`` (part of every ROS 2 install; not on PyPI, so the pip set-up uses
+``agrl demo`` and ``agrl fleet`` instead).
 """
 
-from launch.actions import DeclareLaunchArgument
-from launch.conditions import IfCondition
+from typing import Any
+
+from launch.actions import DeclareLaunchArgument, EmitEvent, OpaqueFunction, RegisterEventHandler
+from launch.event_handlers import OnProcessExit
+from launch.events import Shutdown
 from launch.substitutions import LaunchConfiguration
 from launch_ros.actions import Node
 
+from agrl_ros.nodes.fleet import plan
 from launch import LaunchDescription
 
 ARGUMENTS = {
-    "namespace": ("/agrl", "prefix of every agrl topic"),
+    "namespace": ("/agrl", "namespace of the loop, or of the fleet (actors are <namespace>/actor<i>)"),
+    "actors": ("0", "0 = one closed loop in the namespace; N = N actor pairs feeding one trainer"),
     "scenario": ("lane-change", "lane-change, yielding or merging"),
-    "episodes": ("0", "episodes the bridge runs (0 = until stopped)"),
+    "episodes": ("0", "episodes each bridge runs (0 = until stopped or steps)"),
+    "steps": ("0", "decisions each bridge runs, finishing its episode (0 = no limit)"),
     "mode": ("lockstep", "lockstep or free"),
     "decision_timeout_s": ("1.0", "lock-step wait for each maneuver"),
-    "checkpoint": ("", "policy checkpoint (empty = the shipped policy)"),
-    "exploration": ("false", "attribution-guided exploration in the decision node"),
+    "checkpoint": ("", "initial policy of the decision nodes (empty = the scenario's shipped policy)"),
+    "exploration": ("false", "single loop: attribution-guided exploration (a fleet's actors always explore)"),
     "metric": ("euclidean", "exploration metric: euclidean, cosine, signflip, topk, random"),
-    "trainer": ("false", "also run the online trainer"),
+    "trainer": ("false", "single loop: also run the online trainer (a fleet always has one)"),
+    "method": ("agrl", "the trainer's method (agrl_ros.hyperparams.METHODS)"),
+    "seed": ("0", "seed of the trainer, the bridges (actor i: seed + 10000 i) and the decision nodes"),
+    "prior": ("", "the trainer's global prior for the gated methods (empty = the scenario's shipped one)"),
     "checkpoint_dir": ("agrl_checkpoints", "where the trainer writes checkpoints"),
+    "use_sim_time": ("true", "nodes follow their bridge's simulation clock"),
 }
 
 
+def _truthy(text: str) -> bool:
+    return text.strip().lower() in ("1", "true", "yes", "on")
+
+
+def _nodes(context: Any) -> list[Any]:
+    def value(name: str) -> str:
+        return LaunchConfiguration(name).perform(context)
+
+    actors = int(value("actors"))
+    decision = {"checkpoint": value("checkpoint"), "metric": value("metric")}
+    if actors == 0:
+        decision["exploration"] = _truthy(value("exploration"))
+    learner = {"checkpoint_dir": value("checkpoint_dir"), **({"prior": value("prior")} if value("prior") else {})}
+    specs = plan(actors, value("namespace"), value("scenario"), value("method"), int(value("seed")),
+                 steps_per_actor=int(value("steps")), episodes=int(value("episodes")),
+                 trainer=_truthy(value("trainer")), use_sim_time=_truthy(value("use_sim_time")),
+                 bridge={"mode": value("mode"), "decision_timeout_s": float(value("decision_timeout_s"))},
+                 decision=decision, learner=learner)  # fmt: skip
+    nodes = [Node(package="agrl_ros", executable=s.executable, name=s.executable, namespace=s.namespace,
+                  parameters=[s.params], remappings=list(s.remap.items()), output="screen") for s in specs]  # fmt: skip
+    bridges = [node for node, s in zip(nodes, specs, strict=True) if s.executable == "sim_bridge_node"]
+    exited: set[int] = set()
+
+    def on_bridge_exit(event: Any, _context: Any) -> list[Any]:
+        exited.add(id(event.action))
+        if len(exited) < len(bridges):
+            return []
+        return [EmitEvent(event=Shutdown(reason="every sim bridge has exited"))]
+
+    handlers = [RegisterEventHandler(OnProcessExit(target_action=b, on_exit=on_bridge_exit)) for b in bridges]
+    return [*nodes, *handlers]
+
+
 def generate_launch_description() -> LaunchDescription:
-    arg = {name: LaunchConfiguration(name) for name in ARGUMENTS}
-    ns = {"namespace": arg["namespace"]}
     return LaunchDescription([
         *(DeclareLaunchArgument(name, default_value=default, description=text)
           for name, (default, text) in ARGUMENTS.items()),
-        Node(package="agrl_ros", executable="decision_node", name="decision_node", output="screen",
-             parameters=[{**ns, "checkpoint": arg["checkpoint"], "exploration": arg["exploration"],
-                          "metric": arg["metric"]}]),
-        Node(package="agrl_ros", executable="sim_bridge_node", name="sim_bridge_node", output="screen",
-             parameters=[{**ns, "scenario": arg["scenario"], "episodes": arg["episodes"], "mode": arg["mode"],
-                          "decision_timeout_s": arg["decision_timeout_s"]}]),
-        Node(package="agrl_ros", executable="trainer_node", name="trainer_node", output="screen",
-             condition=IfCondition(arg["trainer"]),
-             parameters=[{**ns, "scenario": arg["scenario"], "checkpoint_dir": arg["checkpoint_dir"]}]),
+        OpaqueFunction(function=_nodes),
     ])  # fmt: skip

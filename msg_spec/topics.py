@@ -65,10 +65,13 @@ class QoS:
     reliable: bool = True
     transient_local: bool = False  # late joiners get the last sample (spec, checkpoint, active policy)
     depth: int = 10
+    keep_all: bool = False  # history keeps every sample until taken (reliable: the writer waits, never drops)
 
 
 LOCKSTEP = QoS(reliable=True, depth=10)
-REPLAY = QoS(reliable=True, depth=1000)  # the trainer may fall behind while it learns; keep the backlog
+# The trainer may fall behind while it learns: keep every transition (depth is unused with keep_all); once DDS
+# holds all it can, the bridge waits for the learner (backpressure, `SimBridgeNode.send_replay`), never drops.
+REPLAY = QoS(reliable=True, depth=1000, keep_all=True)
 LATCHED = QoS(reliable=True, transient_local=True, depth=1)
 # Viewer streams (image, markers): a frame lost or a slow viewer must never hold up the lock step, and
 # only the newest frame matters, so best effort, keep last 2.
@@ -78,16 +81,20 @@ VIEWER = QoS(reliable=False, depth=2)
 @dataclass(frozen=True)
 class Topic:
     key: str  # short name used in code (`topics.OBSERVATION.key`)
-    relative: str  # name under the namespace; absolute names (leading "/") ignore the namespace
+    relative: str  # what nodes create: a relative name, resolved by rcl in the node's namespace (`__ns:=/car1`)
     msg_type: str  # ROS type, "pkg/msg/Name"
     qos: QoS
     publisher: str
     layout: str  # for docs/ros.md: what is in the message
 
     def name(self, namespace: str = DEFAULT_NAMESPACE) -> str:
+        """The name this topic has for a node in ``namespace``: what rcl resolves ``relative`` to. A relative
+        ``namespace`` ("car1") gives a relative name, which the creating node resolves in its own namespace."""
         if self.relative.startswith("/"):
             return self.relative
-        return f"{namespace.rstrip('/')}/{self.relative}" if namespace not in ("", "/") else f"/{self.relative}"
+        if namespace in ("", "/"):
+            return f"/{self.relative}"
+        return f"{namespace.rstrip('/')}/{self.relative}"
 
 
 HDR = "data[0:4] = episode, step, stamp sec, nanosec (layout.data_offset = 4)"
@@ -142,9 +149,17 @@ STATUS = Topic(
     'JSON: {"observations", "decisions", "fallbacks", "dropped", "reasons", "last_fallback"}: counts since '
     "start, republished within 0.25 s of a change (fallback = answered with lane keep)",
 )  # fmt: skip
+TRAINER_STATUS = Topic(
+    "trainer_status", "trainer/status", "std_msgs/msg/String", LATCHED, "trainer_node",
+    'JSON: {"actors": {replay topic: {"received", "lost", "rejected"}}, "transitions", "updates", "rejected", '
+    '"lost", "last_checkpoint_step"}: republished within 0.25 s of a change (lost = gaps in an actor\'s steps)',
+)  # fmt: skip
 CLOCK = Topic(
-    "clock", "/clock", "rosgraph_msgs/msg/Clock", LOCKSTEP, "sim_bridge_node",
-    "simulation time (env time), published after every reset and step; use_sim_time nodes follow it",
+    "clock", "clock", "rosgraph_msgs/msg/Clock", LOCKSTEP, "sim_bridge_node",
+    "simulation time of the run, monotonic across episodes (each episode starts one decision period after the "
+    "last one ended; data[0] of the headers says which episode), after every reset and step; each bridge "
+    "publishes its own in its namespace: point a use_sim_time node at it with `-r /clock:=clock` (or the "
+    "absolute name)",
 )  # fmt: skip
 IMAGE = Topic(
     "image", "attribution/image", "sensor_msgs/msg/Image", VIEWER, "decision_node",
@@ -160,7 +175,7 @@ MARKERS = Topic(
 TOPICS: dict[str, Topic] = {
     t.key: t
     for t in (OBSERVATION, MANEUVER, RELEVANCE, SENSITIVITY, Q_VALUES, STEP, REPLAY_TOPIC, EPISODE, SPEC,
-              CHECKPOINT, POLICY, STATUS, CLOCK, IMAGE, MARKERS)
+              CHECKPOINT, POLICY, STATUS, TRAINER_STATUS, CLOCK, IMAGE, MARKERS)
 }  # fmt: skip
 
 
@@ -174,7 +189,7 @@ def qos_profile(qos: QoS) -> Any:
     from rclpy.qos import DurabilityPolicy, HistoryPolicy, QoSProfile, ReliabilityPolicy
 
     return QoSProfile(
-        history=HistoryPolicy.KEEP_LAST,
+        history=HistoryPolicy.KEEP_ALL if qos.keep_all else HistoryPolicy.KEEP_LAST,
         depth=qos.depth,
         reliability=ReliabilityPolicy.RELIABLE if qos.reliable else ReliabilityPolicy.BEST_EFFORT,
         durability=DurabilityPolicy.TRANSIENT_LOCAL if qos.transient_local else DurabilityPolicy.VOLATILE,

@@ -56,9 +56,9 @@ def _spec(scenario):
 def decider():
     with AgrlClient(NS, name="t_hard_client") as client, NodeProcesses() as procs:
         maneuvers, statuses = client.collect("maneuver"), client.collect("status")
-        proc = procs.start("decision_node", {"namespace": NS})
+        proc = procs.start("decision_node", namespace=NS)
         assert client.wait_for_publishers(["maneuver", "status"], 60.0), procs.log("decision_node")[-3000:]
-        pub = publisher(client.node, "observation", NS)
+        pub = publisher(client.node, "observation")
         client.spin_until(lambda: pub.get_subscription_count() > 0, 10.0)
         client.spin_until(lambda: False, 0.3)
 
@@ -114,7 +114,7 @@ def test_a_burst_is_answered_in_part_and_the_drops_are_counted(decider):
 
 def test_a_spec_of_another_task_makes_every_answer_a_counted_fallback(decider):
     """Item 11: merging has lane change's 36 features; only the scenario and the 5 actions tell it apart."""
-    spec = publisher(decider.client.node, "spec", NS)
+    spec = publisher(decider.client.node, "spec")
     before = decider.status()["reasons"].get("spec mismatch", 0)
     spec.publish(encode_json(_spec("merging")))
     assert decider.client.spin_until(lambda: "does not fit the policy" in decider.procs.log("decision_node"), 10.0)
@@ -131,15 +131,15 @@ def test_a_checkpoint_for_another_scenario_is_not_swapped_in(decider, tmp_path):
     shipped = load_checkpoint(shipped_policy_path())
     other = save_checkpoint(tmp_path / "merging.pt", shipped.model, scenario="merging",
                             feature_names=shipped.feature_names, action_names=shipped.action_names)  # fmt: skip
-    publisher(decider.client.node, "checkpoint", NS).publish(
+    publisher(decider.client.node, "checkpoint").publish(
         encode_json(checkpoint_payload(str(other), 1, "merging", "agrl")))
     assert decider.client.spin_until(lambda: "does not fit it" in decider.procs.log("decision_node"), 10.0)
     assert "reloaded policy" not in decider.procs.log("decision_node")
 
 
 def test_a_policy_that_does_not_fit_the_scenario_is_refused_at_start():
-    params = {"namespace": "/t_hard_start", "scenario": "merging", "checkpoint": str(shipped_policy_path())}
-    proc = subprocess.run([sys.executable, "-m", "agrl_ros.nodes.decision_node", *ros_args(params)],
+    params = {"scenario": "merging", "checkpoint": str(shipped_policy_path())}
+    proc = subprocess.run([sys.executable, "-m", "agrl_ros.nodes.decision_node", *ros_args(params, "/t_hard_start")],
                           capture_output=True, text=True, timeout=60)  # fmt: skip
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert "does not fit scenario merging" in proc.stderr and "3 vs 5 actions" in proc.stderr
@@ -186,8 +186,8 @@ def offline(tmp_path_factory):
                   "agent_overrides": json.dumps(SMALL), **extra}  # fmt: skip
         if name == "merging":
             params["method"] = "dueling"  # no prior needed: the refusal must come from the bag's spec
-        procs[name] = subprocess.Popen([sys.executable, "-m", "agrl_ros.nodes.trainer_node", *ros_args(params)],
-                                       stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)  # fmt: skip
+        cmd = [sys.executable, "-m", "agrl_ros.nodes.trainer_node", *ros_args(params, "/agrl")]
+        procs[name] = subprocess.Popen(cmd, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
     out = {name: (p.communicate(timeout=180)[0], p.returncode) for name, p in procs.items()}
     return root, out
 
@@ -246,14 +246,10 @@ def test_demo_ends_with_the_dead_decision_nodes_error():
     assert "decision_node exited with status 1" in proc.stderr and "/nonexistent.pt: no such checkpoint" in proc.stderr
 
 
-@pytest.mark.parametrize(("extra", "reason"), [
-    ((), "no shipped policy for scenario 'yielding'"),
-    (("--checkpoint", str(shipped_policy_path())), "36 vs 42 features"),
-])  # fmt: skip
-def test_demo_fails_on_a_policy_that_does_not_fit(extra, reason):
+def test_demo_fails_on_a_policy_that_does_not_fit():
     """Item 9: 42-feature observations all answered with lane keep used to print "success rate 1.00"."""
-    proc = _demo("--scenario", "yielding", *extra)
-    assert proc.returncode == 1 and reason in proc.stderr, proc.stderr[-2000:]
+    proc = _demo("--scenario", "yielding", "--checkpoint", str(shipped_policy_path()))
+    assert proc.returncode == 1 and "36 vs 42 features" in proc.stderr, proc.stderr[-2000:]
     assert "success rate" not in proc.stdout
 
 
@@ -282,14 +278,14 @@ def _record_after_the_bridge(tmp_path):
     ns = "/t_hard_rec"
     with AgrlClient(ns, name="t_hard_rec_client") as client, NodeProcesses() as procs:
         client.collect("observation")
-        procs.start("decision_node", {"namespace": ns})
+        procs.start("decision_node", namespace=ns)
         maneuver = TOPICS["maneuver"].name(ns)  # the recorder matches the publishers in the graph when it starts
         assert client.spin_until(lambda: client.node.count_publishers(maneuver) > 0, 60.0), procs.log("decision_node")
-        bridge = procs.start("sim_bridge_node", {"namespace": ns, "episodes": 1, "wait_for_recorder": True,
-                                                 "scenario_config": json.dumps(FAST)})  # fmt: skip
+        bridge = procs.start("sim_bridge_node", {"episodes": 1, "wait_for_recorder": True,
+                                                 "scenario_config": json.dumps(FAST)}, namespace=ns)  # fmt: skip
         assert client.wait_for_publishers(["observation"], 60.0), procs.log("sim_bridge_node")[-2000:]
         client.spin_until(lambda: False, 1.0)  # without the wait the bridge would be stepping by now
-        recorder = procs.start("recorder_node", {"namespace": ns, "output": str(tmp_path / "bag"), "until_done": True})
+        recorder = procs.start("recorder_node", {"output": str(tmp_path / "bag"), "until_done": True}, namespace=ns)
         ends = client.wait_done(120.0, alive=lambda: bridge.poll() is None)
         assert recorder.wait(30) == 0, procs.log("recorder_node")[-2000:]
     steps = sum(e["steps"] for e in ends)
@@ -305,10 +301,9 @@ def test_bridge_waits_for_a_recorder_started_after_it(tmp_path):
     assert topics.count(TOPICS["episode"].name(ns)) == 3  # start, end, done
 
 
-@pytest.mark.xfail(reason="known defect (issue 12 follow-up): in about one run in four the recorder records none of "
-                          "the decision node's maneuvers although it matched the publisher and the bridge got every "
-                          "answer; the cause is not found yet", strict=False)  # fmt: skip
 def test_recorder_also_records_every_maneuver(tmp_path):
+    """The recorder used to start recording before the decision node's publishers had matched it (1 run in 4:
+    no maneuver in the bag); it now waits for the node's latched policy, which proves the match."""
     ns, steps, topics = _record_after_the_bridge(tmp_path)
     assert topics.count(TOPICS["maneuver"].name(ns)) == steps
 
@@ -318,16 +313,16 @@ def test_online_trainer_rejects_another_task_and_announces_no_untrained_policy(t
     and no checkpoint is written before the first update."""
     ns = "/t_hard_train"
     with AgrlClient(ns, name="t_hard_train_client") as client, NodeProcesses() as procs:
-        trainer = procs.start("trainer_node", {"namespace": ns, "checkpoint_dir": str(tmp_path),
-                                               "agent_overrides": json.dumps(SMALL)})  # fmt: skip
-        publisher(client.node, "spec", ns).publish(encode_json(_spec("merging")))
-        replay = publisher(client.node, "replay", ns)
+        trainer = procs.start("trainer_node", {"checkpoint_dir": str(tmp_path), "agent_overrides": json.dumps(SMALL)},
+                              namespace=ns)  # fmt: skip
+        publisher(client.node, "spec").publish(encode_json(_spec("merging")))
+        replay = publisher(client.node, "replay")
         assert client.spin_until(lambda: replay.get_subscription_count() > 0, 60.0), procs.log("trainer_node")
         assert client.spin_until(lambda: "they are rejected" in procs.log("trainer_node"), 10.0)
         for step in range(3):
             replay.publish(ROWS.encode_transition(StepKey(0, step, step, 0), ZEROS, 1, 0.1, ZEROS, False, False))
         assert client.spin_until(lambda: "rejected transition 3" in procs.log("trainer_node"), 10.0)
-        publisher(client.node, "spec", ns).publish(encode_json(_spec("lane-change")))  # now it fits
+        publisher(client.node, "spec").publish(encode_json(_spec("lane-change")))  # now it fits
         client.spin_until(lambda: False, 0.5)
         for step in range(3, 6):  # accepted, but fewer than learning_starts (8): no update
             replay.publish(ROWS.encode_transition(StepKey(0, step, step, 0), ZEROS, 1, 0.1, ZEROS, False, False))

@@ -140,7 +140,9 @@ def test_topic_names_follow_the_namespace():
     names = msg_spec.topic_names("/robot1/agrl")
     assert names["observation"] == "/robot1/agrl/observation"
     assert names["relevance"] == "/robot1/agrl/attribution/relevance"
-    assert names["clock"] == "/clock"
+    assert names["clock"] == "/robot1/agrl/clock"  # each bridge has its own clock (docs/ros.md)
+    assert msg_spec.topic_names("car1")["replay"] == "car1/replay"  # relative: resolved in the node's namespace
+    assert all(not t.relative.startswith("/") for t in msg_spec.TOPICS.values())  # nothing escapes `__ns`
 
 
 def test_docs_table_lists_every_topic():

@@ -36,12 +36,12 @@ def loop():
     with AgrlClient(NS, name="t_loop_client") as client, NodeProcesses() as procs:
         store = {k: client.collect(k) for k in ("observation", "maneuver", "relevance", "sensitivity", "q_values",
                                                  "step", "replay")}  # fmt: skip
-        decider = procs.start("decision_node", {"namespace": NS})
+        decider = procs.start("decision_node", namespace=NS)
         outputs = ("maneuver", "relevance", "sensitivity", "q_values")
         assert client.wait_for_publishers(outputs, 60.0), procs.log("decision_node")[-3000:]
-        bridge = procs.start("sim_bridge_node", {"namespace": NS, "episodes": EPISODES,
+        bridge = procs.start("sim_bridge_node", {"episodes": EPISODES,
                                                  "wait_for_subscribers": ["episode", "step", "replay", "observation:2"],
-                                                 "scenario_config": json.dumps(FAST)})  # fmt: skip
+                                                 "scenario_config": json.dumps(FAST)}, namespace=NS)  # fmt: skip
         ends = client.wait_done(120.0, alive=lambda: bridge.poll() is None)
         client.spin_until(lambda: False, 0.5)  # the last attribution arrays
         assert bridge.wait(10) == 0, procs.log("sim_bridge_node")[-3000:]
@@ -91,7 +91,7 @@ def _raw(values, dims=(("feature", 36),), offset=4):
 def test_malformed_observations_get_lane_keep(loop):
     client, procs = loop["client"], loop["procs"]
     maneuvers = loop["maneuver"]
-    pub = publisher(client.node, "observation", NS)
+    pub = publisher(client.node, "observation")
     good = np.zeros(36)
     cases = {  # name: (message, key the answer must carry)
         "wrong length": (_raw([9, 0, 0, 0, *good[:-1]]), StepKey(9, 0, 0, 0)),
@@ -131,7 +131,7 @@ def test_parameters_are_described_and_exploration_switches_at_run_time(loop):
     described = call(params.describe_parameters(["exploration", "metric"])).descriptors
     assert "attribution-guided exploration" in described[0].description and not described[0].read_only
     assert "one of: euclidean" in described[1].description and described[1].read_only
-    pub = publisher(client.node, "observation", NS)
+    pub = publisher(client.node, "observation")
     states = np.random.default_rng(0).uniform(-0.5, 0.5, (12, 36))
     states[:, ::6] = 1.0
 

@@ -66,7 +66,7 @@ def test_truncated_bag_reads_what_it_holds(tmp_path, caplog):
 def recorded(tmp_path_factory):
     root = tmp_path_factory.mktemp("rec")
     with AgrlClient(NS, name="t_rec_client") as client, NodeProcesses() as procs:
-        procs.start("decision_node", {"namespace": NS})
+        procs.start("decision_node", namespace=NS)
         # The recorders match the publishers already in the graph (the decision node's maneuver) at start.
         maneuver = TOPICS["maneuver"].name(NS)
         assert client.spin_until(lambda: client.node.count_publishers(maneuver) > 0, 60.0), procs.log("decision_node")
@@ -76,17 +76,17 @@ def recorded(tmp_path_factory):
                 [sys.executable, "-m", "agrl_ros.cli", "record", str(root / "full"), "--namespace", NS, "--until-done"],
                 stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))  # fmt: skip
         procs.procs["agrl_record"] = cli
-        killed = procs.start("recorder_node", {"namespace": NS, "output": str(root / "killed"), "topics": ["replay"]})
+        killed = procs.start("recorder_node", {"output": str(root / "killed"), "topics": ["replay"]}, namespace=NS)
         assert client.spin_until(lambda: client.node.count_subscribers(REPLAY) >= 2, 60.0)
         client.spin_until(lambda: False, 0.5)
         bridge = procs.start(
             "sim_bridge_node",
             {
-                "namespace": NS,
                 "episodes": 2,
                 "scenario_config": json.dumps(FAST),
                 "wait_for_subscribers": ["episode:2", "replay:2", "observation:2", "step", "clock"],
             },
+            namespace=NS,
         )
         ends = client.wait_done(120.0, alive=lambda: bridge.poll() is None)
         assert cli.wait(30) == 0, (root / "record.log").read_text()[-2000:]
@@ -101,7 +101,7 @@ def test_record_a_run(recorded):
     assert is_complete(root / "full")
     topics = [m.topic for m in read_bag(root / "full")]
     assert topics.count(REPLAY) == steps and topics.count(TOPICS["observation"].name(NS)) == steps
-    assert topics.count(TOPICS["maneuver"].name(NS)) == steps and "/clock" in topics
+    assert topics.count(TOPICS["maneuver"].name(NS)) == steps and TOPICS["clock"].name(NS) in topics
     assert not is_complete(root / "killed")
     assert len(list(read_bag(root / "killed"))) == steps  # every message was on disk before the kill
 
@@ -109,9 +109,9 @@ def test_record_a_run(recorded):
 def test_offline_training_on_the_killed_recording(recorded):
     root = recorded["root"]
     out = root / "offline"
-    params = {"namespace": NS, "mode": "offline", "bag": str(root / "killed"), "checkpoint_dir": str(out),
+    params = {"mode": "offline", "bag": str(root / "killed"), "checkpoint_dir": str(out),
               "agent_overrides": json.dumps(SMALL), "offline_epochs": 2}  # fmt: skip
-    proc = subprocess.run([sys.executable, "-m", "agrl_ros.nodes.trainer_node", *ros_args(params)],
+    proc = subprocess.run([sys.executable, "-m", "agrl_ros.nodes.trainer_node", *ros_args(params, NS)],
                           capture_output=True, text=True, timeout=120)  # fmt: skip
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "cut short" in proc.stdout + proc.stderr

@@ -31,21 +31,21 @@ def online(tmp_path_factory):
     with AgrlClient(NS, name="t_train_client") as client, NodeProcesses() as procs:
         policy = client.collect("policy")
         announced = client.collect("checkpoint")
-        decider = procs.start("decision_node", {"namespace": NS})
-        trainer = procs.start("trainer_node", {"namespace": NS, "checkpoint_dir": str(ckdir), "checkpoint_every": 10,
-                                               "agent_overrides": json.dumps(SMALL)})  # fmt: skip
+        decider = procs.start("decision_node", namespace=NS)
+        trainer = procs.start("trainer_node", {"checkpoint_dir": str(ckdir), "checkpoint_every": 10,
+                                               "agent_overrides": json.dumps(SMALL)}, namespace=NS)  # fmt: skip
         replay = TOPICS["replay"].name(NS)
         assert client.spin_until(lambda: client.node.count_subscribers(replay) > 0, 60.0), procs.log("trainer_node")
         client.spin_until(lambda: False, 0.5)
         bridge = procs.start(
             "sim_bridge_node",
             {
-                "namespace": NS,
                 "episodes": 0,
                 "max_steps": 20,
                 "scenario_config": json.dumps(FAST),
                 "wait_for_subscribers": ["episode", "replay"],
             },
+            namespace=NS,
         )
         ends = client.wait_done(120.0, alive=lambda: bridge.poll() is None)
         client.spin_until(lambda: any(str(ckdir) in p["path"] for p in _policies(policy)), 20.0)
@@ -72,14 +72,14 @@ def test_bad_checkpoint_keeps_the_old_policy(online, tmp_path):
     bad.write_bytes(b"not a checkpoint")
     before = len(online["policy"])
     announcement = encode_json(checkpoint_payload(str(bad), 1, "lane-change", "agrl"))
-    publisher(client.node, "checkpoint", NS).publish(announcement)
+    publisher(client.node, "checkpoint").publish(announcement)
     assert client.spin_until(lambda: "keeping the current policy" in procs.log("decision_node"), 15.0)
     client.spin_until(lambda: False, 0.3)
     # the corrupt file is never the policy in use (the trainer may still announce its own last checkpoint)
     assert all(str(bad) not in p["path"] for p in _policies(online["policy"])[before:])
     # and it still decides
     maneuvers = client.collect("maneuver")
-    pub = publisher(client.node, "observation", NS)
+    pub = publisher(client.node, "observation")
     client.spin_until(lambda: pub.get_subscription_count() > 0, 10.0)
     assert client.wait_for_publishers(["maneuver"], 10.0)
     client.spin_until(lambda: False, 0.3)

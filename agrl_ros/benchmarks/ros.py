@@ -97,8 +97,10 @@ def closed_loops(policy: Any, env_config: dict[str, Any], episodes: int) -> dict
     from rclpy.parameter import Parameter
 
     from agrl_ros.nodes.sim_bridge_node import SimBridgeNode
+    from msg_spec import DEFAULT_NAMESPACE
 
-    bridge = SimBridgeNode(parameter_overrides=[Parameter("scenario_config", value=json.dumps(env_config))])
+    bridge = SimBridgeNode(namespace=DEFAULT_NAMESPACE,
+                           parameter_overrides=[Parameter("scenario_config", value=json.dumps(env_config))])
     executor = SingleThreadedExecutor()
     executor.add_node(bridge)
     env = bridge.env

@@ -1,7 +1,7 @@
 """Record agrl topics to a rosbag2 bag (MCAP, Jazzy typestore) that `ros2 bag play` and the trainer read.
 
 ``agrl record runs/bag1 --until-done`` records the default topics (observation, maneuver, step, replay,
-episode, spec, checkpoint, /clock) until the bridge announces it is done; ``--topics replay step`` picks
+episode, spec, checkpoint, clock) until the bridge announces it is done; ``--topics replay step`` picks
 topics by key, ``--duration`` stops after a time. Every message is flushed as it is written, so a recorder
 that is killed leaves a truncated bag the offline trainer still trains on (with a warning). Stop with
 Ctrl-C for a complete, indexed bag. Train on it: ``trainer_node --ros-args -p mode:=offline -p bag:=runs/bag1``.
@@ -22,7 +22,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("output", help="bag directory to create (must not exist)")
     parser.add_argument("--topics", nargs="*", default=None, choices=sorted(TOPICS), metavar="KEY",
                         help=f"topic keys (default: the loop's); one of {', '.join(sorted(TOPICS))}")  # fmt: skip
-    parser.add_argument("--namespace", default="/agrl")
+    parser.add_argument("--namespace", default="/agrl", help="namespace of the loop to record (default /agrl)")
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = never)")
     parser.add_argument("--until-done", action="store_true", help="stop when the sim bridge reports it is done")
 
@@ -33,6 +33,6 @@ def main(args: argparse.Namespace) -> int:
     from agrl_ros.nodes.recorder_node import main as recorder_main
 
     ensure_ros_env()
-    params = {"output": args.output, "topics": list(args.topics or DEFAULT_TOPICS), "namespace": args.namespace,
+    params = {"output": args.output, "topics": list(args.topics or DEFAULT_TOPICS),
               "duration_s": float(args.duration), "until_done": bool(args.until_done)}  # fmt: skip
-    return recorder_main(["agrl-record", *ros_args(params)])
+    return recorder_main(["agrl-record", *ros_args(params, args.namespace)])

@@ -37,15 +37,14 @@ class AgrlClient:
         self.owns_context = not rclpy.ok()
         if self.owns_context:
             rclpy.init(args=[])
-        self.namespace = namespace
-        self.node = Node(name)
+        self.node = Node(name, namespace=namespace)  # the agrl topics are relative: resolved in this namespace
         self.executor = SingleThreadedExecutor()
         self.executor.add_node(self.node)
         self.events: list[dict[str, Any]] = []
         self.received: dict[str, list[Any]] = {}
         self.subscriptions: dict[str, Any] = {}
         self.on_event: Callable[[dict[str, Any]], None] | None = None
-        subscription(self.node, "episode", namespace, self._on_episode)
+        subscription(self.node, "episode", self._on_episode)
 
     def _on_episode(self, msg: Any) -> None:
         try:
@@ -59,7 +58,7 @@ class AgrlClient:
     def collect(self, key: str) -> list[Any]:
         """Start keeping every message of topic ``key``; returns the (growing) list."""
         store = self.received.setdefault(key, [])
-        self.subscriptions[key] = subscription(self.node, key, self.namespace, store.append)
+        self.subscriptions[key] = subscription(self.node, key, store.append)
         return store
 
     def wait_for_publishers(self, keys: Sequence[str], timeout: float) -> bool:
@@ -94,13 +93,12 @@ class AgrlClient:
         codec = ObservationCodec(n_features)
         got: list[StepKey] = []
         if kind == "decision":
-            pub = publisher(self.node, "observation", self.namespace)
-            sub = subscription(self.node, "maneuver", self.namespace, lambda m: got.append(decode_header(m)))
+            pub = publisher(self.node, "observation")
+            sub = subscription(self.node, "maneuver", lambda m: got.append(decode_header(m)))
         else:
             qos = qos_profile(TOPICS["observation"].qos)
-            ns = self.namespace.rstrip("/")
-            pub = self.node.create_publisher(Float64MultiArray, f"{ns}/{ECHO_REQUEST}", qos)
-            sub = self.node.create_subscription(Float64MultiArray, f"{ns}/{ECHO_REPLY}",
+            pub = self.node.create_publisher(Float64MultiArray, ECHO_REQUEST, qos)
+            sub = self.node.create_subscription(Float64MultiArray, ECHO_REPLY,
                                                 lambda m: got.append(decode_header(m)), qos)  # fmt: skip
         self.spin_until(lambda: pub.get_subscription_count() > 0 and sub.get_publisher_count() > 0, 30.0)
         self.spin_until(lambda: False, 0.5)  # both ends matched

@@ -11,7 +11,6 @@ import rclpy
 from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescriptor
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
-from rclpy.impl.implementation_singleton import rclpy_implementation as _rclpy
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerGuardCondition
 
@@ -60,15 +59,44 @@ def declare(node: Node, name: str, default: Any, description: str, *, read_only:
     return value
 
 
-def publisher(node: Node, key: str, namespace: str) -> Any:
+def publisher(node: Node, key: str, under: str = "") -> Any:
+    """A publisher of topic ``key`` with the contract's type and QoS. Its name is relative, so rcl resolves it
+    in the node's namespace and ``--ros-args -r maneuver:=...`` remaps it; ``under`` puts it under another
+    namespace first (a relative one is resolved in the node's: "car1" in "/" is "/car1/...")."""
     topic = TOPICS[key]
-    return node.create_publisher(message_class(topic.msg_type), topic.name(namespace), qos_profile(topic.qos))
+    return node.create_publisher(message_class(topic.msg_type), _name(topic.relative, under),
+                                 qos_profile(topic.qos))  # fmt: skip
 
 
-def subscription(node: Node, key: str, namespace: str, callback: Callable[[Any], None], raw: bool = False) -> Any:
+def subscription(node: Node, key: str, callback: Callable[[Any], None], raw: bool = False, under: str = "") -> Any:
+    """A subscription to topic ``key``; names as in :func:`publisher`."""
     topic = TOPICS[key]
-    return node.create_subscription(message_class(topic.msg_type), topic.name(namespace), callback,
+    return node.create_subscription(message_class(topic.msg_type), _name(topic.relative, under), callback,
                                     qos_profile(topic.qos), raw=raw)  # fmt: skip
+
+
+def publish_waiting(node: Node, pub: Any, msg: Any, why: str) -> float:
+    """Publish on a reliable keep-all topic, waiting for room if the readers are behind; the seconds it took
+    (some µs, unless they are behind).
+
+    DDS holds every sample not yet taken (some thousands on each side); once that is full ``publish`` blocks
+    until a reader takes one, and fails after ~0.1 s. Trying again until a reader has made room slows the
+    publisher to the reader's pace (backpressure) and drops nothing. A reader that vanishes frees its samples.
+    """
+    started = time.perf_counter()
+    while True:
+        try:
+            pub.publish(msg)
+            return time.perf_counter() - started
+        except Exception as err:  # noqa: BLE001 - rclpy's RCLError ("cannot publish data") is private
+            if not node.context.ok():
+                raise
+            node.get_logger().warning(f"backpressure on {pub.topic_name}: {why} ({err}); waiting",
+                                      throttle_duration_sec=5.0)  # fmt: skip
+
+
+def _name(relative: str, under: str) -> str:
+    return f"{under.rstrip('/')}/{relative}" if under else relative  # "/" gives the root's absolute name
 
 
 class GapCounter:
@@ -97,6 +125,18 @@ class GapCounter:
         return gap
 
 
+def one_subscription_wait_set(context: Any) -> Any:
+    """rcl's wait set for one subscription and one guard condition: the only private rclpy API in agrl_ros.
+
+    rclpy has no public wait set (``rclpy.wait_for_message`` builds this same one from the same internals), and
+    the executor's costs 0.26 ms per round trip (see ``LockstepWait``). tests/test_ros_namespaces.py fails if
+    rclpy changes it.
+    """
+    from rclpy.impl.implementation_singleton import rclpy_implementation
+
+    return rclpy_implementation.WaitSet(1, 1, 0, 0, 0, 0, context.handle)
+
+
 class LockstepWait:
     """Wait on one subscription alone and run its callback on each message taken.
 
@@ -112,7 +152,7 @@ class LockstepWait:
     def __init__(self, node: Node, subscription: Any) -> None:
         self.subscription = subscription
         self.context = node.context
-        self.wait_set = _rclpy.WaitSet(1, 1, 0, 0, 0, 0, node.context.handle)
+        self.wait_set = one_subscription_wait_set(node.context)
         self.sigint = SignalHandlerGuardCondition(node.context)  # Ctrl-C wakes the wait
 
     def spin_once(self, timeout_sec: float, busy_sec: float = 0.0) -> bool:

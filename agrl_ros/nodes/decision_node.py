@@ -8,7 +8,7 @@ crashes on input. Fallbacks, decisions and observations lost to a full queue are
 ``<ns>/decision/status``. A checkpoint announced on ``<ns>/checkpoint`` replaces the policy without a
 restart; a bad file, or one for another scenario, is logged and the old policy kept.
 
-    ros2 run agrl_ros decision_node --ros-args -p checkpoint:=/path/policy.pt -p exploration:=true
+    ros2 run agrl_ros decision_node --ros-args -r __ns:=/agrl -p checkpoint:=/path/policy.pt -p exploration:=true
 """
 
 from __future__ import annotations
@@ -35,7 +35,6 @@ from agrl_ros.nodes.common import (
 )
 from agrl_ros.nodes.viewer_msgs import ViewerPublisher
 from msg_spec import (
-    DEFAULT_NAMESPACE,
     NO_KEY,
     SAFE_ACTION,
     SCENARIOS,
@@ -59,7 +58,6 @@ STATUS_PERIOD_S = 0.25  # the status is republished at most this often (a burst 
 class DecisionNode(Node):
     def __init__(self) -> None:
         super().__init__("decision_node")
-        self.namespace = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of every agrl topic")
         path = declare(self, "checkpoint", "", "policy checkpoint to load; empty = the shipped policy of scenario")
         self.scenario = declare(self, "scenario", "", "scenario the policy must fit (refused at start otherwise); "
                                 "empty = the checkpoint's, checked against the bridge's spec when it arrives")
@@ -103,23 +101,22 @@ class DecisionNode(Node):
                 raise StartupError(f"decision_node: {checkpoint.path} does not fit scenario {scenario} (policy vs "
                                    f"scenario: {problem})")  # fmt: skip
         self._install(checkpoint)
-        ns = self.namespace
-        self.pub_maneuver = publisher(self, "maneuver", ns)
-        self.pub_relevance = publisher(self, "relevance", ns)
-        self.pub_sensitivity = publisher(self, "sensitivity", ns)
-        self.pub_q = publisher(self, "q_values", ns)
-        self.pub_policy = publisher(self, "policy", ns)
-        self.pub_status = publisher(self, "status", ns)
+        self.pub_maneuver = publisher(self, "maneuver")
+        self.pub_relevance = publisher(self, "relevance")
+        self.pub_sensitivity = publisher(self, "sensitivity")
+        self.pub_q = publisher(self, "q_values")
+        self.pub_policy = publisher(self, "policy")
+        self.pub_status = publisher(self, "status")
         self.viewers = ViewerPublisher(self) if self.publish_viewers else None
         self._announce_policy()
         self.status_dirty = True
         self.create_timer(STATUS_PERIOD_S, self._publish_status)
-        self.sub_observation = subscription(self, "observation", ns, self.on_observation)
-        subscription(self, "checkpoint", ns, self.on_checkpoint)
-        subscription(self, "spec", ns, self.on_spec)
+        self.sub_observation = subscription(self, "observation", self.on_observation)
+        subscription(self, "checkpoint", self.on_checkpoint)
+        subscription(self, "spec", self.on_spec)
         self.get_logger().info(
             f"ready: {self.checkpoint.path} ({self.checkpoint.method}, {self.checkpoint.scenario}), exploration "
-            f"{'on, metric ' + self.metric if self.exploration else 'off (greedy)'}, topics under {ns}"
+            f"{'on, metric ' + self.metric if self.exploration else 'off (greedy)'}, namespace {self.get_namespace()}"
         )
 
     # ------------------------------------------------------------------------------------------------

@@ -12,8 +12,8 @@ from typing import Any
 from rclpy.node import Node
 from std_msgs.msg import Float64MultiArray
 
-from agrl_ros.nodes.common import declare, run_node, spin_lockstep
-from msg_spec import DEFAULT_NAMESPACE, TOPICS, qos_profile
+from agrl_ros.nodes.common import run_node, spin_lockstep
+from msg_spec import TOPICS, qos_profile
 
 ECHO_REQUEST, ECHO_REPLY = "echo/request", "echo/reply"
 
@@ -21,10 +21,9 @@ ECHO_REQUEST, ECHO_REPLY = "echo/request", "echo/reply"
 class EchoNode(Node):
     def __init__(self) -> None:
         super().__init__("echo_node")
-        ns = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of the echo topics").rstrip("/")
         qos = qos_profile(TOPICS["observation"].qos)  # the same QoS as the lock-step topics
-        self.pub = self.create_publisher(Float64MultiArray, f"{ns}/{ECHO_REPLY}", qos)
-        self.sub_request = self.create_subscription(Float64MultiArray, f"{ns}/{ECHO_REQUEST}", self.on_request, qos)
+        self.pub = self.create_publisher(Float64MultiArray, ECHO_REPLY, qos)
+        self.sub_request = self.create_subscription(Float64MultiArray, ECHO_REQUEST, self.on_request, qos)
 
     def on_request(self, msg: Any) -> None:
         self.pub.publish(msg)

@@ -17,6 +17,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from msg_spec import DEFAULT_NAMESPACE
+
 MODULES = {
     "decision_node": "agrl_ros.nodes.decision_node",
     "sim_bridge_node": "agrl_ros.nodes.sim_bridge_node",
@@ -38,10 +40,15 @@ def ensure_ros_env(domain_seed: int | None = None) -> dict[str, str]:
     return {k: os.environ[k] for k in ("ROS_AUTOMATIC_DISCOVERY_RANGE", "ROS_DOMAIN_ID")}
 
 
-def ros_args(params: dict[str, Any]) -> list[str]:
-    """``["--ros-args", "-p", "name:=value", ...]`` with every value written as YAML that rcl reads back with
-    the right type (a string becomes a JSON string literal, so one holding JSON or ``:`` stays a string)."""
+def ros_args(params: dict[str, Any], namespace: str | None = None, remap: dict[str, str] | None = None) -> list[str]:
+    """``["--ros-args", "-r", "__ns:=/agrl", "-r", "from:=to", "-p", "name:=value", ...]`` with every value
+    written as YAML that rcl reads back with the right type (a string becomes a JSON string literal, so one
+    holding JSON or ``:`` stays a string)."""
     out = ["--ros-args"]
+    if namespace:
+        out += ["-r", f"__ns:={namespace}"]
+    for source, target in (remap or {}).items():
+        out += ["-r", f"{source}:={target}"]
     for name, value in params.items():
         if isinstance(value, bool):
             text = "true" if value else "false"
@@ -63,10 +70,12 @@ class NodeProcesses:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, params: dict[str, Any] | None = None, label: str | None = None) -> subprocess.Popen:
+    def start(self, name: str, params: dict[str, Any] | None = None, label: str | None = None,
+              namespace: str = DEFAULT_NAMESPACE, remap: dict[str, str] | None = None) -> subprocess.Popen:  # fmt: skip
+        """Start node ``name`` in ``namespace`` (its topics are relative) with ``remap`` rules and parameters."""
         label = label or name
         log = (self.log_dir / f"{label}.log").open("wb")
-        cmd = [sys.executable, "-m", MODULES[name], *ros_args(params or {})]
+        cmd = [sys.executable, "-m", MODULES[name], *ros_args(params or {}, namespace, remap)]
         proc = subprocess.Popen(cmd, stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))
         log.close()  # the child holds its own descriptor
         self.procs[label] = proc

@@ -14,9 +14,9 @@ from typing import Any
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-from agrl_ros.nodes.common import ParameterError, StartupError, declare, run_node
+from agrl_ros.nodes.common import LockstepWait, ParameterError, StartupError, declare, run_node
 from agrl_ros.recording import BagWriter
-from msg_spec import DEFAULT_NAMESPACE, TOPICS, SpecError, decode_json, message_class, qos_profile
+from msg_spec import TOPICS, SpecError, decode_json, message_class, qos_profile
 
 DEFAULT_TOPICS = ("observation", "maneuver", "step", "replay", "episode", "spec", "checkpoint", "clock")
 MATCH_WAIT_S = 3.0  # at most this long at start for the publishers already in the graph to match
@@ -26,7 +26,6 @@ DRAIN_QUIET_S, DRAIN_MAX_S = 0.3, 2.0  # after "done": record until nothing arri
 class RecorderNode(Node):
     def __init__(self) -> None:
         super().__init__("recorder_node")
-        self.namespace = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of every agrl topic")
         keys = declare(self, "topics", list(DEFAULT_TOPICS), "topic keys to record (msg_spec.TOPICS)")
         self.output = declare(self, "output", "", "rosbag2 directory to create (must not exist)")
         self.duration_s = declare(self, "duration_s", 0.0, "stop after this long (0 = until stopped)", minimum=0.0)
@@ -35,13 +34,14 @@ class RecorderNode(Node):
         if unknown or not self.output:
             raise ParameterError(f"recorder_node: parameter topics: unknown {unknown}, known {sorted(TOPICS)}"
                                  if unknown else "recorder_node: the output parameter is required")  # fmt: skip
-        topics = {TOPICS[k].name(self.namespace): TOPICS[k].msg_type for k in keys}
+        # the topics of this node's namespace (`agrl record --namespace`, or `-r __ns:=`), by their full names
+        topics = {self.resolve_topic_name(TOPICS[k].relative): TOPICS[k].msg_type for k in keys}
         try:
             self.writer = BagWriter(self.output, topics)
         except Exception as err:  # noqa: BLE001 - existing directory, no permission: say so and stop
             raise StartupError(f"recorder_node: cannot create {self.output}: {err}") from None
         self.done = False
-        self.episode_topic = TOPICS["episode"].name(self.namespace)
+        self.episode_topic = self.resolve_topic_name(TOPICS["episode"].relative)
         # A bridge waits for this recorder's subscriptions to its own topics before its first step. Those are
         # made last, once the others (the decision node's maneuver, say) have matched every publisher already
         # in the graph, so that the bridge's wait covers them too and the bag misses no step.
@@ -50,14 +50,43 @@ class RecorderNode(Node):
         while time.monotonic() < deadline and any(
                 sub.get_publisher_count() < self.count_publishers(sub.topic_name) for sub in others):  # fmt: skip
             time.sleep(0.01)
+        if any(TOPICS[k].publisher == "decision_node" for k in keys):
+            self._confirm_decision_node_sees_us()
         for key in keys:
             if TOPICS[key].publisher == "sim_bridge_node":
                 self._subscribe(key)
         self.get_logger().info(f"recording {sorted(topics)} to {self.output}")
 
+    def _confirm_decision_node_sees_us(self) -> None:
+        """Wait until the decision node's side has matched our subscriptions, not only ours its publishers.
+
+        A fresh process sees the graph fill up over a second or more (on a busy 2-core VM), so "match every
+        publisher already in the graph" can be no wait at all, and matching is discovered on each side
+        separately: the bridge then stepped while the decision node's publishers had not yet heard of this
+        recorder, and a short run left the bag without a single maneuver (1 run in 4). The decision node's
+        latched ``policy`` reaches a subscription only once its side has matched it, and it learns of our
+        subscriptions in the order we made them (one reliable discovery stream), so one ``policy`` sample, asked
+        for after the others, says they are matched on its side too. Without a decision node this waits
+        MATCH_WAIT_S.
+        """
+        topic = TOPICS["policy"]
+        name = self.resolve_topic_name(topic.relative)
+        got: list[Any] = []
+        probe = self.create_subscription(message_class(topic.msg_type), name, got.append, qos_profile(topic.qos))
+        wait = LockstepWait(self, probe)
+        deadline = time.monotonic() + MATCH_WAIT_S
+        while not got and time.monotonic() < deadline:
+            wait.spin_once(deadline - time.monotonic())
+        wait.destroy()
+        self.destroy_subscription(probe)
+
+        if not got:  # none running yet (a recorder started first), or discovery is slow: say so
+            self.get_logger().warning(f"no decision node has matched this recorder within {MATCH_WAIT_S} s: if one "
+                                      "is running, its first messages may be missing")  # fmt: skip
+
     def _subscribe(self, key: str) -> Any:
         topic = TOPICS[key]
-        name = topic.name(self.namespace)
+        name = self.resolve_topic_name(topic.relative)
         return self.create_subscription(message_class(topic.msg_type), name, self._writer_for(name),
                                         qos_profile(topic.qos), raw=True)  # fmt: skip
 

@@ -5,10 +5,12 @@ the maneuver that answers it (same episode, step and stamp) up to ``decision_tim
 apply lane keep and go on. A stale or mismatched maneuver is logged and not applied. Free-running mode steps
 at ``rate_hz`` and applies the answer that arrived in time, lane keep otherwise.
 
-Publishes observations, per-step rewards and info, episode events with the paper's metrics, ``/clock`` in
-sim time, the spec of its layout (latched), and transitions on the replay topic for the trainer.
+Publishes observations, per-step rewards and info, episode events with the paper's metrics, ``clock`` in
+simulation time, the spec of its layout (latched), and transitions on the replay topic for the trainer, all
+under the node's namespace. Simulation time runs on over the whole run: an episode starts one decision period
+after the last one ended, so a ``use_sim_time`` node never sees time go back (the headers name the episode).
 
-    ros2 run agrl_ros sim_bridge_node --ros-args -p scenario:=lane-change -p episodes:=3
+    ros2 run agrl_ros sim_bridge_node --ros-args -r __ns:=/agrl -p scenario:=lane-change -p episodes:=3
 """
 
 from __future__ import annotations
@@ -28,12 +30,12 @@ from agrl_ros.nodes.common import (
     ParameterError,
     StartupError,
     declare,
+    publish_waiting,
     publisher,
     run_node,
     subscription,
 )
 from msg_spec import (
-    DEFAULT_NAMESPACE,
     SAFE_ACTION,
     SCENARIOS,
     ManeuverCodec,
@@ -58,7 +60,6 @@ class SimBridgeNode(Node):
     def __init__(self, **node_options: Any) -> None:
         """``node_options`` go to ``rclpy.node.Node`` (e.g. ``parameter_overrides`` for an in-process bridge)."""
         super().__init__("sim_bridge_node", **node_options)
-        self.namespace = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of every agrl topic")
         self.scenario = declare(self, "scenario", "lane-change", "scenario to run", choices=SCENARIOS)
         config = declare(self, "scenario_config", "{}", "JSON object of scenario config overrides "
                          '(e.g. {"duration": 30, "road_engine": "fast"})')  # fmt: skip
@@ -133,17 +134,18 @@ class SimBridgeNode(Node):
         n_f, n_a = len(self.feature_names), len(self.action_names)
         self.obs_codec, self.maneuver_codec = ObservationCodec(n_f), ManeuverCodec(n_a)
         self.step_codec, self.transition_codec = StepCodec(), TransitionCodec(n_f, n_a)
-        ns = self.namespace
-        self.pub_obs = publisher(self, "observation", ns)
-        self.pub_step = publisher(self, "step", ns)
-        self.pub_replay = publisher(self, "replay", ns)
-        self.pub_episode = publisher(self, "episode", ns)
-        self.pub_spec = publisher(self, "spec", ns)
-        self.pub_clock = publisher(self, "clock", ns)
-        self.sub_maneuver = subscription(self, "maneuver", ns, self.on_maneuver)
+        self.pub_obs = publisher(self, "observation")
+        self.pub_step = publisher(self, "step")
+        self.pub_replay = publisher(self, "replay")
+        self.pub_episode = publisher(self, "episode")
+        self.pub_spec = publisher(self, "spec")
+        self.pub_clock = publisher(self, "clock")
+        self.sub_maneuver = subscription(self, "maneuver", self.on_maneuver)
         self.maneuver_wait = LockstepWait(self, self.sub_maneuver)
         self.pub_spec.publish(encode_json(spec_payload(self.scenario, self.feature_names, self.action_names)))
         self.clock_msg = Clock()
+        self.episode_start_time = 0.0  # simulation time at this episode's reset
+        self.decision_period = 1.0 / float(env.config["policy_frequency"])
         self.pending: StepKey | None = None
         self.answer: tuple[int, bool] | None = None
         self.rejected = 0
@@ -171,7 +173,16 @@ class SimBridgeNode(Node):
         if self.answer is None:
             self.answer = (action, explored)
 
-    def publish_clock(self, sim_time: float) -> None:
+    def sim_time(self) -> float:
+        """Simulation time of the run: the episode's start plus the env's own time, which restarts at 0."""
+        return self.episode_start_time + float(self.env.unwrapped.time)
+
+    def send_replay(self, msg: Any) -> float:
+        """Publish a transition, waiting while the learner is behind (``publish_waiting``); the time waited."""
+        return publish_waiting(self, self.pub_replay, msg, "the learner is behind")
+
+    def publish_clock(self) -> None:
+        sim_time = self.sim_time()
         sec = int(sim_time)
         self.clock_msg.clock.sec, self.clock_msg.clock.nanosec = sec, min(int(round((sim_time - sec) * 1e9)),
                                                                           999_999_999)  # fmt: skip
@@ -240,7 +251,7 @@ class SimBridgeNode(Node):
 
     def send_observation(self, episode: int, step: int, obs: np.ndarray) -> tuple[StepKey, float]:
         """Publish the observation of ``step`` and make it the one a maneuver must answer."""
-        key = StepKey.at(episode, step, float(self.env.unwrapped.time))
+        key = StepKey.at(episode, step, self.sim_time())
         self.pending, self.answer = key, None
         sent = time.perf_counter()
         self.pub_obs.publish(self.obs_codec.encode(key, obs))
@@ -265,18 +276,21 @@ class SimBridgeNode(Node):
     def run_episode(self, executor: SingleThreadedExecutor, episode: int, period: float) -> dict[str, Any]:
         """One episode over ROS; its summary, also published as the "end" event."""
         env, log = self.env, self.get_logger()
+        if episode > 0:  # the clock runs on: this episode starts one decision period after the last one ended
+            self.episode_start_time = self.sim_time() + self.decision_period
         obs, _ = env.reset(seed=self.seed + episode)
         metrics = self.metrics_class()
         latencies: list[float] = []
         timeouts, rejected_before = 0, self.rejected
         env_time = 0.0  # wall time inside env.step: the rest of wall_s is ROS and waiting
+        backpressure_s = 0.0  # wall time publishing replay: ~0 unless a learner fell behind (send_replay)
         started = time.perf_counter()
         self.pub_episode.publish(encode_json({"event": "start", "episode": episode, "scenario": self.scenario,
                                               "seed": self.seed + episode}))  # fmt: skip
         step, done = 0, False
         next_tick = time.monotonic()
         key, sent = self.send_observation(episode, step, obs)
-        self.publish_clock(float(env.unwrapped.time))
+        self.publish_clock()
         while not done:
             if self.mode == "lockstep":
                 self.await_answer(executor, time.monotonic() + self.timeout_s)
@@ -308,16 +322,17 @@ class SimBridgeNode(Node):
             metrics.add(reward, info)
             self.pub_step.publish(self.step_codec.encode_step(acted, reward, info, terminated, truncated, action))
             if self.publish_replay:
-                self.pub_replay.publish(self.transition_codec.encode_transition(
+                backpressure_s += self.send_replay(self.transition_codec.encode_transition(
                     acted, obs, action, reward, next_obs, terminated, truncated))  # fmt: skip
-            self.publish_clock(float(env.unwrapped.time))
+            self.publish_clock()
             obs, step = next_obs, step + 1
         wall = time.perf_counter() - started
         lat = np.asarray(latencies) * 1e3
         summary = {
             "event": "end", "episode": episode, "scenario": self.scenario, **metrics.summary(),
             "terminated": bool(terminated), "truncated": bool(truncated), "wall_s": wall,
-            "steps_per_s": step / wall if wall > 0 else 0.0, "env_step_s": env_time, "decision_timeouts": timeouts,
+            "steps_per_s": step / wall if wall > 0 else 0.0, "env_step_s": env_time,
+            "replay_backpressure_s": backpressure_s, "decision_timeouts": timeouts,
             "rejected_maneuvers": self.rejected - rejected_before,
             "decision_latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
             "decision_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,

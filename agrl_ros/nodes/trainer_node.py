@@ -1,22 +1,28 @@
 """trainer_node: learns from transitions with the same ``Agent`` as ``agrl train``, and announces checkpoints.
 
-Online mode subscribes to ``<ns>/replay``: every transition goes to ``agent.observe`` then ``agent.learn``
-(the agent decides when a batch is due), and every ``checkpoint_every`` transitions a checkpoint is written
-atomically (``checkpoint_dir/<method>_<scenario>_<step>.pt``, never overwritten) and announced on
-``<ns>/checkpoint`` (latched), where the decision node picks it up. Offline mode reads the replay topic of a
+Online mode subscribes to ``replay`` of every actor namespace in ``actors`` (default: its own), so one
+trainer learns from a fleet of sim bridges (Ape-X style, over DDS): every transition goes to ``agent.observe``
+then ``agent.learn`` (the agent decides when a batch is due), and every ``checkpoint_every`` transitions a
+checkpoint is written atomically (``checkpoint_dir/<method>_<scenario>_<step>.pt``, never overwritten) and
+announced on ``checkpoint`` (latched), where decision nodes pick it up (remap theirs to it in a fleet).
+Transitions received, lost (gaps in an actor's episode/step sequence) and rejected are counted per actor and
+latched on ``trainer/status``. Offline mode reads the replay topic of a
 recording (``bag``), trains ``offline_epochs`` passes over it, writes and announces the final checkpoint and
 exits. A recording cut short by a crash trains on what it holds, with a warning. Transitions from another
 scenario (the bag's or the bridge's ``spec``) are refused; malformed rows are rejected, logged and counted;
 a run that made no update writes no checkpoint and exits 1.
 
-    ros2 run agrl_ros trainer_node --ros-args -p checkpoint_dir:=/tmp/agrl -p checkpoint_every:=500
+    ros2 run agrl_ros trainer_node --ros-args -r __ns:=/agrl -p checkpoint_dir:=/tmp/agrl -p checkpoint_every:=500
+    ros2 run agrl_ros trainer_node --ros-args -r __ns:=/agrl -p "actors:=[car1, car2]"
     ros2 run agrl_ros trainer_node --ros-args -p mode:=offline -p bag:=runs/bag1
 """
 
 from __future__ import annotations
 
+import contextlib
 import json
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -34,7 +40,6 @@ from agrl_ros.nodes.common import (
     subscription,
 )
 from msg_spec import (
-    DEFAULT_NAMESPACE,
     SCENARIOS,
     TOPICS,
     SpecError,
@@ -47,13 +52,30 @@ from msg_spec import (
     spec_mismatch,
 )
 
+STATUS_PERIOD_S = 0.25  # trainer/status is republished at most this often
 LOGGED_REJECTIONS = 20  # one line each for the first malformed rows; after that they are counted, not logged
+
+
+@dataclass
+class ActorStream:
+    """One actor's replay stream as the trainer sees it: its namespace, counts and contract."""
+
+    name: str  # namespace as given in `actors` ("" = the trainer's own)
+    topic: str = ""  # resolved replay topic
+    received: int = 0
+    rejected: int = 0
+    gaps: GapCounter = field(default_factory=GapCounter)
+    spec_problem: str | None = None  # set while its bridge's spec is not this trainer's
+
+    def counts(self) -> dict[str, int]:
+        return {"received": self.received, "lost": self.gaps.lost, "rejected": self.rejected}
 
 
 class TrainerNode(Node):
     def __init__(self) -> None:
         super().__init__("trainer_node")
-        self.namespace = declare(self, "namespace", DEFAULT_NAMESPACE, "prefix of every agrl topic")
+        actors = declare(self, "actors", [""], "namespaces whose replay topics to learn from, relative ones "
+                         'resolved in this node\'s ("car1" under /agrl is /agrl/car1); "" = this node\'s own')
         self.scenario = declare(self, "scenario", "lane-change", "scenario the transitions come from",
                                 choices=SCENARIOS)  # fmt: skip
         self.method = declare(self, "method", "agrl", "learning method (agrl_ros.hyperparams.METHODS)")
@@ -92,42 +114,51 @@ class TrainerNode(Node):
             raise ParameterError(f"trainer_node: cannot build a {self.method} agent (method, prior, "
                                  f"agent_overrides): {err}") from None  # fmt: skip
         self.codec = TransitionCodec(len(self.features), len(self.actions))
-        self.pub_checkpoint = publisher(self, "checkpoint", self.namespace)
+        self.pub_checkpoint = publisher(self, "checkpoint")
+        self.pub_status = publisher(self, "trainer_status")
+        self.actors = {name: ActorStream(name) for name in dict.fromkeys(actors)}
         self.rejected = 0
-        self.gaps = GapCounter()
-        self.spec_problem: str | None = None  # set while the transitions' spec is not this trainer's
+        self.status_dirty = True
         self.updates = 0
         self.last_saved_step = 0
         self.last_loss: float | None = None
         if self.mode == "online":
-            subscription(self, "replay", self.namespace, self.on_transition)
-            subscription(self, "spec", self.namespace, self.on_spec)
+            for actor in self.actors.values():
+                replay = subscription(self, "replay", lambda msg, a=actor: self.on_transition(a, msg), under=actor.name)
+                subscription(self, "spec", lambda msg, a=actor: self.on_spec(a, msg), under=actor.name)
+                actor.topic = replay.topic_name
+            self.create_timer(STATUS_PERIOD_S, self.publish_status)
         elif not self.bag:
             raise ParameterError("trainer_node: mode offline needs the bag parameter")
         self.get_logger().info(f"{self.mode} {self.method} trainer for {self.scenario}; checkpoints in "
                                f"{self.checkpoint_dir}")  # fmt: skip
 
     # ------------------------------------------------------------------------------------------------
-    def reject(self, reason: str) -> None:
+    def reject(self, actor: ActorStream, reason: str) -> None:
+        actor.rejected += 1
         self.rejected += 1
+        self.status_dirty = True
         if self.rejected <= LOGGED_REJECTIONS:
             more = "; further ones are counted, not logged" if self.rejected == LOGGED_REJECTIONS else ""
             self.get_logger().error(f"rejected transition {self.rejected}: {reason}{more}")
 
-    def learn_from(self, msg: Any) -> bool:
+    def learn_from(self, actor: ActorStream, msg: Any) -> bool:
         """Decode one transition and learn from it; False (logged, counted) if it is malformed or foreign."""
-        if self.spec_problem is not None:
-            self.reject(self.spec_problem)
+        if actor.spec_problem is not None:
+            self.reject(actor, actor.spec_problem)
             return False
         try:
             t = self.codec.decode_transition(msg)
         except SpecError as err:
-            self.reject(str(err))
+            self.reject(actor, str(err))
             return False
-        lost = self.gaps.see(t.key.episode, t.key.step)
+        actor.received += 1
+        self.status_dirty = True
+        lost = actor.gaps.see(t.key.episode, t.key.step)
         if lost:
-            self.get_logger().warning(f"{lost} transitions before episode {t.key.episode} step {t.key.step} are "
-                                      f"missing ({self.gaps.lost} in all)", throttle_duration_sec=1.0)  # fmt: skip
+            self.get_logger().warning(f"{lost} transitions before episode {t.key.episode} step {t.key.step} of "
+                                      f"{actor.topic} are missing ({actor.gaps.lost} in all)",
+                                      throttle_duration_sec=1.0)  # fmt: skip
         self.agent.observe(t.obs, t.action, t.reward, t.next_obs, t.terminated, t.truncated)
         stats = self.agent.learn()
         if stats is not None:
@@ -142,18 +173,18 @@ class TrainerNode(Node):
         return f"its transitions come from another task (theirs vs this trainer's: {problem}); scenario:=" \
                f"{spec.get('scenario')} would fit"  # fmt: skip
 
-    def on_spec(self, msg: Any) -> None:
+    def on_spec(self, actor: ActorStream, msg: Any) -> None:
         try:
-            self.spec_problem = self.check_spec(decode_spec(msg))
+            actor.spec_problem = self.check_spec(decode_spec(msg))
         except SpecError as err:
             self.get_logger().error(f"unreadable spec message: {err}")
             return
-        if self.spec_problem:
-            self.get_logger().error(f"the bridge's spec: {self.spec_problem}; they are rejected")
+        if actor.spec_problem:
+            self.get_logger().error(f"the spec of {actor.topic}: {actor.spec_problem}; they are rejected")
 
-    def on_transition(self, msg: Any) -> None:
+    def on_transition(self, actor: ActorStream, msg: Any) -> None:
         # No checkpoint before the first update: the decision node would swap in an untrained policy.
-        if self.learn_from(msg) and self.updates > 0 and \
+        if self.learn_from(actor, msg) and self.updates > 0 and \
                 self.agent.step_count - self.last_saved_step >= self.checkpoint_every:  # fmt: skip
             self.save_and_announce()
 
@@ -176,29 +207,36 @@ class TrainerNode(Node):
         from agrl_ros.recording import RecordingError, bag_topics, read_bag
 
         log = self.get_logger()
-        topic = TOPICS["replay"].name(self.namespace)
+        by_topic = {self.resolve_topic_name(TOPICS["replay"].name(a.name) if a.name else "replay"): a
+                    for a in self.actors.values()}  # fmt: skip
+        for topic, actor in by_topic.items():
+            actor.topic = topic
+        specs = [topic.rsplit("/", 1)[0] + "/spec" for topic in by_topic]
         started = time.perf_counter()
         try:
-            problem = self.bag_spec_problem(read_bag(self.bag, [TOPICS["spec"].name(self.namespace)]))
+            problem = self.bag_spec_problem(read_bag(self.bag, specs))
             if problem:
                 log.error(f"{self.bag}: {problem}; nothing trained")
                 return 1
             for epoch in range(self.offline_epochs):
                 count = 0
-                for message in read_bag(self.bag, [topic]):
+                for message in read_bag(self.bag, list(by_topic)):
+                    actor = by_topic[message.topic]
                     try:
                         msg = message.decode()
                     except RecordingError as err:
-                        self.reject(str(err))
+                        self.reject(actor, str(err))
                         continue
-                    count += self.learn_from(msg)
+                    count += self.learn_from(actor, msg)
                 log.info(f"epoch {epoch + 1}/{self.offline_epochs}: {count} transitions from {self.bag}, "
-                         f"{self.rejected} rejected so far, {self.gaps.lost} missing")  # fmt: skip
+                         f"{self.rejected} rejected so far, {self.lost()} missing")  # fmt: skip
                 if count == 0:
                     others = sorted(bag_topics(self.bag))
                     hint = [t for t in others if t.endswith("/replay")]
-                    log.error(f"{self.bag} holds no usable {topic} transitions ({self.rejected} rejected); its "
-                              f"topics: {others}" + (f" (set namespace:= to the one of {hint})" if hint else ""))
+                    log.error(f"{self.bag} holds no usable {', '.join(by_topic)} transitions ({self.rejected} "
+                              f"rejected); its topics: {others}" + (
+                                  f" (start the trainer in the namespace of one of {hint} with -r __ns:=..., or "
+                                  "list them in actors:=[...])" if hint else ""))  # fmt: skip
                     return 1
         except (RecordingError, OSError) as err:
             log.error(f"cannot read the recording: {err}")
@@ -209,7 +247,7 @@ class TrainerNode(Node):
                       "written")  # fmt: skip
             return 1
         log.info(f"trained offline in {time.perf_counter() - started:.1f} s: {self.updates} updates, "
-                 f"{self.rejected} transitions rejected, {self.gaps.lost} missing from the recording")  # fmt: skip
+                 f"{self.rejected} transitions rejected, {self.lost()} missing from the recording")  # fmt: skip
         self.save_and_announce()
         end = time.monotonic() + 0.5  # let a listening decision node receive the announcement
         while time.monotonic() < end:
@@ -234,6 +272,19 @@ class TrainerNode(Node):
                                       "width")  # fmt: skip
         return None
 
+    def lost(self) -> int:
+        return sum(actor.gaps.lost for actor in self.actors.values())
+
+    def status(self) -> dict[str, Any]:
+        return {"actors": {a.topic: a.counts() for a in self.actors.values()}, "transitions": self.agent.step_count,
+                "updates": self.updates, "rejected": self.rejected, "lost": self.lost(),
+                "last_checkpoint_step": self.last_saved_step}  # fmt: skip
+
+    def publish_status(self) -> None:
+        if self.status_dirty:
+            self.status_dirty = False
+            self.pub_status.publish(encode_json(self.status()))
+
     def close(self) -> None:
         # Checkpoints already written stay (each is a complete file under its own name); a final one keeps
         # what was learned since the last, unless nothing new was observed.
@@ -244,6 +295,10 @@ class TrainerNode(Node):
                 self.save_and_announce()
             except Exception as err:  # noqa: BLE001 - shutting down: report, do not mask the exit
                 self.get_logger().error(f"final checkpoint not written: {err}")
+        self.status_dirty = True
+        with contextlib.suppress(Exception):  # after a shutdown signal nobody can be told; the log line says it
+            self.publish_status()
+        self.get_logger().info(f"per actor (received, lost, rejected): {self.status()['actors']}")
 
 
 def _body(node: TrainerNode, executor: SingleThreadedExecutor) -> int:
