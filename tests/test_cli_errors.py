@@ -52,6 +52,9 @@ def test_user_mistakes_are_one_line_and_exit_2(tmp_path: Path) -> None:
         "--fps: 0 must be greater than 0": ["sim", "--fps", "0", "--video", str(tmp_path / "v.gif")],
         "cannot write /nonexistent/dir/v.gif": ["sim", "--video", "/nonexistent/dir/v.gif", "--max-steps", "2"],
         "expected KEY=VALUE": ["sim", "--set", "duration"],
+        "'bad ns': namespace must not contain": ["record", str(tmp_path / "bag"), "--namespace", "bad ns"],
+        "--actors: 0 is below the minimum 1": ["fleet", "--actors", "0"],
+        "'a-b': namespace must not contain": ["fleet", "--namespace", "a-b"],
     }
     with ThreadPoolExecutor(2) as pool:
         results = dict(zip(cases, pool.map(lambda argv: agrl(*argv), cases.values()), strict=True))

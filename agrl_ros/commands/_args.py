@@ -99,3 +99,16 @@ def positive_number(text: str) -> float:
     if not value > 0:
         raise argparse.ArgumentTypeError(f"{text} must be greater than 0")
     return value
+
+
+def ros_namespace(text: str) -> str:
+    """argparse type: an absolute ROS namespace ("agrl" becomes "/agrl"), checked by rclpy's own rules."""
+    from rclpy.validate_namespace import validate_namespace
+
+    namespace = "/" + text.strip("/") if text.strip("/") else "/"
+    try:
+        validate_namespace(namespace)
+    except Exception as err:  # noqa: BLE001 - InvalidNamespaceException: its first line says what is wrong
+        reason = str(err).splitlines()[0].removeprefix("Invalid namespace: ").rstrip(":")
+        raise argparse.ArgumentTypeError(f"{text!r}: {reason}") from None
+    return namespace

@@ -25,7 +25,7 @@ DRAIN_S = 30.0  # after the last bridge is done, wait at most this long for the 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from agrl_ros.commands._args import at_least
+    from agrl_ros.commands._args import at_least, ros_namespace
 
     parser.add_argument("--actors", type=at_least(1), default=2, help="actor pairs (bridge + decision node)")
     parser.add_argument("--scenario", default="lane-change", choices=SCENARIOS)
@@ -33,7 +33,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--steps", type=at_least(1), default=2000,
                         help="decisions of the whole fleet, split evenly over the actors (each finishes its episode)")
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--namespace", default="/agrl", help="the fleet's namespace; actors are <ns>/actor<i>")
+    parser.add_argument("--namespace", type=ros_namespace, default="/agrl",
+                        help="the fleet's namespace; actors are <ns>/actor<i>")  # fmt: skip
     parser.add_argument("--out", default="runs/fleet", help="the trainer's checkpoint directory")
     parser.add_argument("--checkpoint-every", type=at_least(1), default=500, help="transitions between checkpoints")
     parser.add_argument("--prior", default="", help="prior for the gated methods (default: the shipped one)")

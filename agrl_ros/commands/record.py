@@ -17,12 +17,14 @@ import argparse
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from agrl_ros.commands._args import ros_namespace
     from msg_spec import TOPICS
 
     parser.add_argument("output", help="bag directory to create (must not exist)")
     parser.add_argument("--topics", nargs="*", default=None, choices=sorted(TOPICS), metavar="KEY",
                         help=f"topic keys (default: the loop's); one of {', '.join(sorted(TOPICS))}")  # fmt: skip
-    parser.add_argument("--namespace", default="/agrl", help="namespace of the loop to record (default /agrl)")
+    parser.add_argument("--namespace", type=ros_namespace, default="/agrl",
+                        help="namespace of the loop to record (default /agrl)")  # fmt: skip
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = never)")
     parser.add_argument("--until-done", action="store_true", help="stop when the sim bridge reports it is done")
 

@@ -43,9 +43,12 @@ class Frame:
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from agrl_ros.commands._args import ros_namespace
+
     parser.add_argument("bag", help="rosbag2 directory recorded with the image and markers topics")
     parser.add_argument("--out", required=True, help="PNG to write")
-    parser.add_argument("--namespace", default="/agrl", help="namespace of the recorded loop (default /agrl)")
+    parser.add_argument("--namespace", type=ros_namespace, default="/agrl",
+                        help="namespace of the recorded loop (default /agrl)")  # fmt: skip
     parser.add_argument("--frames", type=at_least(1), default=4, help="decisions to draw (default 4)")
     parser.add_argument("--around", default="lane-change",
                         help="'lane-change' (from one decision before the first lane change that happened) or the "
