@@ -62,6 +62,7 @@ class Grid:
     priors: dict[str, tuple[Path, Path, int, dict]] = field(default_factory=dict)  # scenario -> source, file, M, env
     report_out: Path | None = None
     reference: Path | None = None
+    heatmap: Path | None = None  # checkpoint whose Fig. 9-style attribution heatmap the report draws
 
 
 def _table(raw: dict[str, Any], key: str, path: Path) -> dict[str, Any]:
@@ -104,8 +105,11 @@ def load_grid(path: str | Path) -> Grid:
     if eval_episodes < 1 or checkpoint_every < 1 or states < 1:
         raise GridError(f"{path}: eval_episodes, checkpoint_every and [prior].states must be at least 1")
     report = _table(raw, "report", path)
-    grid = Grid(path, out, [], report_out=(base / report["out"]).resolve() if "out" in report else None,
-                reference=(base / report["reference"]).resolve() if "reference" in report else None)  # fmt: skip
+    unknown = sorted(set(report) - {"out", "reference", "heatmap"})
+    if unknown:
+        raise GridError(f"{path}: [report] {', '.join(unknown)}: not report settings (out, reference, heatmap)")
+    paths = {key: (base / report[key]).resolve() if key in report else None for key in ("out", "reference", "heatmap")}
+    grid = Grid(path, out, [], report_out=paths["out"], reference=paths["reference"], heatmap=paths["heatmap"])
     def env_for(scenario: str) -> dict[str, Any]:
         """[env] keys for every scenario, then [env.<scenario>] on top."""
         return {**{k: v for k, v in env.items() if k not in SCENARIOS}, **env.get(scenario, {})}

@@ -94,6 +94,7 @@ def test_grid_files_are_checked_against_the_real_names(tmp_path: Path) -> None:
         "unknown keys": "seedz = [0]\n" + TINY,
         "lrr": TINY.replace("buffer_size = 500", "lrr = 1e-3"),
         "durationn": TINY.replace("duration = 12", "durationn = 12"),
+        "heatmapp": TINY.replace('out = "report"', 'out = "report"\nheatmapp = "x.pt"'),
     }
     for message, text in cases.items():
         grid.write_text(text)

@@ -140,7 +140,8 @@ def main(args: argparse.Namespace) -> int:
             print("agrl sweep: no finished run to report yet", file=sys.stderr)
             return 1 if failed else 0
         report.main(argparse.Namespace(dirs=finished, out=str(grid.report_out), window=None, threshold=None,
-                                       smooth=10, heatmap=None, state_seed=7, state_step=20, env=[],
+                                       smooth=10, heatmap=str(grid.heatmap) if grid.heatmap else None,
+                                       state_seed=7, state_step=20, env=[],
                                        reference=[str(grid.reference)] if grid.reference else []))  # fmt: skip
     print(f"agrl sweep: {sum(is_done(r) for r in grid.runs)}/{len(grid.runs)} runs finished, {len(failed)} failed")
     return 1 if failed else 0
