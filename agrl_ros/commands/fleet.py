@@ -81,8 +81,7 @@ def run_fleet(actors: int, scenario: str, method: str, steps: int, seed: int = 0
             subscription(client.node, "status", statuses[ns].append, under=ns)
         order = sorted(nodes, key=lambda n: n.executable != "trainer_node")  # the learner first: it is slowest to start
         for node in order:
-            procs.start(node.executable, node.params, label=node.label.replace("/", "."), namespace=node.namespace,
-                        remap=node.remap)  # fmt: skip
+            procs.start(node.executable, node.params, label=node.label, namespace=node.namespace, remap=node.remap)
 
         def trainer_counts() -> dict[str, Any]:
             return decode_json(trainer_status[-1]) if trainer_status else {}

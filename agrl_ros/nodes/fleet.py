@@ -36,9 +36,8 @@ class NodeSpec:
 
     @property
     def label(self) -> str:
-        """Unique within a plan: ``actor0/sim_bridge_node``, ``trainer_node``."""
-        return f"{self.namespace.rstrip('/').rsplit('/', 1)[-1]}/{self.executable}" if "/actor" in self.namespace \
-            else self.executable  # fmt: skip
+        """Unique within a plan: the namespace's last part and the executable, ``actor0.sim_bridge_node``."""
+        return f"{self.namespace.rstrip('/').rsplit('/', 1)[-1] or 'root'}.{self.executable}"
 
 
 def actor_epsilon(index: int, actors: int, epsilon: float = APEX_EPSILON, alpha: float = APEX_ALPHA) -> float:
