@@ -105,7 +105,6 @@ class Agent:
         self.replay = ReplayBuffer(self.config.buffer_size, len(self.feature_names), seed)
         self.policy = AttributionGuidedPolicy(model, self.feature_names, self.spec.metric, seed)
         self.schedule = EpsilonSchedule(self.config.eps_start, self.config.eps_end, self.config.eps_decay)
-        self.rng = np.random.default_rng(seed + 7919)  # the ε coin, apart from the policy's perturbation noise
         self.step_count = 0  # transitions observed (the ε schedule's t)
         self.update_count = 0
 
@@ -126,17 +125,7 @@ class Agent:
         """
         epsilon = self.epsilon if explore else 0.0
         attribution = attribution and isinstance(self.model, PAEKAN)  # LRP-KAN exists for KAN backbones only
-        if self.rng.random() < epsilon:
-            decision = self.policy.decide(obs, 1.0, attribution=self.spec.metric != "random" or attribution)
-            decision.epsilon = epsilon
-            return decision
-        if attribution:
-            decision = self.policy.decide(obs, 0.0, attribution=True)
-            decision.epsilon = epsilon
-            return decision
-        decision = self.greedy(obs)
-        decision.epsilon = epsilon
-        return decision
+        return self.policy.decide(obs, epsilon, attribution=attribution)
 
     def observe(
         self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, terminated: bool, truncated: bool
@@ -220,7 +209,6 @@ class Agent:
             "intrinsic_extra": self.intrinsic.extra_state() if self.intrinsic is not None else {},
             "step_count": self.step_count,
             "update_count": self.update_count,
-            "rng": _rng_state(self.rng),
             "policy_rng": _rng_state(self.policy.rng),
             "torch_rng": torch.get_rng_state(),
         }
@@ -253,7 +241,6 @@ class Agent:
                 intrinsic.load_state_dict(state["intrinsic"])
                 intrinsic.load_extra_state(state["intrinsic_extra"])
             agent.step_count, agent.update_count = int(state["step_count"]), int(state["update_count"])
-            _set_rng_state(agent.rng, state["rng"])
             _set_rng_state(agent.policy.rng, state["policy_rng"])
             torch.set_rng_state(state["torch_rng"])
         if replay and agent.replay_path(path).exists():

@@ -160,13 +160,15 @@ class AttributionGuidedPolicy:
         attribution: bool = True,
         on_action: Callable[[int, bool], None] | None = None,
     ) -> Decision:
-        """Eq. 24: greedy with probability 1 − ε, else argmax_a D_a (or a uniform action for ``random``).
+        """Eq. 24 / Alg. 1: greedy with probability 1 − ε, else argmax_a D_a (a uniform action for ``random``).
 
-        ``attribution=False`` skips LRP for the ``random`` metric when no one needs the relevances.
+        This is the one ε-greedy decision: training (``Agent.act``) and the decision node both call it.
+        ``attribution=False``: LRP only where it decides the action (an exploratory step of an attribution
+        metric); a greedy step is then one forward pass and its relevances are None.
         ``on_action(action, explored)`` is called once, as soon as the action is known: on a greedy step
         that is after a forward pass of s without LRP, before the attribution pass, so a caller that acts
         on the action (the decision node's maneuver) does not wait for the attributions. The random draws,
-        and so the decisions, are the same with or without it.
+        and so the decisions, are the same with or without it, and with or without ``attribution``.
         """
         explore = bool(self.rng.random() < epsilon)
         state = np.asarray(state, dtype=np.float32).reshape(1, -1)
@@ -174,8 +176,11 @@ class AttributionGuidedPolicy:
         if on_action is not None and not explore:
             q_early = self.q_values(state)
             on_action(int(q_early.argmax()), False)
-        if not attribution and self.metric == "random":
+        if not attribution and (not explore or self.metric == "random"):
             q, r, r_tilde, change = self.q_values(state) if q_early is None else q_early, None, None, None
+            # draw the perturbation anyway: the random stream, and so every later decision, must not depend on
+            # whether relevances were wanted (training skips them, the decision node publishes them)
+            self.rng.standard_normal(state.shape, dtype=np.float32)
         else:
             q4, r4, rt4, d4 = self.sensitivity(state)
             # on an early action, keep the Q-values it was taken on

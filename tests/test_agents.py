@@ -177,3 +177,18 @@ def test_save_and_load_resume_the_whole_agent(tmp_path):
     a_stats = agent.learn()
     torch.manual_seed(0)
     assert back.learn() == a_stats
+
+
+def test_one_epsilon_greedy_decision_for_training_and_the_node():
+    """Agent.act is AttributionGuidedPolicy.decide (what the decision node calls): one coin, in one place."""
+    from agrl_ros.exploration import AttributionGuidedPolicy
+
+    agent = build_agent("agrl-wo-pa", FEATURES, ACTIONS, "lane-change", 4, eps_start=0.5, eps_end=0.5, **SMALL)
+    node_policy = AttributionGuidedPolicy(agent.model, FEATURES, "euclidean", 4)  # the node's, same seed
+    states = np.random.default_rng(1).uniform(-1, 1, (40, 36)).astype(np.float32)
+    trained = [agent.act(s) for s in states]
+    served = [node_policy.decide(s, 0.5) for s in states]
+    assert [(d.action, d.explored) for d in trained] == [(d.action, d.explored) for d in served]
+    assert 5 < sum(d.explored for d in trained) < 35 and all(d.epsilon == 0.5 for d in trained)
+    # training skips LRP where it decides nothing: a greedy step is one forward pass
+    assert all((d.relevance is None) != d.explored for d in trained)
