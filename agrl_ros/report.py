@@ -120,16 +120,19 @@ def label(method: str) -> str:
 
 def training_table(runs: Sequence[Run], window: int | None = None, threshold: float | None = None) -> str:
     """Markdown like Table 4: training collisions and convergence episodes per method, mean ± std over seeds."""
-    lines = []
-    for (scenario, method), group_runs in group(runs).items():
+    def settings(scenario: str) -> tuple[int, float]:
         conv = CONVERGENCE[scenario]
-        w, th = window or conv.window, threshold if threshold is not None else conv.threshold
-        if not lines:
-            header = ("Scenario", "Method", "Seeds", "Episodes", "Decisions", "Training collisions",
-                      "Collisions / 1,000 decisions", "Convergence episodes", "Convergence decisions", "Reached",
-                      "Final return (last W)")  # fmt: skip
-            lines += [f"Convergence: first episode whose {w}-episode moving average return reaches {th} (eq. 33–34).",
-                      "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]  # fmt: skip
+        return window or conv.window, threshold if threshold is not None else conv.threshold
+
+    per_scenario = "; ".join(f"{s}: W {settings(s)[0]}, R_th {settings(s)[1]}"
+                             for s in dict.fromkeys(scenario for scenario, _ in group(runs)))  # fmt: skip
+    header = ("Scenario", "Method", "Seeds", "Episodes", "Decisions", "Training collisions",
+              "Collisions / 1,000 decisions", "Convergence episodes", "Convergence decisions", "Reached",
+              "Final return (last W)")  # fmt: skip
+    lines = [f"Convergence: first episode whose W-episode moving average return reaches R_th (eq. 33–34; "
+             f"{per_scenario}).", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]  # fmt: skip
+    for (scenario, method), group_runs in group(runs).items():
+        w, th = settings(scenario)
         collisions = [r.column("collision").sum() for r in group_runs]
         reached = [convergence_episode(r.column("return"), w, th) for r in group_runs]
         hit = [e for e in reached if e is not None]
