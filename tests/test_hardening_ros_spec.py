@@ -18,7 +18,7 @@ from rclpy.serialization import serialize_message
 from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 
 import msg_spec
-from agrl_ros.checkpoint import CheckpointError, shipped_policy_path, shipped_prior_path
+from agrl_ros.checkpoint import CheckpointError, load_checkpoint, shipped_policy_path, shipped_prior_path
 from agrl_ros.nodes.common import GapCounter
 from agrl_ros.recording import BagMessage, BagWriter, RecordingError, read_bag
 from msg_spec import (
@@ -120,11 +120,16 @@ def test_shipped_policy_follows_the_scenario():
     assert shipped_policy_path("lane-change") == shipped_policy_path()
     assert shipped_policy_path().name == "lane_change_agrl.pt"
     assert shipped_prior_path("lane-change").name == "lane_change_prior.pt"
-    for scenario in ("yielding", "merging", "../lane_change"):
-        with pytest.raises(CheckpointError, match=f"no shipped policy for scenario {scenario!r}.*lane-change"):
-            shipped_policy_path(scenario)
-        with pytest.raises(CheckpointError, match="no shipped prior"):
-            shipped_prior_path(scenario)
+    for scenario in msg_spec.SCENARIOS:  # every scenario ships a policy that fits it, and its prior
+        checkpoint = load_checkpoint(shipped_policy_path(scenario))
+        assert checkpoint.scenario == scenario and checkpoint.method == "agrl"
+        assert tuple(checkpoint.feature_names) == msg_spec.feature_names(scenario)
+        assert tuple(checkpoint.action_names) == msg_spec.action_names(scenario)
+        assert shipped_prior_path(scenario).name == f"{scenario.replace('-', '_')}_prior.pt"
+    with pytest.raises(CheckpointError, match="no shipped policy for scenario '../lane_change'.*lane-change"):
+        shipped_policy_path("../lane_change")
+    with pytest.raises(CheckpointError, match="no shipped prior"):
+        shipped_prior_path("../lane_change")
 
 
 # ---------------------------------------------------------------------------------------------------- items 2, 3, 4
