@@ -40,3 +40,7 @@ def test_two_actors_feed_one_trainer_and_both_reload_its_policy(tmp_path: Path):
         assert actor["policy_reloads"] >= 1 and Path(actor["policy"]).parent == tmp_path, (ns, actor)
     assert result["received"] == result["trainer_transitions"] == result["published"]
     assert result["updates"] > 0
+    # the final checkpoint (everything learned) was announced while the fleet was up, and both run it
+    final = Path(result["final_checkpoint"])
+    assert final.name == f"agrl_lane-change_{result['published']:08d}.pt"
+    assert all(actor["policy"] == str(final) for actor in result["per_actor"].values())

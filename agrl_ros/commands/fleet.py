@@ -2,8 +2,8 @@
 
 ``agrl fleet --actors 2 --scenario lane-change --method agrl --steps 2000`` starts the nodes of
 ``agrl_ros.nodes.fleet.plan`` as processes (the launch file starts the same ones with ``actors:=N``), runs
-``--steps`` decisions split over the actors, lets the trainer take every transition still in flight, stops it
-(its last checkpoint is written and announced, and every decision node reloads it) and prints per actor: replay
+``--steps`` decisions split over the actors, lets the trainer take every transition still in flight and
+announce its final checkpoint, waits until every decision node runs it, stops the fleet and prints per actor: replay
 transitions published, received by the trainer, lost, decisions/s, reloads and fallbacks. It exits 1 if a
 transition was lost or an answer was a fallback: a fleet whose learner falls behind is reported, not hidden.
 ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE are set for this run (LOCALHOST, per run) unless already set.
@@ -75,6 +75,7 @@ def run_fleet(actors: int, scenario: str, method: str, steps: int, seed: int = 0
     started = time.perf_counter()
     with AgrlClient(namespace, name="agrl_fleet") as client, NodeProcesses() as procs:
         trainer_status = client.collect("trainer_status")
+        checkpoints = client.collect("checkpoint")
         for ns in names:
             subscription(client.node, "episode", lambda m, ns=ns: events[ns].append(decode_json(m)), under=ns)
             subscription(client.node, "policy", lambda m, ns=ns: policies[ns].append(decode_json(m)), under=ns)
@@ -110,13 +111,23 @@ def run_fleet(actors: int, scenario: str, method: str, steps: int, seed: int = 0
 
         client.spin_until(drained, DRAIN_S, alive=alive)
         bar.close()
+
+        def final_policy_everywhere() -> bool:
+            """The trainer announces a final checkpoint once every bridge is done and received (while the graph
+            is up: one written at shutdown could not be announced); every decision node must run it."""
+            counts = trainer_counts()
+            if not checkpoints or counts.get("last_checkpoint_step") != counts.get("transitions"):
+                return False
+            final = decode_json(checkpoints[-1])["path"]
+            return all(policies[ns] and policies[ns][-1]["path"] == final for ns in names)
+
+        if trainer_counts().get("updates", 0) > 0:
+            client.spin_until(final_policy_everywhere, DRAIN_S, alive=alive)
         failed = {label: p.poll() for label, p in procs.procs.items() if p.poll() not in (None, 0)}
-        trainer_label = next(n.label for n in nodes if n.executable == "trainer_node")
-        reloads_before = {ns: len(policies[ns]) for ns in names}
-        procs.stop(trainer_label)  # SIGINT: the last checkpoint is written and announced
-        client.spin_until(lambda: all(len(policies[ns]) > reloads_before[ns] for ns in names), 10.0)
+        procs.stop(next(n.label for n in nodes if n.executable == "trainer_node"))
         client.spin_until(lambda: False, 0.5)  # the decision nodes' last status
         final = trainer_counts()
+        final_checkpoint = decode_json(checkpoints[-1])["path"] if checkpoints else None
     wall = time.perf_counter() - started
     per = {}
     for ns in names:
@@ -143,6 +154,7 @@ def run_fleet(actors: int, scenario: str, method: str, steps: int, seed: int = 0
         "trainer_ingest_per_s": ingest,
         "fleet_decisions_per_s": sum(p["decisions_per_s"] for p in per.values()),
         "updates": int(final.get("updates", 0)), "trainer_transitions": int(final.get("transitions", 0)),
+        "final_checkpoint": final_checkpoint,
         "wall_s": wall, "failed": failed,
     }  # fmt: skip
 
@@ -164,6 +176,9 @@ def problems(result: dict[str, Any]) -> list[str]:
     out += [f"{ns}: {p['fallbacks']} lane-keep fallbacks" for ns, p in result["per_actor"].items() if p["fallbacks"]]
     out += [f"{ns}: no decision-node status (fallbacks unknown)" for ns, p in result["per_actor"].items()
             if not p["decision_status"]]  # fmt: skip
+    if result["updates"]:
+        out += [f"{ns}: runs {p['policy']}, not the final checkpoint {result['final_checkpoint']}"
+                for ns, p in result["per_actor"].items() if p["policy"] != result["final_checkpoint"]]  # fmt: skip
     return out
 
 

@@ -6,7 +6,8 @@ then ``agent.learn`` (the agent decides when a batch is due), and every ``checkp
 checkpoint is written atomically (``checkpoint_dir/<method>_<scenario>_<step>.pt``, never overwritten) and
 announced on ``checkpoint`` (latched), where decision nodes pick it up (remap theirs to it in a fleet).
 Transitions received, lost (gaps in an actor's episode/step sequence) and rejected are counted per actor and
-latched on ``trainer/status``. Offline mode reads the replay topic of a
+latched on ``trainer/status``; once every actor's bridge is done and fully received, a final checkpoint is
+announced while the graph is still up. Offline mode reads the replay topic of a
 recording (``bag``), trains ``offline_epochs`` passes over it, writes and announces the final checkpoint and
 exits. A recording cut short by a crash trains on what it holds, with a warning. Transitions from another
 scenario (the bag's or the bridge's ``spec``) are refused; malformed rows are rejected, logged and counted;
@@ -46,6 +47,7 @@ from msg_spec import (
     TransitionCodec,
     action_names,
     checkpoint_payload,
+    decode_json,
     decode_spec,
     encode_json,
     feature_names,
@@ -63,6 +65,8 @@ class ActorStream:
     name: str  # namespace as given in `actors` ("" = the trainer's own)
     topic: str = ""  # resolved replay topic
     received: int = 0
+    published: int = 0  # by its bridge's "end" events
+    done: bool = False  # its bridge announced "done"
     rejected: int = 0
     gaps: GapCounter = field(default_factory=GapCounter)
     spec_problem: str | None = None  # set while its bridge's spec is not this trainer's
@@ -119,6 +123,7 @@ class TrainerNode(Node):
         self.actors = {name: ActorStream(name) for name in dict.fromkeys(actors)}
         self.rejected = 0
         self.status_dirty = True
+        self.final_announced = False
         self.updates = 0
         self.last_saved_step = 0
         self.last_loss: float | None = None
@@ -126,6 +131,7 @@ class TrainerNode(Node):
             for actor in self.actors.values():
                 replay = subscription(self, "replay", lambda msg, a=actor: self.on_transition(a, msg), under=actor.name)
                 subscription(self, "spec", lambda msg, a=actor: self.on_spec(a, msg), under=actor.name)
+                subscription(self, "episode", lambda msg, a=actor: self.on_episode(a, msg), under=actor.name)
                 actor.topic = replay.topic_name
             self.create_timer(STATUS_PERIOD_S, self.publish_status)
         elif not self.bag:
@@ -186,6 +192,30 @@ class TrainerNode(Node):
         # No checkpoint before the first update: the decision node would swap in an untrained policy.
         if self.learn_from(actor, msg) and self.updates > 0 and \
                 self.agent.step_count - self.last_saved_step >= self.checkpoint_every:  # fmt: skip
+            self.save_and_announce()
+        self.announce_final_if_done()
+
+    def on_episode(self, actor: ActorStream, msg: Any) -> None:
+        """An actor's episode events: "end" says how many transitions its bridge published, "done" that it
+        stopped. A bridge that is done and fully received counts as finished (see ``announce_final_if_done``)."""
+        try:
+            event = decode_json(msg, ("event",))
+        except SpecError:
+            return
+        if event["event"] == "end" and isinstance(event.get("steps"), int):
+            actor.published += event["steps"]
+        elif event["event"] == "done":
+            actor.done = True
+        self.announce_final_if_done()
+
+    def announce_final_if_done(self) -> None:
+        """Once every actor's bridge is done and each transition it published is here, write and announce the
+        final checkpoint, while the graph is still up: one written at shutdown can no longer be announced
+        (a SIGINT shuts the context down first), so the decision nodes would never run what was learned last."""
+        finished = all(a.done and a.received + a.gaps.lost >= a.published for a in self.actors.values())
+        if finished and not self.final_announced and self.updates > 0 and self.agent.step_count > self.last_saved_step:
+            self.final_announced = True
+            self.get_logger().info("every actor is done and received: final checkpoint")
             self.save_and_announce()
 
     def save_and_announce(self) -> Path:
