@@ -7,8 +7,9 @@
 The nodes, their namespaces, parameters and remaps come from ``agrl_ros.nodes.fleet.plan``, the same plan
 ``agrl fleet`` starts as processes. Namespaces are ``Node(namespace=...)`` (every topic name is relative);
 ``use_sim_time`` (default true) makes each node follow its own bridge's clock (``/clock`` remapped to
-``<ns>/clock``), except a fleet's trainer, which hears N clocks and keeps wall time. When the bridge exits (all
-bridges, in a fleet) the whole launch shuts down, so no node is left running.
+``<ns>/clock``), except a fleet's trainer, which hears N clocks and keeps wall time. The whole launch shuts
+down when the run is over, so no node is left running: when the trainer exits (once every bridge is done, all
+their transitions are in and its final checkpoint is announced), or without a trainer when the bridge exits.
 
 Needs ``launch`` and ``launch_ros`` (part of every ROS 2 install; not on PyPI, so the pip set-up uses
 ``agrl demo`` and ``agrl fleet`` instead).
@@ -65,16 +66,19 @@ def _nodes(context: Any) -> list[Any]:
                  decision=decision, learner=learner)  # fmt: skip
     nodes = [Node(package="agrl_ros", executable=s.executable, name=s.executable, namespace=s.namespace,
                   parameters=[s.params], remappings=list(s.remap.items()), output="screen") for s in specs]  # fmt: skip
-    bridges = [node for node, s in zip(nodes, specs, strict=True) if s.executable == "sim_bridge_node"]
+    # What ends the run: the trainer, if there is one (it exits once every bridge is done, all their
+    # transitions are in and its final checkpoint is announced), else the bridges (every one of them).
+    trainers = [node for node, s in zip(nodes, specs, strict=True) if s.executable == "trainer_node"]
+    ending = trainers or [node for node, s in zip(nodes, specs, strict=True) if s.executable == "sim_bridge_node"]
     exited: set[int] = set()
 
-    def on_bridge_exit(event: Any, _context: Any) -> list[Any]:
+    def on_exit(event: Any, _context: Any) -> list[Any]:
         exited.add(id(event.action))
-        if len(exited) < len(bridges):
+        if len(exited) < len(ending):
             return []
-        return [EmitEvent(event=Shutdown(reason="every sim bridge has exited"))]
+        return [EmitEvent(event=Shutdown(reason="the run is over"))]
 
-    handlers = [RegisterEventHandler(OnProcessExit(target_action=b, on_exit=on_bridge_exit)) for b in bridges]
+    handlers = [RegisterEventHandler(OnProcessExit(target_action=node, on_exit=on_exit)) for node in ending]
     return [*nodes, *handlers]
 
 

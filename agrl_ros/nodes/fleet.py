@@ -66,7 +66,8 @@ def plan(actors: int = 0, namespace: str = "/agrl", scenario: str = "lane-change
     run = {"scenario": scenario, "max_steps": steps_per_actor, "episodes": episodes, **waits, **(bridge or {})}
     clock = {"/clock": "clock"} if use_sim_time else {}
     sim_time = {"use_sim_time": True} if use_sim_time else {}
-    trainer_params = {"scenario": scenario, "method": method, "seed": seed, **(learner or {})}
+    # the trainer exits once every bridge is done and received and its final checkpoint is out: what ends a run
+    trainer_params = {"scenario": scenario, "method": method, "seed": seed, "exit_when_done": True, **(learner or {})}
     if actors == 0:
         nodes = [NodeSpec("decision_node", namespace, {"scenario": scenario, "seed": seed, **sim_time,
                                                        **(decision or {})}, dict(clock)),

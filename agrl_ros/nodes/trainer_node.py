@@ -94,6 +94,8 @@ class TrainerNode(Node):
         self.checkpoint_every = declare(self, "checkpoint_every", 1000,
                                         "online mode: write and announce a checkpoint every N transitions",
                                         minimum=1)  # fmt: skip
+        self.exit_when_done = declare(self, "exit_when_done", False, "online mode: exit once every actor's "
+                                      "bridge is done and received and the final checkpoint is announced")
         prior = declare(self, "prior", "", "global prior for the gate (eq. 15-17); empty = the shipped "
                         "lane-change prior for the methods that need one")  # fmt: skip
         overrides = declare(self, "agent_overrides", "{}", "JSON object of TrainConfig overrides "
@@ -123,7 +125,7 @@ class TrainerNode(Node):
         self.actors = {name: ActorStream(name) for name in dict.fromkeys(actors)}
         self.rejected = 0
         self.status_dirty = True
-        self.final_announced = False
+        self.finished = False  # every actor done and received (announce_final_if_done)
         self.updates = 0
         self.last_saved_step = 0
         self.last_loss: float | None = None
@@ -211,12 +213,17 @@ class TrainerNode(Node):
     def announce_final_if_done(self) -> None:
         """Once every actor's bridge is done and each transition it published is here, write and announce the
         final checkpoint, while the graph is still up: one written at shutdown can no longer be announced
-        (a SIGINT shuts the context down first), so the decision nodes would never run what was learned last."""
-        finished = all(a.done and a.received + a.gaps.lost >= a.published for a in self.actors.values())
-        if finished and not self.final_announced and self.updates > 0 and self.agent.step_count > self.last_saved_step:
-            self.final_announced = True
+        (a SIGINT shuts the context down first), so the decision nodes would never run what was learned last.
+        With ``exit_when_done`` the node then exits (a launch file shuts the fleet down on that)."""
+        if self.finished or not all(a.done and a.received + a.gaps.lost >= a.published for a in self.actors.values()):
+            return
+        self.finished = True
+        if self.updates > 0 and self.agent.step_count > self.last_saved_step:
             self.get_logger().info("every actor is done and received: final checkpoint")
             self.save_and_announce()
+        elif self.updates == 0:
+            self.get_logger().warning(f"every actor is done: {self.agent.step_count} transitions made no update, "
+                                      "so there is no checkpoint")  # fmt: skip
 
     def save_and_announce(self) -> Path:
         """Atomic write (agent.save → save_checkpoint: temp file + rename), then the announcement."""
@@ -334,7 +341,11 @@ class TrainerNode(Node):
 def _body(node: TrainerNode, executor: SingleThreadedExecutor) -> int:
     if node.mode == "offline":
         return node.run_offline(executor)
-    executor.spin()
+    while executor.context.ok() and not (node.exit_when_done and node.finished):
+        executor.spin_once(timeout_sec=0.1)
+    end = time.monotonic() + 0.5  # the final announcement reaches the decision nodes before this node goes
+    while executor.context.ok() and time.monotonic() < end:
+        executor.spin_once(timeout_sec=0.05)
     return 0
 
 
