@@ -48,7 +48,10 @@ def online(tmp_path_factory):
             namespace=NS,
         )
         ends = client.wait_done(120.0, alive=lambda: bridge.poll() is None)
-        client.spin_until(lambda: any(str(ckdir) in p["path"] for p in _policies(policy)), 20.0)
+        # the trainer announces a final checkpoint once the bridge is done and every transition is in: wait for
+        # the decision node to run it, so that no announcement of the tests below races it (depth 1: the latest wins)
+        final = f"agrl_lane-change_{sum(e['steps'] for e in ends):08d}.pt"
+        client.spin_until(lambda: any(p["path"].endswith(final) for p in _policies(policy)), 20.0)
         yield {"client": client, "procs": procs, "decider": decider, "trainer": trainer, "ends": ends,
                "policy": policy, "announced": announced, "dir": ckdir}  # fmt: skip
 
