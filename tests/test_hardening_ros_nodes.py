@@ -342,6 +342,7 @@ def test_bad_node_parameters_are_one_line_and_exit_2():
         ("decision_node", "seed:=abc"): "'seed' to 'abc'",
         ("sim_bridge_node", "episodes:=-1"): "episodes out of range",
         ("sim_bridge_node", "scenario:=highway"): "scenario='highway': choose from lane-change",
+        ("trainer_node", "actors:=['car 1']"): "parameter actors: 'car 1' is not a namespace",
     }
     procs = {case: subprocess.Popen([sys.executable, "-m", f"agrl_ros.nodes.{case[0]}", "--ros-args", "-p", case[1]],
                                     stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)

@@ -129,6 +129,12 @@ class TrainerNode(Node):
         self.updates = 0
         self.last_saved_step = 0
         self.last_loss: float | None = None
+        for name in self.actors:
+            try:
+                self.resolve_topic_name(TOPICS["replay"].name(name) if name else "replay")
+            except Exception as err:  # noqa: BLE001 - InvalidTopicNameException: its first line says why
+                raise ParameterError(f"trainer_node: parameter actors: {name!r} is not a namespace: "
+                                     f"{str(err).splitlines()[0]}") from None  # fmt: skip
         if self.mode == "online":
             for actor in self.actors.values():
                 replay = subscription(self, "replay", lambda msg, a=actor: self.on_transition(a, msg), under=actor.name)
