@@ -43,7 +43,7 @@ def online(tmp_path_factory):
                 "episodes": 0,
                 "max_steps": 20,
                 "scenario_config": json.dumps(FAST),
-                "wait_for_subscribers": ["episode", "replay"],
+                "wait_for_subscribers": ["episode:2", "replay"],  # the trainer's and this client's
             },
             namespace=NS,
         )

@@ -64,7 +64,8 @@ def run_fleet(actors: int, scenario: str, method: str, steps: int, seed: int = 0
     learner = {"checkpoint_dir": str(Path(out).resolve()), "checkpoint_every": checkpoint_every,
                "agent_overrides": json.dumps(agent or {}), **({"prior": prior} if prior else {})}  # fmt: skip
     bridge = {"scenario_config": json.dumps({"road_engine": "fast", **(env or {})}),
-              "wait_for_subscribers": ["episode", "replay"], "wait_for_decider_s": 300.0}  # 2 cores, N torch imports
+              # the trainer and this process both count each actor's episodes; 300 s: 2 cores, N torch imports
+              "wait_for_subscribers": ["episode:2", "replay"], "wait_for_decider_s": 300.0}
     nodes = plan(actors, namespace, scenario, method, seed, steps_per_actor=per_actor, bridge=bridge,
                  learner=learner)  # fmt: skip
     names = actor_namespaces(namespace, actors)

@@ -60,9 +60,9 @@ def plan(actors: int = 0, namespace: str = "/agrl", scenario: str = "lane-change
     the clock of its own namespace); a fleet's trainer hears N clocks at N paces, so it keeps wall time.
     """
     namespace = "/" + namespace.strip("/")
-    # with a learner, a bridge waits for its replay subscription: a reliable, volatile topic drops what is
-    # published before the match, so the first transitions would never reach it
-    waits = {"wait_for_subscribers": ["replay"]} if trainer or actors else {}
+    # with a learner, a bridge waits for its replay and episode subscriptions: a reliable, volatile topic drops
+    # what is published before the match, and the trainer needs every transition and every "end" and "done"
+    waits = {"wait_for_subscribers": ["replay", "episode"]} if trainer or actors else {}
     run = {"scenario": scenario, "max_steps": steps_per_actor, "episodes": episodes, **waits, **(bridge or {})}
     clock = {"/clock": "clock"} if use_sim_time else {}
     sim_time = {"use_sim_time": True} if use_sim_time else {}
