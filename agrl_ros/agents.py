@@ -112,10 +112,6 @@ class Agent:
     def epsilon(self) -> float:
         return self.schedule(self.step_count)
 
-    def greedy(self, obs: np.ndarray) -> Decision:
-        q = self.policy.q_values(obs)
-        return Decision(int(q.argmax()), False, 0.0, q, None, None, None)
-
     def act(self, obs: np.ndarray, explore: bool = True, attribution: bool = False) -> Decision:
         """Alg. 1 line by line: with probability ε the policy's exploratory action, else greedy.
 

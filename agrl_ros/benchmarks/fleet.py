@@ -5,8 +5,8 @@ For each N in ``--actors`` (default 1 2 4) one ``agrl fleet`` run (``agrl_ros.co
 time), trainer ingest (transitions/s while they flow, from the trainer's latched counts), and per actor the
 replay transitions published (the bridges' episode counts) against those received by the trainer. Then the
 learner's own limit: a burst of ``--burst`` transitions published back to back at one trainer, with the rate
-it took them at and how many it lost (a reliable topic of depth 1000 drops the oldest once the learner is that
-far behind; the trainer counts each drop from the gaps in the step numbers).
+it took them at and how many arrived (replay is reliable keep-all: once DDS holds all it can, publishing waits
+for the trainer, so a burst is slowed, not cut; the trainer still counts any gap in the step numbers).
 """
 
 from __future__ import annotations

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from collections.abc import Callable
@@ -14,7 +15,7 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerGuardCondition
 
-from msg_spec import TOPICS, message_class, qos_profile
+from msg_spec import TOPICS, encode_json, message_class, qos_profile
 
 RECORDER_NODE = "recorder_node"  # the node name `agrl record` runs under; the bridge looks for it in the graph
 
@@ -64,15 +65,38 @@ def publisher(node: Node, key: str, under: str = "") -> Any:
     in the node's namespace and ``--ros-args -r maneuver:=...`` remaps it; ``under`` puts it under another
     namespace first (a relative one is resolved in the node's: "car1" in "/" is "/car1/...")."""
     topic = TOPICS[key]
-    return node.create_publisher(message_class(topic.msg_type), _name(topic.relative, under),
-                                 qos_profile(topic.qos))  # fmt: skip
+    return node.create_publisher(message_class(topic.msg_type), topic_name(key, under), qos_profile(topic.qos))
 
 
 def subscription(node: Node, key: str, callback: Callable[[Any], None], raw: bool = False, under: str = "") -> Any:
     """A subscription to topic ``key``; names as in :func:`publisher`."""
     topic = TOPICS[key]
-    return node.create_subscription(message_class(topic.msg_type), _name(topic.relative, under), callback,
+    return node.create_subscription(message_class(topic.msg_type), topic_name(key, under), callback,
                                     qos_profile(topic.qos), raw=raw)  # fmt: skip
+
+
+class LatchedStatus:
+    """A node's JSON status on a latched topic: republished at most every ``period_s`` and only after
+    ``changed()`` (a burst of changes must not flood it), and once more at ``close``."""
+
+    def __init__(self, node: Node, key: str, build: Callable[[], dict[str, Any]], period_s: float = 0.25) -> None:
+        self.pub = publisher(node, key)
+        self.build = build
+        self.dirty = True
+        node.create_timer(period_s, self.publish)
+
+    def changed(self) -> None:
+        self.dirty = True
+
+    def publish(self) -> None:
+        if self.dirty:
+            self.dirty = False
+            self.pub.publish(encode_json(self.build()))
+
+    def close(self) -> None:
+        self.dirty = True
+        with contextlib.suppress(Exception):  # after a shutdown signal nobody can be told; the node's log says it
+            self.publish()
 
 
 def publish_waiting(node: Node, pub: Any, msg: Any, why: str) -> float:
@@ -95,8 +119,10 @@ def publish_waiting(node: Node, pub: Any, msg: Any, why: str) -> float:
                                       throttle_duration_sec=5.0)  # fmt: skip
 
 
-def _name(relative: str, under: str) -> str:
-    return f"{under.rstrip('/')}/{relative}" if under else relative  # "/" gives the root's absolute name
+def topic_name(key: str, under: str = "") -> str:
+    """The name a node creates for topic ``key``: relative (resolved in its namespace), or under ``under``."""
+    topic = TOPICS[key]
+    return topic.name(under) if under else topic.relative
 
 
 class GapCounter:

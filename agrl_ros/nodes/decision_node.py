@@ -13,7 +13,6 @@ restart; a bad file, or one for another scenario, is logged and the old policy k
 
 from __future__ import annotations
 
-import contextlib
 import time
 from pathlib import Path
 from typing import Any
@@ -24,6 +23,7 @@ from agrl_ros.checkpoint import CheckpointError, load_checkpoint, shipped_policy
 from agrl_ros.exploration import METRICS, AttributionGuidedPolicy, EpsilonSchedule
 from agrl_ros.nodes.common import (
     GapCounter,
+    LatchedStatus,
     ParameterError,
     StartupError,
     declare,
@@ -106,11 +106,9 @@ class DecisionNode(Node):
         self.pub_sensitivity = publisher(self, "sensitivity")
         self.pub_q = publisher(self, "q_values")
         self.pub_policy = publisher(self, "policy")
-        self.pub_status = publisher(self, "status")
         self.viewers = ViewerPublisher(self) if self.publish_viewers else None
         self._announce_policy()
-        self.status_dirty = True
-        self.create_timer(STATUS_PERIOD_S, self._publish_status)
+        self.status_out = LatchedStatus(self, "status", self.status, STATUS_PERIOD_S)
         self.sub_observation = subscription(self, "observation", self.on_observation)
         subscription(self, "checkpoint", self.on_checkpoint)
         subscription(self, "spec", self.on_spec)
@@ -150,11 +148,6 @@ class DecisionNode(Node):
         return {"scenario": checkpoint.scenario, "feature_names": list(checkpoint.feature_names),
                 "action_names": list(checkpoint.action_names)}  # fmt: skip
 
-    def _publish_status(self) -> None:
-        if self.status_dirty:
-            self.status_dirty = False
-            self.pub_status.publish(encode_json(self.status()))
-
     def status(self) -> dict[str, Any]:
         return {"observations": self.decisions + self.fallbacks, "decisions": self.decisions,
                 "fallbacks": self.fallbacks, "dropped": self.gaps.lost, "reasons": dict(self.reasons),
@@ -164,7 +157,8 @@ class DecisionNode(Node):
         """The fallback: lane keep for the step ``key`` names, one error line, counted by ``kind``."""
         self.fallbacks += 1
         self.reasons[kind] = self.reasons.get(kind, 0) + 1
-        self.last_fallback, self.status_dirty = reason, True
+        self.last_fallback = reason
+        self.status_out.changed()
         self.get_logger().error(f"{kind} (episode {key.episode}, step {key.step}): {reason}; answering lane keep")
         self.pub_maneuver.publish(self.maneuver_codec.encode_action(key, SAFE_ACTION, False))
 
@@ -209,7 +203,7 @@ class DecisionNode(Node):
                 self._answer_safe(key, "policy failure", f"{type(err).__name__}: {err}")
             return
         self.decisions += 1
-        self.status_dirty = True
+        self.status_out.changed()
         if self.publish_attribution:
             self.pub_relevance.publish(self.relevance_codec.encode(key, decision.relevance))
             self.pub_sensitivity.publish(self.sensitivity_codec.encode(key, decision.sensitivity))
@@ -222,7 +216,7 @@ class DecisionNode(Node):
             return
         lost = self.gaps.see(key.episode, key.step)
         if lost:
-            self.status_dirty = True
+            self.status_out.changed()
             self.get_logger().warning(
                 f"{lost} observations before episode {key.episode} step {key.step} never reached this node "
                 f"({self.gaps.lost} in all): the depth-10 queue overflowed, observations came faster than "
@@ -270,9 +264,7 @@ class DecisionNode(Node):
         self.spec_mismatch = problem
 
     def close(self) -> None:
-        self.status_dirty = True
-        with contextlib.suppress(Exception):  # after a shutdown signal nobody can be told; the log line says it
-            self._publish_status()
+        self.status_out.close()
         self.get_logger().info(f"{self.decisions} decisions, {self.fallbacks} lane-keep fallbacks {self.reasons}, "
                                f"{self.gaps.lost} observations lost to a full queue, {self.reloads} "
                                "reloads")  # fmt: skip

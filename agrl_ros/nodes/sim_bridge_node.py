@@ -177,10 +177,6 @@ class SimBridgeNode(Node):
         """Simulation time of the run: the episode's start plus the env's own time, which restarts at 0."""
         return self.episode_start_time + float(self.env.unwrapped.time)
 
-    def send_replay(self, msg: Any) -> float:
-        """Publish a transition, waiting while the learner is behind (``publish_waiting``); the time waited."""
-        return publish_waiting(self, self.pub_replay, msg, "the learner is behind")
-
     def publish_clock(self) -> None:
         sim_time = self.sim_time()
         sec = int(sim_time)
@@ -283,7 +279,7 @@ class SimBridgeNode(Node):
         latencies: list[float] = []
         timeouts, rejected_before = 0, self.rejected
         env_time = 0.0  # wall time inside env.step: the rest of wall_s is ROS and waiting
-        backpressure_s = 0.0  # wall time publishing replay: ~0 unless a learner fell behind (send_replay)
+        backpressure_s = 0.0  # wall time publishing replay: ~0 unless a learner fell behind (publish_waiting)
         started = time.perf_counter()
         self.pub_episode.publish(encode_json({"event": "start", "episode": episode, "scenario": self.scenario,
                                               "seed": self.seed + episode}))  # fmt: skip
@@ -322,8 +318,8 @@ class SimBridgeNode(Node):
             metrics.add(reward, info)
             self.pub_step.publish(self.step_codec.encode_step(acted, reward, info, terminated, truncated, action))
             if self.publish_replay:
-                backpressure_s += self.send_replay(self.transition_codec.encode_transition(
-                    acted, obs, action, reward, next_obs, terminated, truncated))  # fmt: skip
+                backpressure_s += publish_waiting(self, self.pub_replay, self.transition_codec.encode_transition(
+                    acted, obs, action, reward, next_obs, terminated, truncated), "the learner is behind")  # fmt: skip
             self.publish_clock()
             obs, step = next_obs, step + 1
         wall = time.perf_counter() - started

@@ -20,7 +20,6 @@ a run that made no update writes no checkpoint and exits 1.
 
 from __future__ import annotations
 
-import contextlib
 import json
 import time
 from dataclasses import dataclass, field
@@ -33,16 +32,17 @@ from rclpy.node import Node
 from agrl_ros.checkpoint import shipped_prior_path
 from agrl_ros.nodes.common import (
     GapCounter,
+    LatchedStatus,
     ParameterError,
     declare,
     limit_torch_threads,
     publisher,
     run_node,
     subscription,
+    topic_name,
 )
 from msg_spec import (
     SCENARIOS,
-    TOPICS,
     SpecError,
     TransitionCodec,
     action_names,
@@ -121,17 +121,16 @@ class TrainerNode(Node):
                                  f"agent_overrides): {err}") from None  # fmt: skip
         self.codec = TransitionCodec(len(self.features), len(self.actions))
         self.pub_checkpoint = publisher(self, "checkpoint")
-        self.pub_status = publisher(self, "trainer_status")
         self.actors = {name: ActorStream(name) for name in dict.fromkeys(actors)}
         self.rejected = 0
-        self.status_dirty = True
+        self.status_out = LatchedStatus(self, "trainer_status", self.status, STATUS_PERIOD_S)
         self.finished = False  # every actor done and received (announce_final_if_done)
         self.updates = 0
         self.last_saved_step = 0
         self.last_loss: float | None = None
         for name in self.actors:
             try:
-                self.resolve_topic_name(TOPICS["replay"].name(name) if name else "replay")
+                self.resolve_topic_name(topic_name("replay", name))
             except Exception as err:  # noqa: BLE001 - InvalidTopicNameException: its first line says why
                 raise ParameterError(f"trainer_node: parameter actors: {name!r} is not a namespace: "
                                      f"{str(err).splitlines()[0]}") from None  # fmt: skip
@@ -141,7 +140,6 @@ class TrainerNode(Node):
                 subscription(self, "spec", lambda msg, a=actor: self.on_spec(a, msg), under=actor.name)
                 subscription(self, "episode", lambda msg, a=actor: self.on_episode(a, msg), under=actor.name)
                 actor.topic = replay.topic_name
-            self.create_timer(STATUS_PERIOD_S, self.publish_status)
         elif not self.bag:
             raise ParameterError("trainer_node: mode offline needs the bag parameter")
         self.get_logger().info(f"{self.mode} {self.method} trainer for {self.scenario}; checkpoints in "
@@ -151,7 +149,7 @@ class TrainerNode(Node):
     def reject(self, actor: ActorStream, reason: str) -> None:
         actor.rejected += 1
         self.rejected += 1
-        self.status_dirty = True
+        self.status_out.changed()
         if self.rejected <= LOGGED_REJECTIONS:
             more = "; further ones are counted, not logged" if self.rejected == LOGGED_REJECTIONS else ""
             self.get_logger().error(f"rejected transition {self.rejected}: {reason}{more}")
@@ -167,7 +165,7 @@ class TrainerNode(Node):
             self.reject(actor, str(err))
             return False
         actor.received += 1
-        self.status_dirty = True
+        self.status_out.changed()
         lost = actor.gaps.see(t.key.episode, t.key.step)
         if lost:
             self.get_logger().warning(f"{lost} transitions before episode {t.key.episode} step {t.key.step} of "
@@ -250,8 +248,7 @@ class TrainerNode(Node):
         from agrl_ros.recording import RecordingError, bag_topics, read_bag
 
         log = self.get_logger()
-        by_topic = {self.resolve_topic_name(TOPICS["replay"].name(a.name) if a.name else "replay"): a
-                    for a in self.actors.values()}  # fmt: skip
+        by_topic = {self.resolve_topic_name(topic_name("replay", a.name)): a for a in self.actors.values()}
         for topic, actor in by_topic.items():
             actor.topic = topic
         specs = [topic.rsplit("/", 1)[0] + "/spec" for topic in by_topic]
@@ -323,11 +320,6 @@ class TrainerNode(Node):
                 "updates": self.updates, "rejected": self.rejected, "lost": self.lost(),
                 "last_checkpoint_step": self.last_saved_step}  # fmt: skip
 
-    def publish_status(self) -> None:
-        if self.status_dirty:
-            self.status_dirty = False
-            self.pub_status.publish(encode_json(self.status()))
-
     def close(self) -> None:
         # Checkpoints already written stay (each is a complete file under its own name); a final one keeps
         # what was learned since the last, unless nothing new was observed.
@@ -338,9 +330,7 @@ class TrainerNode(Node):
                 self.save_and_announce()
             except Exception as err:  # noqa: BLE001 - shutting down: report, do not mask the exit
                 self.get_logger().error(f"final checkpoint not written: {err}")
-        self.status_dirty = True
-        with contextlib.suppress(Exception):  # after a shutdown signal nobody can be told; the log line says it
-            self.publish_status()
+        self.status_out.close()
         self.get_logger().info(f"per actor (received, lost, rejected): {self.status()['actors']}")
 
 
