@@ -144,15 +144,32 @@ class Agent:
             return None
         return self.replay.draw(cfg.batch_size, size)
 
+    def can_overlap_learning(self) -> bool:
+        """Whether updates are about to come, so that a loop has work (``learn`` or at least ``online_q``) to do
+        while the env steps."""
+        cfg = self.config
+        return len(self.replay) + 1 >= max(cfg.batch_size, cfg.learning_starts)
+
     def learns_without_next(self, slots: np.ndarray) -> bool:
         """Whether ``learn(slots)`` may run before the next ``observe``: it reads neither the slot that the next
         transition will fill (or overwrite) nor, with an intrinsic bonus, state that ``observe`` updates."""
         return self.intrinsic is None and not bool((slots == self.replay.pos).any())
 
-    def learn(self, slots: np.ndarray | None = None) -> dict[str, float] | None:
+    def online_q(self, slots: np.ndarray, obs: np.ndarray, action: int) -> Tensor:
+        """Q(s, a) of ``learn(slots)``'s batch before the next transition (from ``obs``, taking ``action``) is
+        stored: its s and a are known already, only r, s' and done wait for the env. A loop computes this while
+        the env steps and passes it to ``learn(slots, online_q=...)``: the same tensors, the same graph."""
+        rows, actions = self.replay.obs[slots], self.replay.action[slots]
+        pending = slots == self.replay.pos
+        rows[pending], actions[pending] = obs, action  # the casts of ReplayBuffer.add
+        q_all = self.model(torch.from_numpy(rows))
+        return q_all.gather(-1, torch.from_numpy(actions).unsqueeze(-1)).squeeze(-1)
+
+    def learn(self, slots: np.ndarray | None = None, online_q: Tensor | None = None) -> dict[str, float] | None:
         """One gradient step on a replay batch, or None before the buffer holds enough (or off-cycle).
 
         ``slots`` (from ``plan_learn``) are the batch's slots, drawn in advance; the update is then due.
+        ``online_q`` is ``online_q(slots, ...)`` when the loop computed it while the env stepped.
         """
         cfg = self.config
         if slots is None:
@@ -162,7 +179,9 @@ class Agent:
         batch = self.replay.gather(slots)
         bonus = self.intrinsic.bonus(batch) if self.intrinsic is not None else None
         y = td_target(self.model, self.target, batch, cfg.gamma, self.spec.double, bonus)
-        q = self.model(batch.obs).gather(-1, batch.action.unsqueeze(-1)).squeeze(-1)
+        q = online_q
+        if q is None:
+            q = self.model(batch.obs).gather(-1, batch.action.unsqueeze(-1)).squeeze(-1)
         td_loss = F.mse_loss(q, y)  # eq. 3
         loss = td_loss
         aux = self.intrinsic.loss(batch) if self.intrinsic is not None else None

@@ -142,7 +142,7 @@ def train(
         for episode in range(done, episodes):
             if max_steps is not None and agent.step_count >= max_steps:
                 break
-            env, env_apart = envs.pick()
+            env, env_apart = envs.pick(overlap=agent.can_overlap_learning())
             episode_start = time.perf_counter()
             obs, _ = env.reset(seed=episode_seed(seed, episode))
             metrics, losses, explored, epsilon = EpisodeMetrics(), [], 0, agent.epsilon
@@ -151,13 +151,20 @@ def train(
                 # The update after this decision reads slots drawn now. If none is the one this transition will
                 # fill, it does not need the env's answer: it runs while the env process steps. Same order of
                 # random draws and the same arithmetic as step, observe, learn; only the wall clock differs.
+                # Otherwise its online pass (Q(s, a) of the batch) still can: only r, s' and done are missing.
                 slots = agent.plan_learn()
                 stats = None
-                if env_apart and slots is not None and agent.learns_without_next(slots):
+                if env_apart and slots is not None:
                     env.step_async(decision.action)
-                    stats = agent.learn(slots)
-                    next_obs, reward, terminated, truncated, info = env.step_wait()
-                    agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
+                    if agent.learns_without_next(slots):
+                        stats = agent.learn(slots)
+                        next_obs, reward, terminated, truncated, info = env.step_wait()
+                        agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
+                    else:
+                        q = agent.online_q(slots, obs, decision.action)
+                        next_obs, reward, terminated, truncated, info = env.step_wait()
+                        agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
+                        stats = agent.learn(slots, online_q=q)
                 else:
                     next_obs, reward, terminated, truncated, info = env.step(decision.action)
                     agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)

@@ -9,6 +9,8 @@ are reproducible without the caller remembering to seed.
 
 from __future__ import annotations
 
+import os
+import time
 from functools import partial
 from typing import Any
 
@@ -158,6 +160,7 @@ class EnvProcess:
         self._pending = False
 
     def _answer(self) -> Any:
+        _await(self._pipe)
         status, value = self._pipe.recv()
         if status == "error":
             raise RuntimeError(f"env process: {value}")
@@ -195,6 +198,20 @@ class EnvProcess:
         self._pipe.close()
 
 
+SPIN_S = 0.005  # how long a side of EnvProcess polls before it blocks (a step is ~4 ms, the caller's turn less)
+
+
+def _await(pipe: Any) -> None:
+    """Poll ``pipe`` for up to ``SPIN_S``, yielding the core to anything else runnable, before a blocking recv.
+
+    A blocked reader is woken by the scheduler, ~0.1–0.2 ms per hand-over on this VM; each decision has two.
+    Polling costs nothing where the core is free, and ``sched_yield`` hands it over where it is not.
+    """
+    deadline = time.perf_counter() + SPIN_S
+    while not pipe.poll(0) and time.perf_counter() < deadline:
+        os.sched_yield()
+
+
 def _env_process_main(pipe: Any, callers_end: Any, scenario: str, config: dict[str, Any]) -> None:
     """The child of ``EnvProcess``: build the env, then answer reset/step/close until told to stop."""
     import signal
@@ -211,6 +228,7 @@ def _env_process_main(pipe: Any, callers_end: Any, scenario: str, config: dict[s
     try:
         while True:
             try:
+                _await(pipe)
                 command, arg = pipe.recv()
             except EOFError:  # the caller went away
                 return
@@ -238,10 +256,12 @@ class EpisodeEnvs:
     the env steps (``step_async`` / ``step_wait``); the in-process env has no hand-over, which is what wins on
     a machine whose cores are all busy (each hand-over then waits for the scheduler). ``pick`` chooses per
     episode: with both copies, one episode on each, then the one with the lower recent time per decision,
-    measuring the other again every ``probe_every`` episodes, as the machine's load changes.
+    measuring the other again after ``probe_every`` episodes, as the machine's load changes; each probe the
+    other copy loses doubles the wait before the next (up to ``MAX_BACKOFF`` times), one it wins resets it.
     """
 
     WINDOW = 5  # recent episodes per copy that the choice looks at
+    MAX_BACKOFF = 8  # a probe that loses doubles the interval to the next, up to this many times probe_every
 
     def __init__(self, scenario: str, config: dict[str, Any], local: bool = True, apart: bool = True,
                  probe_every: int = 10) -> None:  # fmt: skip
@@ -251,7 +271,10 @@ class EpisodeEnvs:
         self.apart = EnvProcess(scenario, **config) if apart else None
         self.probe_every = probe_every
         self._times: dict[bool, list[tuple[float, int]]] = {False: [], True: []}  # apart? -> (seconds, decisions)
-        self._episodes = 0
+        self._episodes = 0  # episodes that could overlap: the ones the choice is about
+        self._measure = True
+        self._interval = self._next_probe = probe_every  # probes back off while the choice holds
+        self._probed: bool | None = None  # the copy the last episode probed (True: the child)
         names = self.local if self.local is not None else self.apart
         self.unwrapped = names.unwrapped  # feature_names, action_names
 
@@ -259,20 +282,34 @@ class EpisodeEnvs:
         recent = self._times[apart][-self.WINDOW:]
         return sum(t for t, _ in recent) / max(1, sum(n for _, n in recent))
 
-    def pick(self) -> tuple[Any, bool]:
-        """(env for the next episode, whether it is the child process)."""
-        episode, self._episodes = self._episodes, self._episodes + 1
+    def pick(self, overlap: bool = True) -> tuple[Any, bool]:
+        """(env for the next episode, whether it is the child process).
+
+        ``overlap=False`` says the caller has nothing to compute while the env steps this episode (no update
+        yet, say): the in-process env then has no rival (no hand-over to pay), and the episode's time is not
+        recorded, so that the choice between copies only compares episodes that can overlap.
+        """
+        self._measure = overlap
         if self.local is None or self.apart is None:
             return (self.local, False) if self.apart is None else (self.apart, True)
+        if not overlap:
+            return self.local, False
+        episode, self._episodes = self._episodes, self._episodes + 1
         if episode < 2:
             return (self.apart, True) if episode else (self.local, False)
         best = self._rate(True) < self._rate(False)
-        if episode % self.probe_every == 0:
-            best = not best
+        if self._probed is not None:  # the last episode probed the other copy: did it win?
+            longest = self.MAX_BACKOFF * self.probe_every
+            self._interval = self.probe_every if best == self._probed else min(2 * self._interval, longest)
+            self._next_probe, self._probed = episode + self._interval, None
+        if episode >= self._next_probe:
+            best = self._probed = not best
         return (self.apart, True) if best else (self.local, False)
 
     def record(self, apart: bool, seconds: float, decisions: int) -> None:
-        """The wall time of an episode's decisions on one copy (what ``pick`` compares)."""
+        """The wall time of the picked episode's decisions on one copy (what ``pick`` compares)."""
+        if not self._measure:
+            return
         self._times[apart].append((seconds, decisions))
         del self._times[apart][: -self.WINDOW]
 

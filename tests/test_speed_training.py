@@ -38,6 +38,35 @@ def test_env_process_and_early_updates_change_nothing(tmp_path, monkeypatch, met
         assert all(torch.equal(weights[k], weights_inline[k]) for k in weights_inline), setting
 
 
+@pytest.mark.parametrize("method", ["ddqn", "agrl-uniform-pa", "icm"])
+def test_online_pass_before_the_transition_is_stored_changes_nothing(method):
+    """``online_q`` on a batch that holds the coming transition, then observe and learn: the update's bits."""
+    import sim_bridge
+    from agrl_ros.agents import build_agent
+    from agrl_ros.training import env_names
+
+    features, actions = env_names(sim_bridge.make("lane-change", **ENV))
+    agents = [build_agent(method, features, actions, "lane-change", 3, **SMALL) for _ in range(2)]
+    rng, n = np.random.default_rng(0), len(features)
+    transitions = [(rng.normal(size=n), int(rng.integers(3)), float(rng.normal()), rng.normal(size=n))
+                   for _ in range(40)]  # fmt: skip
+    for obs, action, reward, next_obs in transitions:
+        slots = [agent.plan_learn() for agent in agents]
+        if slots[0] is None:
+            for agent in agents:
+                agent.observe(obs, action, reward, next_obs, False, False)
+            continue
+        slots[0][0] = slots[1][0] = agents[0].replay.pos  # the batch reads the slot this transition fills
+        q = agents[1].online_q(slots[1], obs, action)
+        for agent in agents:
+            agent.observe(obs, action, reward, next_obs, False, False)
+        plain, early = agents[0].learn(slots[0]), agents[1].learn(slots[1], online_q=q)
+        assert plain == early
+    assert agents[0].update_count > 20
+    for a, b in zip(agents[0].model.state_dict().values(), agents[1].model.state_dict().values(), strict=True):
+        assert torch.equal(a, b)
+
+
 def test_an_episode_is_fixed_by_its_reset_seed():
     """What lets EpisodeEnvs run any episode on either copy: history before reset(seed) changes nothing."""
     import sim_bridge
@@ -66,6 +95,25 @@ def test_episode_envs_pick_the_faster_copy_and_probe_the_other():
         envs.record(False, 1.0, 10)
         envs.record(True, 0.5, 10)  # the child was faster
         assert [envs.pick()[1] for _ in range(3)] == [True, True, False]  # episode 4 probes the other
+    finally:
+        envs.close()
+
+
+def test_episode_envs_back_off_probes_that_lose_and_skip_episodes_without_overlap():
+    envs = EpisodeEnvs("lane-change", ENV, probe_every=2)
+    try:
+        assert not envs.pick(overlap=False)[1]  # nothing to compute meanwhile: in-process, and not counted
+        envs.record(False, 100.0, 1)  # (ignored: an episode that could not overlap)
+        picks = []
+        for _ in range(20):
+            apart = envs.pick()[1]
+            picks.append(apart)
+            envs.record(apart, 0.5 if apart else 1.0, 10)  # the child is always faster
+        probes = [i for i, apart in enumerate(picks) if not apart]
+        # episode 0 measures the in-process copy, 2 is the first probe; each lost probe doubles the wait to the
+        # next, counted from the episode after it: 4 episodes (-> 7), then 8 (-> 16), then 16
+        assert probes == [0, 2, 7, 16], picks
+        assert not envs.pick(overlap=False)[1]
     finally:
         envs.close()
 
