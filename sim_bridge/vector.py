@@ -1,7 +1,7 @@
 """Vectorised scenario environments, so that a training loop can keep both cores busy.
 
 ``make_vector_env("lane-change", 2, seed=0)`` runs two copies: the first in the calling process, the others in
-worker processes (gymnasium's ``AsyncVectorEnv``), stepped at the same time (``InlineFirstVectorEnv``); with
+worker processes (``EnvProcess``), stepped at the same time (``InlineFirstVectorEnv``); with
 one env it stays in-process (``SyncVectorEnv``: no pickling, no process start).
 Sub-env ``i`` is seeded with ``seed + i`` at its first reset unless ``reset(seed=...)`` says otherwise, so runs
 are reproducible without the caller remembering to seed.
@@ -11,12 +11,13 @@ from __future__ import annotations
 
 import os
 import time
+from collections.abc import Callable
 from functools import partial
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
-from gymnasium.vector import AsyncVectorEnv, AutoresetMode, SyncVectorEnv
+from gymnasium.vector import AutoresetMode, SyncVectorEnv
 from gymnasium.vector.utils import batch_space
 
 
@@ -48,15 +49,13 @@ def make_vector_env(
     seed: int,
     *,
     autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP,
-    context: str | None = None,
     **config: Any,
 ) -> gym.vector.VectorEnv:
     """``num_envs`` copies of a scenario; worker processes when ``num_envs > 1``.
 
     ``config`` overrides the scenario config (e.g. ``road_engine="stock"``). ``autoreset_mode`` is gymnasium's
     (``"next_step"``: the step after a done returns the reset observation; ``"same_step"``: reset at once,
-    final observation in ``info["final_obs"]``). ``context`` is the multiprocessing start method (default:
-    the platform's).
+    final observation in ``info["final_obs"]``). Workers are forked (Linux).
     """
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, not {num_envs}")
@@ -65,26 +64,33 @@ def make_vector_env(
     if num_envs == 1:
         envs: gym.vector.VectorEnv = SyncVectorEnv(fns, autoreset_mode=mode)
     else:
-        envs = InlineFirstVectorEnv(fns, context=context, autoreset_mode=mode)
+        envs = InlineFirstVectorEnv(fns, autoreset_mode=mode)
     envs.action_space.seed(seed)  # random-action baselines are reproducible too
     return envs
 
 
 class InlineFirstVectorEnv(gym.vector.VectorEnv):
-    """Env 0 in this process, envs 1.. in ``AsyncVectorEnv`` workers; a step runs all of them at once.
+    """Env 0 in this process, envs 1.. each in an ``EnvProcess`` worker; a step runs all of them at once.
 
     Why not all in workers: the caller would only wait (2 % of a core here) while every step pays a hand-over
     to each worker and back, and a hand-over waits for the scheduler when the cores are busy. Here the caller's
-    own share steps env 0, with one hand-over fewer per step. Observations, rewards, flags and infos are those
-    of ``SyncVectorEnv`` on the same envs (``tests/test_fast_road.py``).
+    own share steps env 0, with one hand-over fewer per step. Each worker holds a one-env ``SyncVectorEnv``
+    (so autoreset is gymnasium's own) behind ``EnvProcess``'s polling pipe rather than gymnasium's
+    ``AsyncVectorEnv``, whose blocking hand-overs cost ~0.15 ms more per step here. Observations, rewards,
+    flags and infos are those of ``SyncVectorEnv`` on the same envs (``tests/test_fast_road.py``).
     """
 
-    def __init__(self, env_fns: list, context: str | None = None,
-                 autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP) -> None:  # fmt: skip
+    def __init__(self, env_fns: list, autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP) -> None:
         if len(env_fns) < 2:
             raise ValueError("InlineFirstVectorEnv needs at least two envs")
         self.local = SyncVectorEnv(env_fns[:1], autoreset_mode=autoreset_mode)
-        self.remote = AsyncVectorEnv(env_fns[1:], context=context, autoreset_mode=autoreset_mode)
+        self.remotes: list[EnvProcess] = []
+        try:
+            for fn in env_fns[1:]:
+                self.remotes.append(EnvProcess(partial(SyncVectorEnv, [fn], autoreset_mode=autoreset_mode)))
+        except BaseException:
+            self.close_extras()
+            raise
         self.num_envs = len(env_fns)
         self.metadata = {**self.local.metadata, "autoreset_mode": autoreset_mode}
         self.render_mode = self.local.render_mode
@@ -96,22 +102,32 @@ class InlineFirstVectorEnv(gym.vector.VectorEnv):
     def reset(self, *, seed: int | list | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         if seed is None or isinstance(seed, int):  # gymnasium's rule: an int seeds env i with seed + i
             seed = [None if seed is None else seed + i for i in range(self.num_envs)]
-        self.remote.reset_async(seed=seed[1:], options=options)
-        obs0, info0 = self.local.reset(seed=seed[:1], options=options)
-        obs1, info1 = self.remote.reset_wait()
-        return np.concatenate([obs0, obs1]), _merge_infos(info0, 1, info1, self.num_envs - 1)
+        for i, remote in enumerate(self.remotes, start=1):
+            remote.reset_async(seed=seed[i : i + 1], options=options)
+        results = [self.local.reset(seed=seed[:1], options=options)]
+        results += [remote.reset_wait() for remote in self.remotes]
+        return np.concatenate([obs for obs, _ in results]), _merge_all([info for _, info in results])
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict]:
         actions = np.asarray(actions)
-        self.remote.step_async(actions[1:])
-        first = self.local.step(actions[:1])
-        rest = self.remote.step_wait()
-        merged = tuple(np.concatenate([a, b]) for a, b in zip(first[:4], rest[:4], strict=True))
-        return (*merged, _merge_infos(first[4], 1, rest[4], self.num_envs - 1))
+        for i, remote in enumerate(self.remotes, start=1):
+            remote.step_async(actions[i : i + 1])
+        results = [self.local.step(actions[:1])] + [remote.step_wait() for remote in self.remotes]
+        merged = tuple(np.concatenate(parts) for parts in zip(*(r[:4] for r in results), strict=True))
+        return (*merged, _merge_all([r[4] for r in results]))
 
     def close_extras(self, **kwargs: Any) -> None:
         self.local.close()
-        self.remote.close(**kwargs)
+        for remote in self.remotes:
+            remote.close()
+
+
+def _merge_all(infos: list[dict]) -> dict:
+    """One-env vector-env info dicts as one for all of them, in env order."""
+    merged, n = infos[0], 1
+    for info in infos[1:]:
+        merged, n = _merge_infos(merged, n, info, 1), n + 1
+    return merged
 
 
 def _merge_infos(a: dict, na: int, b: dict, nb: int) -> dict:
@@ -137,22 +153,23 @@ def _merge_infos(a: dict, na: int, b: dict, nb: int) -> dict:
 
 
 class EnvProcess:
-    """One scenario env stepped in a child process, so that its caller can compute while it steps.
+    """An env stepped in a child process, so that its caller can compute while it steps.
 
-    ``step_async(action)`` sends the action and returns at once; ``step_wait()`` returns what ``env.step``
-    returned. ``reset``, ``step`` and ``close`` are the env's. The child is forked (no re-import, ~10 ms) and
-    builds the env with ``make_env(scenario, **config)``, so it runs exactly the env the caller would have
-    run in-process: same seeds, same results. ``feature_names`` / ``action_names`` (and ``unwrapped``, which
-    carries them) are read once at start. An exception in the child is raised again in the caller.
+    ``EnvProcess(partial(make_env, "lane-change", road_engine="fast"))``: the child is forked (no re-import,
+    ~10 ms) and builds its env with ``factory()``, so it runs exactly the env the caller would have run
+    in-process: same seeds, same results. ``step_async(action)`` sends the action and returns at once;
+    ``step_wait()`` returns what ``env.step`` returned. ``reset``, ``step`` and ``close`` are the env's.
+    ``feature_names`` / ``action_names`` (and ``unwrapped``, which carries them) are read once at start, where
+    the env has them. An exception in the child is raised again in the caller.
     """
 
-    def __init__(self, scenario: str, **config: Any) -> None:
+    def __init__(self, factory: Callable[[], Any]) -> None:
         import multiprocessing as mp
 
         ctx = mp.get_context("fork")
         self._pipe, child = ctx.Pipe()
-        self._process = ctx.Process(target=_env_process_main, args=(child, self._pipe, scenario, config),
-                                    daemon=True, name=f"env-{scenario}")  # fmt: skip
+        self._process = ctx.Process(target=_env_process_main, args=(child, self._pipe, factory), daemon=True,
+                                    name="env-process")  # fmt: skip
         self._process.start()
         child.close()
         self.feature_names, self.action_names = self._answer()
@@ -166,8 +183,16 @@ class EnvProcess:
             raise RuntimeError(f"env process: {value}")
         return value
 
-    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+    def reset(self, *, seed: Any = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
+        self.reset_async(seed=seed, options=options)
+        return self.reset_wait()
+
+    def reset_async(self, *, seed: Any = None, options: dict[str, Any] | None = None) -> None:
         self._pipe.send(("reset", (seed, options)))
+        self._pending = True
+
+    def reset_wait(self) -> tuple[Any, dict]:
+        self._pending = False
         return self._answer()
 
     def step_async(self, action: int) -> None:
@@ -212,7 +237,7 @@ def _await(pipe: Any) -> None:
         os.sched_yield()
 
 
-def _env_process_main(pipe: Any, callers_end: Any, scenario: str, config: dict[str, Any]) -> None:
+def _env_process_main(pipe: Any, callers_end: Any, factory: Callable[[], Any]) -> None:
     """The child of ``EnvProcess``: build the env, then answer reset/step/close until told to stop."""
     import signal
     import traceback
@@ -220,8 +245,9 @@ def _env_process_main(pipe: Any, callers_end: Any, scenario: str, config: dict[s
     callers_end.close()  # the fork copied it: closed here, the caller's exit (even a kill) ends recv with EOF
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C is the caller's to handle; it closes this process
     try:
-        env = make_env(scenario, **config)
-        pipe.send(("ok", (tuple(env.unwrapped.feature_names), tuple(env.unwrapped.action_names))))
+        env = factory()
+        names = (getattr(env.unwrapped, "feature_names", None), getattr(env.unwrapped, "action_names", None))
+        pipe.send(("ok", tuple(None if n is None else tuple(n) for n in names)))
     except BaseException:
         pipe.send(("error", traceback.format_exc()))
         return
@@ -268,7 +294,7 @@ class EpisodeEnvs:
         if not (local or apart):
             raise ValueError("EpisodeEnvs needs at least one of the two copies")
         self.local = make_env(scenario, **config) if local else None
-        self.apart = EnvProcess(scenario, **config) if apart else None
+        self.apart = EnvProcess(partial(make_env, scenario, **config)) if apart else None
         self.probe_every = probe_every
         self._times: dict[bool, list[tuple[float, int]]] = {False: [], True: []}  # apart? -> (seconds, decisions)
         self._episodes = 0  # episodes that could overlap: the ones the choice is about

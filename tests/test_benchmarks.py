@@ -45,3 +45,13 @@ def test_bench_train_json():
     assert result["env_step_ms"] > 0 and result["agrl_update_ms"] > 0
     if result["sb3"]:
         assert result["sb3_decisions_per_s"] > 0 and result["agrl_vs_sb3"] > 0 and result["sb3_update_ms"] > 0
+
+
+def test_bench_sim_json():
+    """Every scenario, the engines at one traffic size, and the vector env against plain processes, shrunk."""
+    result = run_json("sim", "--decisions", "2", "--repeats", "1", "--vehicles", "50", "--vector-decisions", "4")
+    for key in ("lane-change", "yielding", "merging", "stock_highway_v0", "fast_vs_stock_50", "vector_2_vs_1",
+                "parallel_2_vs_1"):  # fmt: skip
+        assert result[key] > 0, key
+    assert set(result["vector"]) == set(result["parallel"]) == {"1", "2"}
+    assert result["vector_decisions"] == 4

@@ -2,6 +2,7 @@
 give the same episodes and the same weights, bit for bit, as the plain step → observe → learn loop."""
 
 import csv
+from functools import partial
 
 import numpy as np
 import pytest
@@ -10,7 +11,7 @@ import torch
 from agrl_ros.checkpoint import load_checkpoint
 from agrl_ros.replay import ReplayBuffer
 from agrl_ros.training import loop_env, train
-from sim_bridge.vector import EnvProcess, EpisodeEnvs
+from sim_bridge.vector import EnvProcess, EpisodeEnvs, make_env
 
 SMALL = {"buffer_size": 2_000, "batch_size": 16, "learning_starts": 16}
 ENV = {"road_engine": "fast"}
@@ -130,7 +131,7 @@ def test_loop_env_follows_the_setting(monkeypatch):
 def test_env_process_steps_the_same_env_and_reports_its_errors():
     import sim_bridge
 
-    local, apart = sim_bridge.make("merging", **ENV), EnvProcess("merging", **ENV)
+    local, apart = sim_bridge.make("merging", **ENV), EnvProcess(partial(make_env, "merging", **ENV))
     try:
         a, b = local.reset(seed=3)[0], apart.reset(seed=3)[0]
         np.testing.assert_array_equal(a, b)
@@ -165,8 +166,8 @@ def test_env_process_ends_when_its_caller_is_killed(tmp_path):
     import sys
     import time
 
-    script = ("import os, signal\nfrom sim_bridge.vector import EnvProcess\n"
-              "env = EnvProcess('lane-change', road_engine='fast')\nenv.reset(seed=0)\n"
+    script = ("import os, signal\nfrom functools import partial\nfrom sim_bridge.vector import EnvProcess, make_env\n"
+              "env = EnvProcess(partial(make_env, 'lane-change', road_engine='fast'))\nenv.reset(seed=0)\n"
               "print(env._process.pid, flush=True)\nos.kill(os.getpid(), signal.SIGKILL)\n")  # fmt: skip
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     child = int(done.stdout.split()[0])

@@ -7,7 +7,8 @@ All with random actions, in one run, as medians over repeats (resets are not tim
 - lane change with ``road_engine`` "fast" (FastRoad + sim_bridge.fast_vehicles) and "stock" at 20, 50 and 100
   vehicles (the traffic window is stretched so that that many vehicles fit at the paper's ~30 m spacing), with the
   ratio; fast and stock alternate within each repeat so that they see the same machine load;
-- lane change (fast) in ``sim_bridge.vector.make_vector_env`` with 1 and 2 workers: total decisions/s, and
+- lane change (fast) in ``sim_bridge.vector.make_vector_env`` with 1 and 2 workers on the same envs (seeds):
+  total decisions/s, and
   beside it the machine's own ceiling: the same number of plain processes, each stepping its own env with no
   vector env, pipes or shared memory (``parallel``). ``vector_2_vs_1`` can only be as good as
   ``parallel_2_vs_1``: where both are ~1, the cores were not free (other work on them), not the workers slow.
@@ -20,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import statistics
 import time
@@ -42,6 +44,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="repeats per figure (the median is reported)")
     parser.add_argument("--vehicles", type=int, nargs="+", default=[20, 50, 100], help="traffic sizes for fast/stock")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="vector env sizes")
+    parser.add_argument("--vector-decisions", type=int, default=300,
+                        help="timed decisions per env and repeat for the vector and plain-process figures")
     parser.add_argument("--json", action="store_true", help="end with one JSON line")
 
 
@@ -73,21 +77,26 @@ def run_env(env: gym.Env, decisions: int, seed: int) -> tuple[float, float]:
     return decisions / elapsed, float(np.mean(counts))
 
 
-def run_vector(workers: int, decisions: int, seed: int) -> float:
-    """Total decisions/s of lane change in ``workers`` parallel envs (process start-up not timed)."""
+def run_vector(workers: int, decisions: int, seed: int, envs: int) -> float:
+    """Total decisions/s of ``envs`` lane-change envs (seeds ``seed`` …), ``workers`` at a time in
+    ``make_vector_env`` (process start-up not timed): every worker count steps the same envs, so that the
+    2-vs-1 ratio compares the same work (traffic differs by seed, and a step's cost with it)."""
     from sim_bridge.vector import make_vector_env
 
-    envs = make_vector_env("lane-change", workers, seed=seed, road_engine="fast")
-    try:
-        envs.reset()
-        envs.step(envs.action_space.sample())
-        steps = max(1, decisions)  # per env: every worker makes as many decisions as a single env does
-        start = time.perf_counter()
-        for _ in range(steps):
-            envs.step(envs.action_space.sample())
-        return steps * workers / (time.perf_counter() - start)
-    finally:
-        envs.close()
+    elapsed = 0.0
+    for group in range(envs // workers):
+        vector = make_vector_env("lane-change", workers, seed=seed + group * workers, road_engine="fast")
+        try:
+            vector.action_space.seed(seed + group)
+            vector.reset()
+            vector.step(vector.action_space.sample())
+            start = time.perf_counter()
+            for _ in range(decisions):  # per env: every worker makes as many decisions as a single env does
+                vector.step(vector.action_space.sample())
+            elapsed += time.perf_counter() - start
+        finally:
+            vector.close()
+    return decisions * envs / elapsed
 
 
 def _plain_worker(decisions: int, seed: int, ready, results) -> None:
@@ -108,19 +117,22 @@ def _plain_worker(decisions: int, seed: int, ready, results) -> None:
     env.close()
 
 
-def run_parallel(processes: int, decisions: int, seed: int) -> float:
-    """Total decisions/s of ``processes`` independent plain processes (the machine's parallel ceiling)."""
-    ctx = mp.get_context("fork")  # the vector env's default start method on Linux
-    ready, results = ctx.Barrier(processes + 1), ctx.Queue()
-    workers = [ctx.Process(target=_plain_worker, args=(decisions, seed + i, ready, results), daemon=True)
-               for i in range(processes)]  # fmt: skip
-    for w in workers:
-        w.start()
-    ready.wait()
-    elapsed = max(results.get(timeout=600) for _ in workers)  # until the slowest is done, like a vector step
-    for w in workers:
-        w.join()
-    return processes * decisions / elapsed
+def run_parallel(processes: int, decisions: int, seed: int, envs: int) -> float:
+    """Total decisions/s of ``envs`` envs in independent plain processes, ``processes`` at a time (the
+    machine's parallel ceiling for the same envs as ``run_vector``)."""
+    ctx = mp.get_context("fork")  # as the vector env's workers
+    elapsed = 0.0
+    for group in range(envs // processes):
+        ready, results = ctx.Barrier(processes + 1), ctx.Queue()
+        workers = [ctx.Process(target=_plain_worker, args=(decisions, seed + group * processes + i, ready, results),
+                               daemon=True) for i in range(processes)]  # fmt: skip
+        for w in workers:
+            w.start()
+        ready.wait()
+        elapsed += max(results.get(timeout=600) for _ in workers)  # until the slowest is done, like a vector step
+        for w in workers:
+            w.join()
+    return decisions * envs / elapsed
 
 
 def main(args: argparse.Namespace) -> int:
@@ -138,9 +150,10 @@ def main(args: argparse.Namespace) -> int:
             config = {**lane_change_traffic(n), "road_engine": engine}
             jobs.append((f"{engine}@{n}", lambda seed, config=config: run_env(sim_bridge.make("lane-change", **config),
                                                                                args.decisions, seed)))
+    envs, steps = math.lcm(*args.workers), args.vector_decisions
     for k in args.workers:
-        jobs.append((f"vector@{k}", lambda seed, k=k: (run_vector(k, args.decisions, seed), float("nan"))))
-        jobs.append((f"parallel@{k}", lambda seed, k=k: (run_parallel(k, args.decisions, seed), float("nan"))))
+        jobs.append((f"vector@{k}", lambda seed, k=k: (run_vector(k, steps, 100 * seed, envs), float("nan"))))
+        jobs.append((f"parallel@{k}", lambda seed, k=k: (run_parallel(k, steps, 100 * seed, envs), float("nan"))))
 
     samples: dict[str, list[tuple[float, float]]] = {key: [] for key, _ in jobs}
     with tqdm(total=len(jobs) * args.repeats, desc="bench sim", unit="figure") as bar:
@@ -166,7 +179,8 @@ def main(args: argparse.Namespace) -> int:
     for n, row in engines.items():
         print(f"  {n:>4} vehicles (~{row['vehicles']:.0f} alive)  fast {row['fast']:7.1f}  stock {row['stock']:7.1f}"
               f"  ratio {row['ratio']:5.2f}")
-    print("lane change (fast) vectorised, total decisions/s (plain processes: the machine's ceiling):")
+    print(f"lane change (fast) vectorised, the same {envs} envs x {steps} decisions each, total decisions/s "
+          "(plain processes: the machine's ceiling):")
     for k, value in vector.items():
         print(f"  {k} worker(s)  {value:7.1f}   {k} plain process(es) {parallel[k]:7.1f}")
     scaling = {}
@@ -179,6 +193,6 @@ def main(args: argparse.Namespace) -> int:
         if "50" in engines:
             result["fast_vs_stock_50"] = engines["50"]["ratio"]
         result.update(scaling, engines=engines, vector=vector, parallel=parallel, decisions=args.decisions,
-                      repeats=args.repeats)
+                      vector_decisions=steps, repeats=args.repeats)
         print(json.dumps(result))
     return 0
