@@ -308,7 +308,7 @@ class FastRoad(Road):
         best: tuple[float, int] | None = None
         while 0 <= i < n:
             order = orders[i]
-            if entities[order] is not vehicle and not any(order in claimed for claimed in earlier):
+            if entities[order] is not vehicle and not (earlier and any(order in claimed for claimed in earlier)):
                 value = values[i] + offset
                 if best is None:
                     best = (value, order)

@@ -186,8 +186,8 @@ class _FastIDM(IDMVehicle):
         acceleration = self.COMFORT_ACC_MAX * (
             1 - _power(max(ego_vehicle.speed, 0) / abs(utils.not_zero(ego_target_speed)), self.DELTA)
         )
-        if front_vehicle:
-            d = lane_distance(ego_vehicle, front_vehicle)
+        if front_vehicle:  # lane_distance(ego_vehicle, front_vehicle), inlined
+            d = local_coordinates(lane, front_vehicle.position)[0] - local_coordinates(lane, ego_vehicle.position)[0]
             acceleration -= self.COMFORT_ACC_MAX * _power(
                 self.desired_gap(ego_vehicle, front_vehicle) / utils.not_zero(d), 2
             )
