@@ -10,7 +10,7 @@ Measured in one run, on the same machine state:
 4. closed loop: decisions/s of the bridge (``SimBridgeNode``) + decision_node over ROS against the
    in-process loop (env.step + decide) on the same env and seeds, episode by episode in turn.
 Observations are real states of the scenario (collected first). Targets: round trip p50 <= 2 ms; ROS
-overhead (round trip p50 - in-process p50) <= 1.5 x echo p50; closed loop over ROS >= 0.9 x in-process.
+overhead (round trip p50 - in-process p50) <= 1.5 x echo p50; closed loop over ROS >= 0.95 x in-process (issue 14).
 """
 
 from __future__ import annotations
@@ -203,7 +203,7 @@ def main(args: argparse.Namespace) -> int:
     targets = {
         "roundtrip_p50_ms <= 2": result["roundtrip_p50_ms"] <= 2.0,
         "overhead <= 1.5 x echo p50": result["overhead_vs_echo"] <= 1.5,
-        "ros_vs_inprocess >= 0.9": result["ros_vs_inprocess"] >= 0.9,
+        "ros_vs_inprocess >= 0.95": result["ros_vs_inprocess"] >= 0.95,
     }
     result["targets_met"] = all(targets.values())
     print(f"bare rclpy echo round trip      p50 {result['echo_p50_ms']:.3f} ms   p99 {result['echo_p99_ms']:.3f} ms")
