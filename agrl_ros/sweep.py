@@ -15,7 +15,6 @@ buffers are not committed) is started again from scratch. Re-running a finished 
 from __future__ import annotations
 
 import json
-import os
 import shutil
 import time
 import tomllib
@@ -164,9 +163,9 @@ def train_and_evaluate(run: RunSpec) -> dict[str, Any]:
     from agrl_ros.training import train
 
     torch.set_num_threads(1)
-    # A grid run gets one core (one worker per core, or a Ray task's num_cpus=1): the env steps in-process
-    # rather than in a second process of its own (training.loop_env), which would only contend with other runs.
-    os.environ.setdefault("AGRL_ENV_PROCESS", "0")
+    # The env also gets a child process of its own (training.loop_env), even with a run on every core: each
+    # episode runs on whichever copy has been faster lately. One worker on two cores trains 1.5x faster so;
+    # two workers on two cores are no slower (docs/training.md). AGRL_ENV_PROCESS still decides.
     resume = resumable(run)
     if not resume and run.out.exists():
         shutil.rmtree(run.out)  # a partial run without its replay buffer cannot be continued exactly
