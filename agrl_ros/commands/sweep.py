@@ -59,8 +59,12 @@ def _ray_backend(workers: int, address: str | None) -> tuple[Any, Any, int]:
     slots = max(int(ray.cluster_resources().get("CPU", workers)), 1)  # one run per CPU of the cluster
     remote = {}
 
+    # A task holds one of the cluster's CPUs, so its env steps in-process (no second process per task, and no
+    # fork inside a Ray worker), unless the caller's AGRL_ENV_PROCESS says otherwise.
+    env_vars = {"AGRL_ENV_PROCESS": os.environ.get("AGRL_ENV_PROCESS", "0")}
+
     def submit(fn: Any, *args: Any) -> Future:
-        task = remote.setdefault(fn, ray.remote(num_cpus=1, max_retries=0)(fn))
+        task = remote.setdefault(fn, ray.remote(num_cpus=1, max_retries=0, runtime_env={"env_vars": env_vars})(fn))
         return task.remote(*args).future()
 
     return submit, ray.shutdown, slots
