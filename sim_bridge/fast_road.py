@@ -267,15 +267,21 @@ class FastRoad(Road):
         lane = self.network.get_lane(lane_index)
         lanes_offsets = self._lanes_offsets(lane_index, lane)
         # If the vehicle is on that lane, the index already holds the s that stock computes for it.
-        s = self._lane_entry(lane).members.get(self._order.get(id(vehicle), -1))
+        own = self._lane_entry(lane)
+        s = own.members.get(self._order.get(id(vehicle), -1))
         if s is None:
             s = local_coordinates(lane, vehicle.position)[0]
+        entities = self._entities
+        if len(lanes_offsets) == 1:  # no connected lanes: the one lane's walks are the answer
+            front = self._walk(own, s, 0, vehicle, [], ahead=True)
+            rear = self._walk(own, s, 0, vehicle, [], ahead=False)
+            return entities[front[1]] if front else None, entities[rear[1]] if rear else None
 
         best_front: tuple[float, int] | None = None  # (s_v, order): min s_v >= s, ties -> largest order
         best_rear: tuple[float, int] | None = None  # max s_v < s, ties -> smallest order
         earlier: list[set[int]] = []
         for search_lane, offset in lanes_offsets:
-            entry = self._lane_entry(search_lane)
+            entry = own if search_lane is lane else self._lane_entry(search_lane)
             front = self._walk(entry, s, offset, vehicle, earlier, ahead=True)
             rear = self._walk(entry, s, offset, vehicle, earlier, ahead=False)
             # Both tie-breaks of stock's loop order in one key: front minimises (s, -order), rear maximises it.
@@ -284,7 +290,6 @@ class FastRoad(Road):
             if rear is not None and (best_rear is None or (rear[0], -rear[1]) > (best_rear[0], -best_rear[1])):
                 best_rear = rear
             earlier.append(entry.members)
-        entities = self._entities
         return (
             entities[best_front[1]] if best_front else None,
             entities[best_rear[1]] if best_rear else None,
