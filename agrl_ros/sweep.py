@@ -163,9 +163,10 @@ def train_and_evaluate(run: RunSpec) -> dict[str, Any]:
     from agrl_ros.training import train
 
     torch.set_num_threads(1)
-    # The env also gets a child process of its own (training.loop_env), even with a run on every core: each
-    # episode runs on whichever copy has been faster lately. One worker on two cores trains 1.5x faster so;
-    # two workers on two cores are no slower (docs/training.md). AGRL_ENV_PROCESS still decides.
+    # Local workers: the env also gets a child process of its own (training.loop_env), even with a run on every
+    # core; each episode runs on whichever copy has been faster lately. One worker on two cores trains 1.5x
+    # faster so, two on two cores are no slower (docs/training.md). Ray tasks hold one CPU each and keep the
+    # env in-process (commands/sweep.py sets AGRL_ENV_PROCESS=0 for them); the caller's setting still decides.
     resume = resumable(run)
     if not resume and run.out.exists():
         shutil.rmtree(run.out)  # a partial run without its replay buffer cannot be continued exactly

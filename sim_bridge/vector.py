@@ -59,6 +59,8 @@ def make_vector_env(
     """
     if num_envs < 1:
         raise ValueError(f"num_envs must be >= 1, not {num_envs}")
+    if "context" in config:  # the start method it once took: workers are forked now, not a scenario setting
+        raise TypeError("make_vector_env() no longer takes context: its workers are forked")
     mode = AutoresetMode(autoreset_mode)
     fns = [partial(make_env, scenario, seed + i, **config) for i in range(num_envs)]
     if num_envs == 1:
@@ -104,17 +106,29 @@ class InlineFirstVectorEnv(gym.vector.VectorEnv):
             seed = [None if seed is None else seed + i for i in range(self.num_envs)]
         for i, remote in enumerate(self.remotes, start=1):
             remote.reset_async(seed=seed[i : i + 1], options=options)
-        results = [self.local.reset(seed=seed[:1], options=options)]
-        results += [remote.reset_wait() for remote in self.remotes]
+        results = self._gather(lambda: self.local.reset(seed=seed[:1], options=options), "reset_wait")
         return np.concatenate([obs for obs, _ in results]), _merge_all([info for _, info in results])
 
     def step(self, actions: Any) -> tuple[Any, Any, Any, Any, dict]:
         actions = np.asarray(actions)
         for i, remote in enumerate(self.remotes, start=1):
             remote.step_async(actions[i : i + 1])
-        results = [self.local.step(actions[:1])] + [remote.step_wait() for remote in self.remotes]
+        results = self._gather(lambda: self.local.step(actions[:1]), "step_wait")
         merged = tuple(np.concatenate(parts) for parts in zip(*(r[:4] for r in results), strict=True))
         return (*merged, _merge_all([r[4] for r in results]))
+
+    def _gather(self, local: Callable[[], Any], wait: str) -> list[Any]:
+        """Env 0's result, then every worker's; all replies are taken before the first error is raised, so
+        a caller that goes on after an error gets each env's next answer, not a stale one."""
+        results, error = [], None
+        for run in [local, *(getattr(remote, wait) for remote in self.remotes)]:
+            try:
+                results.append(run())
+            except Exception as exc:  # noqa: BLE001 - raised below, once every reply is in
+                error = error or exc
+        if error is not None:
+            raise error
+        return results
 
     def close_extras(self, **kwargs: Any) -> None:
         self.local.close()
@@ -172,13 +186,16 @@ class EnvProcess:
                                     name="env-process")  # fmt: skip
         self._process.start()
         child.close()
+        self._pending = True  # the child's first message: the env's names, or why it could not be built
         self.feature_names, self.action_names = self._answer()
         self.unwrapped = self  # what training.env_names reads
-        self._pending = False
 
     def _answer(self) -> Any:
+        """The pending reply (the child's exception raised here); it is taken even then, so the next one is
+        the next command's."""
         _await(self._pipe)
         status, value = self._pipe.recv()
+        self._pending = False
         if status == "error":
             raise RuntimeError(f"env process: {value}")
         return value
@@ -188,35 +205,45 @@ class EnvProcess:
         return self.reset_wait()
 
     def reset_async(self, *, seed: Any = None, options: dict[str, Any] | None = None) -> None:
-        self._pipe.send(("reset", (seed, options)))
-        self._pending = True
+        self._send("reset", (seed, options))
 
     def reset_wait(self) -> tuple[Any, dict]:
-        self._pending = False
-        return self._answer()
+        return self._wait()
 
     def step_async(self, action: int) -> None:
-        self._pipe.send(("step", action))
-        self._pending = True
+        self._send("step", action)
 
     def step_wait(self) -> tuple[Any, float, bool, bool, dict]:
-        self._pending = False
+        return self._wait()
+
+    def _send(self, command: str, arg: Any) -> None:
+        if self._pending:
+            raise RuntimeError("env process: the previous reset/step has not been waited for")
+        self._pipe.send((command, arg))
+        self._pending = True
+
+    def _wait(self) -> Any:
+        if not self._pending:
+            raise RuntimeError("env process: nothing to wait for")
         return self._answer()
 
     def step(self, action: int) -> tuple[Any, float, bool, bool, dict]:
         self.step_async(action)
         return self.step_wait()
 
-    def close(self) -> None:
+    def close(self, timeout: float = 5.0) -> None:
+        """Stop the child: a pending answer and the close are each given ``timeout`` s, then it is killed."""
         if self._process.is_alive():
             try:
-                if self._pending:
-                    self._pipe.recv()
-                self._pipe.send(("close", None))
-                self._pipe.recv()
+                if not self._pending or self._pipe.poll(timeout):  # a child stuck in a step is killed below
+                    if self._pending:
+                        self._pipe.recv()
+                    self._pipe.send(("close", None))
+                    self._pipe.poll(timeout)
             except (BrokenPipeError, EOFError, OSError):
                 pass
-            self._process.join(timeout=5)
+            self._pending = False
+            self._process.join(timeout=timeout)
             if self._process.is_alive():
                 self._process.kill()
                 self._process.join()

@@ -287,6 +287,31 @@ def test_two_worker_vector_env_equals_sync(mode: str) -> None:
         sync.close()
 
 
+def test_vector_env_after_an_error_gives_each_env_its_own_next_answer() -> None:
+    """Env 0 fails a step (not an action) while env 1, in its worker, takes it: the worker's reply is taken
+    anyway, so the next step returns each env's next state, not a stale one."""
+    from functools import partial
+
+    from sim_bridge.vector import InlineFirstVectorEnv, make_env
+
+    fns = [partial(make_env, "merging", 3 + i, road_engine="fast") for i in range(2)]
+    mixed, alone = InlineFirstVectorEnv(fns), [fn() for fn in fns]
+    try:
+        mixed.reset()
+        for env in alone:
+            env.reset()
+        with pytest.raises(ValueError, match="outside"):
+            mixed.step(np.array([99, 1]))
+        stepped = mixed.step(np.array([1, 1]))[0]
+        np.testing.assert_array_equal(stepped[0], alone[0].step(1)[0])  # env 0 never took the bad step
+        alone[1].step(1)
+        np.testing.assert_array_equal(stepped[1], alone[1].step(1)[0])  # env 1 took both
+    finally:
+        mixed.close()
+        for env in alone:
+            env.close()
+
+
 def _assert_same_tree(a, b) -> None:
     if isinstance(b, dict):
         assert list(a) == list(b) or set(a) == set(b)

@@ -39,15 +39,17 @@ def test_env_process_and_early_updates_change_nothing(tmp_path, monkeypatch, met
         assert all(torch.equal(weights[k], weights_inline[k]) for k in weights_inline), setting
 
 
-@pytest.mark.parametrize("method", ["ddqn", "agrl-uniform-pa", "icm"])
-def test_online_pass_before_the_transition_is_stored_changes_nothing(method):
+@pytest.mark.parametrize(("method", "buffer_size"), [("ddqn", 2_000), ("agrl-uniform-pa", 2_000), ("icm", 2_000),
+                                                    ("ddqn", 24)])  # fmt: skip  (24: the ring wraps)
+def test_online_pass_before_the_transition_is_stored_changes_nothing(method, buffer_size):
     """``online_q`` on a batch that holds the coming transition, then observe and learn: the update's bits."""
     import sim_bridge
     from agrl_ros.agents import build_agent
     from agrl_ros.training import env_names
 
     features, actions = env_names(sim_bridge.make("lane-change", **ENV))
-    agents = [build_agent(method, features, actions, "lane-change", 3, **SMALL) for _ in range(2)]
+    config = {**SMALL, "buffer_size": buffer_size}
+    agents = [build_agent(method, features, actions, "lane-change", 3, **config) for _ in range(2)]
     rng, n = np.random.default_rng(0), len(features)
     transitions = [(rng.normal(size=n), int(rng.integers(3)), float(rng.normal()), rng.normal(size=n))
                    for _ in range(40)]  # fmt: skip
@@ -142,6 +144,8 @@ def test_env_process_steps_the_same_env_and_reports_its_errors():
         with pytest.raises(RuntimeError, match="env process"):
             apart.step(99)  # not an action: the child's exception comes back
         apart.step_async(1)  # still serving after an error; close() collects a pending step
+        with pytest.raises(RuntimeError, match="not been waited for"):
+            apart.step_async(1)  # one command at a time: a second would pair each answer with the wrong call
     finally:
         local.close()
         apart.close()

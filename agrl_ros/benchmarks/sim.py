@@ -32,6 +32,7 @@ import gymnasium as gym
 import numpy as np
 from tqdm import tqdm
 
+from agrl_ros.commands._args import at_least
 from msg_spec.topics import SCENARIOS
 
 STOCK_HIGHWAY = {"lanes_count": 4, "vehicles_count": 50, "simulation_frequency": 15, "policy_frequency": 1}
@@ -44,7 +45,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="repeats per figure (the median is reported)")
     parser.add_argument("--vehicles", type=int, nargs="+", default=[20, 50, 100], help="traffic sizes for fast/stock")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="vector env sizes")
-    parser.add_argument("--vector-decisions", type=int, default=300,
+    parser.add_argument("--vector-decisions", type=at_least(1), default=300,
                         help="timed decisions per env and repeat for the vector and plain-process figures")
     parser.add_argument("--json", action="store_true", help="end with one JSON line")
 
@@ -85,14 +86,18 @@ def run_vector(workers: int, decisions: int, seed: int, envs: int) -> float:
 
     elapsed = 0.0
     for group in range(envs // workers):
-        vector = make_vector_env("lane-change", workers, seed=seed + group * workers, road_engine="fast")
+        first = seed + group * workers
+        vector = make_vector_env("lane-change", workers, seed=first, road_engine="fast")
         try:
-            vector.action_space.seed(seed + group)
+            # env i takes actions from its own RNG (seed + i), as in run_parallel: the same actions whatever
+            # the worker count
+            rngs = [np.random.default_rng(first + i) for i in range(workers)]
+            n_actions = int(vector.single_action_space.n)
             vector.reset()
-            vector.step(vector.action_space.sample())
+            vector.step(np.array([rng.integers(n_actions) for rng in rngs]))
             start = time.perf_counter()
             for _ in range(decisions):  # per env: every worker makes as many decisions as a single env does
-                vector.step(vector.action_space.sample())
+                vector.step(np.array([rng.integers(n_actions) for rng in rngs]))
             elapsed += time.perf_counter() - start
         finally:
             vector.close()
@@ -105,12 +110,12 @@ def _plain_worker(decisions: int, seed: int, ready, results) -> None:
 
     env = sim_bridge.make("lane-change", road_engine="fast")
     env.reset(seed=seed)
-    env.action_space.seed(seed)
-    env.step(env.action_space.sample())
+    rng, n_actions = np.random.default_rng(seed), int(env.action_space.n)  # run_vector's actions for this env
+    env.step(int(rng.integers(n_actions)))
     ready.wait()  # all processes start timing together
     start = time.perf_counter()
     for _ in range(decisions):
-        _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+        _, _, terminated, truncated, _ = env.step(int(rng.integers(n_actions)))
         if terminated or truncated:
             env.reset()
     results.put(time.perf_counter() - start)
