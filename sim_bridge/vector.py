@@ -77,8 +77,9 @@ class InlineFirstVectorEnv(gym.vector.VectorEnv):
     Why not all in workers: the caller would only wait (2 % of a core here) while every step pays a hand-over
     to each worker and back, and a hand-over waits for the scheduler when the cores are busy. Here the caller's
     own share steps env 0, with one hand-over fewer per step. Each worker holds a one-env ``SyncVectorEnv``
-    (so autoreset is gymnasium's own) behind ``EnvProcess``'s polling pipe rather than gymnasium's
-    ``AsyncVectorEnv``, whose blocking hand-overs cost ~0.15 ms more per step here. Observations, rewards,
+    (so autoreset is gymnasium's own) behind ``EnvProcess``'s polling pipe, the training loop's one hand-over
+    mechanism, rather than gymnasium's ``AsyncVectorEnv`` (blocking; no measurable difference in
+    ``agrl bench sim``'s 2-vs-1 figure, where the lock step's wait dominates). Observations, rewards,
     flags and infos are those of ``SyncVectorEnv`` on the same envs (``tests/test_fast_road.py``).
     """
 
