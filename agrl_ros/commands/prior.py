@@ -51,15 +51,17 @@ def collect_states(checkpoint, n_states: int, seed: int, env_config: dict) -> np
 
 
 def make_prior(checkpoint: str | Path, out: str | Path, n_states: int, seed: int, env_config: dict,
-               source: str = "rollout") -> tuple[Any, torch.Tensor, int]:  # fmt: skip
-    """Eq. 14–15 for a trained KAN checkpoint, saved as a prior file; (checkpoint, u, M). Also used by agrl sweep."""
+               source: str = "rollout", loaded: Any = None) -> tuple[Any, torch.Tensor, int]:  # fmt: skip
+    """Eq. 14–15 for a trained KAN checkpoint, saved as a prior file; (checkpoint, u, M). Also used by agrl sweep.
+
+    ``loaded`` is ``load_checkpoint(checkpoint)`` where the caller has read it already."""
     from agrl_ros.attribution import global_importance_of_policy
     from agrl_ros.checkpoint import load_checkpoint, save_prior
     from agrl_ros.commands._args import UsageError
     from agrl_ros.models import PAEKAN
     from agrl_ros.replay import ReplayBuffer
 
-    ckpt = load_checkpoint(checkpoint)
+    ckpt = loaded if loaded is not None else load_checkpoint(checkpoint)
     if not isinstance(ckpt.model, PAEKAN):
         raise UsageError(f"{checkpoint}: LRP-KAN needs a KAN policy, this is a {ckpt.config['kind']} network")
     if source == "replay":
@@ -80,8 +82,10 @@ def main(args: argparse.Namespace) -> int:
     from agrl_ros.commands._args import env_overrides
 
     torch.set_num_threads(1)
-    env = env_overrides(load_checkpoint(args.checkpoint).scenario, args.env)
-    ckpt, importance, n_states = make_prior(args.checkpoint, args.out, args.states, args.seed, env, args.source)
+    loaded = load_checkpoint(args.checkpoint)
+    env = env_overrides(loaded.scenario, args.env)
+    ckpt, importance, n_states = make_prior(args.checkpoint, args.out, args.states, args.seed, env, args.source,
+                                            loaded=loaded)  # fmt: skip
     top = torch.argsort(importance, descending=True)[:8].tolist()
     print(
         json.dumps(
