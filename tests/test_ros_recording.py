@@ -119,3 +119,44 @@ def test_offline_training_on_the_killed_recording(recorded):
     ck = load_checkpoint(checkpoint)
     steps = sum(e["steps"] for e in recorded["ends"])
     assert ck.extra["step_count"] == 2 * steps and ck.extra["update_count"] > 0
+
+
+def test_attribute_every_recorded_state(recorded):
+    """`agrl attribute`: the shipped policy (named by the bag's spec) over every recorded observation, in
+    batches on the decision kernel; each state's relevance equals the slow explicit LRP-KAN loop's."""
+    import torch
+
+    from agrl_ros.attribution import lrp_reference
+    from agrl_ros.checkpoint import shipped_policy_path
+
+    root, steps = recorded["root"], sum(e["steps"] for e in recorded["ends"])
+    out = root / "relevance.npz"
+    done = subprocess.run([sys.executable, "-m", "agrl_ros.cli", "attribute", str(root / "full"), "--out", str(out),
+                           "--namespace", NS, "--batch", "7"], capture_output=True, text=True, timeout=120)  # fmt: skip
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads(done.stdout.strip().splitlines()[-1])
+    assert summary["states"] == steps and summary["rejected"] == 0 and summary["states_per_s"] > 0
+    data = np.load(out)
+    n, a, f = data["relevance"].shape
+    assert (n, a, f) == (steps, 3, 36) and data["q"].shape == (n, a) and data["states"].shape == (n, f)
+    assert list(data["episode"][[0, -1]]) == [0, 1] and (np.diff(data["bag_time_ns"]) >= 0).all()
+    model = load_checkpoint(shipped_policy_path("lane-change")).model
+    for i in range(0, n, max(1, n // 6)):  # the slow loop is slow: a spread of states, batch boundaries included
+        slow = lrp_reference(model, torch.from_numpy(data["states"][i])).float().numpy()
+        np.testing.assert_allclose(data["relevance"][i], slow, atol=2e-5, rtol=1e-4)
+
+
+def test_attribute_says_what_is_missing_in_one_line(recorded):
+    """A bag with neither spec nor observations (the killed recorder kept only replay): one line, exit 2."""
+    from agrl_ros.checkpoint import shipped_policy_path
+
+    root = recorded["root"]
+    command = [sys.executable, "-m", "agrl_ros.cli", "attribute", str(root / "killed"), "--out", str(root / "x.npz"),
+               "--namespace", NS]  # fmt: skip
+    no_spec = subprocess.run(command, capture_output=True, text=True, timeout=120)
+    assert no_spec.returncode == 2 and "pass --policy" in no_spec.stderr and "Traceback" not in no_spec.stderr
+    policy = subprocess.run([*command, "--policy", str(shipped_policy_path("lane-change"))], capture_output=True,
+                            text=True, timeout=120)  # fmt: skip
+    assert policy.returncode == 2 and "Traceback" not in policy.stderr and not (root / "x.npz").exists()
+    last = policy.stderr.strip().splitlines()[-1]  # before it, only read_bag's warning that the bag was cut short
+    assert last.startswith("agrl attribute:") and "no usable" in last and REPLAY in last
