@@ -29,6 +29,8 @@ from msg_spec import (
     qos_profile,
 )
 
+DRAIN_S = 1.0  # [s] once a sender is gone, how long spin_until still takes what it had sent
+
 
 class AgrlClient:
     """Owns an rclpy context (initialised if needed), one node and one SingleThreadedExecutor."""
@@ -67,9 +69,16 @@ class AgrlClient:
         return self.spin_until(lambda: all(self.subscriptions[k].get_publisher_count() > 0 for k in keys), timeout)
 
     def spin_until(self, done: Callable[[], bool], timeout: float, alive: Callable[[], bool] | None = None) -> bool:
+        """Spin until ``done()``, ``timeout`` s, or ``alive()`` turns false (the sender is gone); in that last
+        case what it sent before it went may still be queued here, so that is taken first (up to DRAIN_S)."""
         deadline = time.monotonic() + timeout
         while not done():
-            if time.monotonic() > deadline or (alive is not None and not alive()):
+            if time.monotonic() > deadline:
+                return done()
+            if alive is not None and not alive():
+                drain_end = min(deadline, time.monotonic() + DRAIN_S)
+                while not done() and time.monotonic() < drain_end:
+                    self.executor.spin_once(timeout_sec=0.05)
                 return done()
             self.executor.spin_once(timeout_sec=0.05)
         return True
