@@ -139,16 +139,18 @@ class Agent:
         loop that plans and then calls ``learn(slots)`` computes exactly what ``observe``; ``learn()`` does.
         """
         cfg = self.config
-        size = min(len(self.replay) + 1, self.replay.capacity)  # after the next observe
-        if size < max(cfg.batch_size, cfg.learning_starts) or (self.step_count + 1) % cfg.train_every:
+        if not self.can_overlap_learning() or (self.step_count + 1) % cfg.train_every:
             return None
-        return self.replay.draw(cfg.batch_size, size)
+        return self.replay.draw(cfg.batch_size, self._size_after_observe())
 
     def can_overlap_learning(self) -> bool:
-        """Whether updates are about to come, so that a loop has work (``learn`` or at least ``online_q``) to do
-        while the env steps."""
+        """Whether updates are about to come (the buffer will hold a batch after the next ``observe``), so that
+        a loop has work (``learn`` or at least ``online_q``) to do while the env steps."""
         cfg = self.config
-        return len(self.replay) + 1 >= max(cfg.batch_size, cfg.learning_starts)
+        return self._size_after_observe() >= max(cfg.batch_size, cfg.learning_starts)
+
+    def _size_after_observe(self) -> int:
+        return min(len(self.replay) + 1, self.replay.capacity)
 
     def learns_without_next(self, slots: np.ndarray) -> bool:
         """Whether ``learn(slots)`` may run before the next ``observe``: it reads neither the slot that the next

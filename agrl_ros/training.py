@@ -156,15 +156,15 @@ def train(
                 stats = None
                 if env_apart and slots is not None:
                     env.step_async(decision.action)
+                    early_q = None
                     if agent.learns_without_next(slots):
                         stats = agent.learn(slots)
-                        next_obs, reward, terminated, truncated, info = env.step_wait()
-                        agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
                     else:
-                        q = agent.online_q(slots, obs, decision.action)
-                        next_obs, reward, terminated, truncated, info = env.step_wait()
-                        agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
-                        stats = agent.learn(slots, online_q=q)
+                        early_q = agent.online_q(slots, obs, decision.action)
+                    next_obs, reward, terminated, truncated, info = env.step_wait()
+                    agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
+                    if early_q is not None:
+                        stats = agent.learn(slots, online_q=early_q)
                 else:
                     next_obs, reward, terminated, truncated, info = env.step(decision.action)
                     agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)

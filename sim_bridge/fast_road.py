@@ -271,11 +271,6 @@ class FastRoad(Road):
         s = own.members.get(self._order.get(id(vehicle), -1))
         if s is None:
             s = local_coordinates(lane, vehicle.position)[0]
-        entities = self._entities
-        if len(lanes_offsets) == 1:  # no connected lanes: the one lane's walks are the answer
-            front = self._walk(own, s, 0, vehicle, [], ahead=True)
-            rear = self._walk(own, s, 0, vehicle, [], ahead=False)
-            return entities[front[1]] if front else None, entities[rear[1]] if rear else None
 
         best_front: tuple[float, int] | None = None  # (s_v, order): min s_v >= s, ties -> largest order
         best_rear: tuple[float, int] | None = None  # max s_v < s, ties -> smallest order
@@ -290,6 +285,7 @@ class FastRoad(Road):
             if rear is not None and (best_rear is None or (rear[0], -rear[1]) > (best_rear[0], -best_rear[1])):
                 best_rear = rear
             earlier.append(entry.members)
+        entities = self._entities
         return (
             entities[best_front[1]] if best_front else None,
             entities[best_rear[1]] if best_rear else None,

@@ -72,10 +72,9 @@ def main(args: argparse.Namespace) -> int:
     from agrl_ros.inference import make_engine
     from agrl_ros.models import PAEKAN
     from agrl_ros.recording import RecordingError, bag_topics
-    from msg_spec import spec_mismatch
+    from msg_spec import TOPICS, spec_mismatch
 
-    ns = args.namespace.rstrip("/")
-    obs_topic, spec_topic = f"{ns}/observation", f"{ns}/spec"
+    obs_topic, spec_topic = TOPICS["observation"].name(args.namespace), TOPICS["spec"].name(args.namespace)
     try:
         spec, messages = read_bag_once(args.bag, obs_topic, spec_topic)
         if args.policy is None and spec is None:
