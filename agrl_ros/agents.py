@@ -213,10 +213,23 @@ class Agent:
         """The policy checkpoint at ``path`` (what ``load_checkpoint`` and the decision node read), and
         beside it ``*.state.pt`` (target net, optimiser, counters, RNGs) and ``*.replay.npz`` for resuming."""
         path = Path(path)
-        info = {"seed": self.seed, "step_count": self.step_count, "update_count": self.update_count,
-                "train_config": asdict(self.config), "prior": self.prior_info, **(extra or {})}  # fmt: skip
-        save_checkpoint(path, self.model, scenario=self.scenario, feature_names=self.feature_names,
-                        action_names=self.action_names, method=self.method, extra=info)  # fmt: skip
+        info = {
+            "seed": self.seed,
+            "step_count": self.step_count,
+            "update_count": self.update_count,
+            "train_config": asdict(self.config),
+            "prior": self.prior_info,
+            **(extra or {}),
+        }
+        save_checkpoint(
+            path,
+            self.model,
+            scenario=self.scenario,
+            feature_names=self.feature_names,
+            action_names=self.action_names,
+            method=self.method,
+            extra=info,
+        )
         state = {
             "format": STATE_FORMAT,
             "format_version": 1,
@@ -245,8 +258,17 @@ class Agent:
         model = ckpt.model.train()
         seed = int(info.get("seed", 0))
         intrinsic = build_intrinsic(spec.intrinsic, model.n_features, model.n_actions, seed)
-        agent = cls(ckpt.method, model, ckpt.feature_names, ckpt.action_names, ckpt.scenario, seed, config,
-                    intrinsic, info.get("prior"))  # fmt: skip
+        agent = cls(
+            ckpt.method,
+            model,
+            ckpt.feature_names,
+            ckpt.action_names,
+            ckpt.scenario,
+            seed,
+            config,
+            intrinsic,
+            info.get("prior"),
+        )
         state_file = agent.state_path(path)
         if state_file.exists():
             state = safe_torch_load(state_file, "agent state")

@@ -60,8 +60,9 @@ def _shipped(scenario: str, kind: str, what: str) -> Path:
     path = POLICY_DIR / f"{scenario.replace('-', '_')}_{kind}.pt"
     if not scenario.replace("-", "").isalnum() or not path.is_file():  # a name, never a path out of POLICY_DIR
         have = sorted({p.name.rsplit("_", 1)[0].replace("_", "-") for p in POLICY_DIR.glob(f"*_{kind}.pt")})
-        raise CheckpointError(f"no shipped {what} for scenario {scenario!r} (shipped: {', '.join(have) or 'none'}); "
-                              f"pass one explicitly")  # fmt: skip
+        raise CheckpointError(
+            f"no shipped {what} for scenario {scenario!r} (shipped: {', '.join(have) or 'none'}); pass one explicitly"
+        )
     return path
 
 

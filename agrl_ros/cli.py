@@ -92,8 +92,16 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     from agrl_ros.commands._args import UsageError
     from agrl_ros.sweep import GridError
 
-    return (UsageError, CheckpointError, GridError, FileNotFoundError, IsADirectoryError, NotADirectoryError,
-            PermissionError, ValueError)
+    return (
+        UsageError,
+        CheckpointError,
+        GridError,
+        FileNotFoundError,
+        IsADirectoryError,
+        NotADirectoryError,
+        PermissionError,
+        ValueError,
+    )
 
 
 if __name__ == "__main__":

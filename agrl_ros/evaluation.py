@@ -93,8 +93,9 @@ def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:
     return out
 
 
-def evaluate_checkpoint(path, episodes: int, seed: int = 0, env_config: dict[str, Any] | None = None,
-                        progress: bool = False) -> dict[str, Any]:  # fmt: skip
+def evaluate_checkpoint(
+    path, episodes: int, seed: int = 0, env_config: dict[str, Any] | None = None, progress: bool = False
+) -> dict[str, Any]:
     from agrl_ros.checkpoint import CheckpointError, load_checkpoint
     from agrl_ros.training import env_names, make_env
 
@@ -103,16 +104,39 @@ def evaluate_checkpoint(path, episodes: int, seed: int = 0, env_config: dict[str
     features, actions = env_names(env)
     env.close()
     if (tuple(ckpt.feature_names), tuple(ckpt.action_names)) != (features, actions):
-        raise CheckpointError(f"{path}: its {len(ckpt.feature_names)} features and {len(ckpt.action_names)} actions "
-                              f"are not those of {ckpt.scenario} ({len(features)}, {len(actions)})")
+        raise CheckpointError(
+            f"{path}: its {len(ckpt.feature_names)} features and {len(ckpt.action_names)} actions "
+            f"are not those of {ckpt.scenario} ({len(features)}, {len(actions)})"
+        )
     rows = run_episodes(ckpt.model, ckpt.scenario, episodes, seed, env_config, progress)
-    return {"checkpoint": str(path), "scenario": ckpt.scenario, "method": ckpt.method, "episodes": episodes,
-            "env_config": env_config or {}, "metrics": summarise(rows), "per_episode": rows}  # fmt: skip
+    return {
+        "checkpoint": str(path),
+        "scenario": ckpt.scenario,
+        "method": ckpt.method,
+        "episodes": episodes,
+        "env_config": env_config or {},
+        "metrics": summarise(rows),
+        "per_episode": rows,
+    }
 
 
-def evaluate_reference(policy: str, scenario: str, episodes: int, seed: int = 0,
-                       env_config: dict[str, Any] | None = None, progress: bool = False) -> dict[str, Any]:  # fmt: skip
+def evaluate_reference(
+    policy: str,
+    scenario: str,
+    episodes: int,
+    seed: int = 0,
+    env_config: dict[str, Any] | None = None,
+    progress: bool = False,
+) -> dict[str, Any]:
     """A reference policy (keep, random, expert) on the same held-out episodes, in ``evaluate_checkpoint``'s format."""
     rows = run_episodes(policy, scenario, episodes, seed, env_config, progress)
-    return {"policy": policy, "scenario": scenario, "method": policy, "episodes": episodes, "seed": seed,
-            "env_config": env_config or {}, "metrics": summarise(rows), "per_episode": rows}  # fmt: skip
+    return {
+        "policy": policy,
+        "scenario": scenario,
+        "method": policy,
+        "episodes": episodes,
+        "seed": seed,
+        "env_config": env_config or {},
+        "metrics": summarise(rows),
+        "per_episode": rows,
+    }

@@ -121,8 +121,9 @@ def fused_engine_class() -> type[FusedPAEKAN] | None:
     try:
         from agrl_ros.kernel import FusedPAEKAN
     except Exception as err:  # noqa: BLE001 - whatever stops numba (missing, LLVM, cache), the NumPy path works
-        log.warning("fused decision kernel unavailable (%s: %s); decisions run on the NumPy path",
-                    type(err).__name__, err)  # fmt: skip
+        log.warning(
+            "fused decision kernel unavailable (%s: %s); decisions run on the NumPy path", type(err).__name__, err
+        )
         return None
     return FusedPAEKAN
 

@@ -80,8 +80,16 @@ class RunningStd:
 class RND(IntrinsicModule):
     name, lr = "rnd", 1e-4
 
-    def __init__(self, n_features: int, embedding: int = 512, hidden: int = 256, beta: float = 0.5,
-                 update_proportion: float = 0.25, gamma_int: float = 0.99, seed: int = 0) -> None:  # fmt: skip
+    def __init__(
+        self,
+        n_features: int,
+        embedding: int = 512,
+        hidden: int = 256,
+        beta: float = 0.5,
+        update_proportion: float = 0.25,
+        gamma_int: float = 0.99,
+        seed: int = 0,
+    ) -> None:
         super().__init__()
         self.beta, self.update_proportion, self.gamma_int = beta, update_proportion, gamma_int
         self.target = _mlp([n_features, hidden, hidden, embedding])
@@ -122,8 +130,15 @@ class RND(IntrinsicModule):
 class ICM(IntrinsicModule):
     name, lr = "icm", 5e-3  # a constant: 10 × the default policy lr 5e-4 (reference PREDICTION_LR_SCALE), not --set lr
 
-    def __init__(self, n_features: int, n_actions: int, feature_dim: int = 288, hidden: int = 256,
-                 forward_weight: float = 0.2, eta: float = 0.01) -> None:  # fmt: skip
+    def __init__(
+        self,
+        n_features: int,
+        n_actions: int,
+        feature_dim: int = 288,
+        hidden: int = 256,
+        forward_weight: float = 0.2,
+        eta: float = 0.01,
+    ) -> None:
         super().__init__()
         self.n_actions, self.forward_weight, self.eta = n_actions, forward_weight, eta
         self.encoder = _mlp([n_features, hidden, feature_dim])

@@ -76,8 +76,15 @@ _inline = numba.njit(cache=True, inline="always")
 
 
 @_inline
-def _layer(x: np.ndarray, base: np.ndarray, coef: np.ndarray, scale: np.ndarray, poly: np.ndarray,
-           grid: np.ndarray, phi: np.ndarray) -> None:  # fmt: skip
+def _layer(
+    x: np.ndarray,
+    base: np.ndarray,
+    coef: np.ndarray,
+    scale: np.ndarray,
+    poly: np.ndarray,
+    grid: np.ndarray,
+    phi: np.ndarray,
+) -> None:
     """phi [out, in] of a cubic KAN layer at x [in] (``KANLayer.edges``): the four non-zero B-splines of each
     input (polynomials in its offset inside its cell, held in registers), times their coefficients, plus
     the SiLU branch."""
@@ -114,14 +121,33 @@ def _work(b1: np.ndarray, b2: np.ndarray) -> tuple:
     """Per-call scratch: x [F], phi1 [H, F], hidden [H], phi2 [1+A, H], q [A], R_k/a_k [A, H], r [A, F]."""
     n_hidden, n_features = b1.shape
     n_actions = b2.shape[0] - 1
-    return (np.empty(n_features), np.empty((n_hidden, n_features)), np.empty(n_hidden), np.empty(b2.shape),
-            np.empty(n_actions), np.empty((n_actions, n_hidden)), np.empty((n_actions, n_features)))
+    return (
+        np.empty(n_features),
+        np.empty((n_hidden, n_features)),
+        np.empty(n_hidden),
+        np.empty(b2.shape),
+        np.empty(n_actions),
+        np.empty((n_actions, n_hidden)),
+        np.empty((n_actions, n_features)),
+    )
 
 
 @_inline
-def _forward(s: np.ndarray, gate: np.ndarray, b1: np.ndarray, c1: np.ndarray, s1: np.ndarray, p1: np.ndarray,
-             g1: np.ndarray, b2: np.ndarray, c2: np.ndarray, s2: np.ndarray, p2: np.ndarray, g2: np.ndarray,
-             work: tuple) -> None:  # fmt: skip
+def _forward(
+    s: np.ndarray,
+    gate: np.ndarray,
+    b1: np.ndarray,
+    c1: np.ndarray,
+    s1: np.ndarray,
+    p1: np.ndarray,
+    g1: np.ndarray,
+    b2: np.ndarray,
+    c2: np.ndarray,
+    s2: np.ndarray,
+    p2: np.ndarray,
+    g2: np.ndarray,
+    work: tuple,
+) -> None:
     """gate → shared KAN → heads (row 0 V, rows 1… A) → Q = V + A − mean(A), keeping phi for LRP."""
     x, phi1, hidden, phi2, q = work[0], work[1], work[2], work[3], work[4]
     n_hidden, n_features = phi1.shape
@@ -207,9 +233,22 @@ def _change(r: np.ndarray, rt: np.ndarray, metric: int, k: int) -> float:
 
 
 @_compiled(_M, *_MODEL, _M)
-def q_kernel(states: np.ndarray, logits: np.ndarray, gate_scale: float, b1: np.ndarray, c1: np.ndarray,
-             s1: np.ndarray, p1: np.ndarray, g1: np.ndarray, b2: np.ndarray, c2: np.ndarray, s2: np.ndarray,
-             p2: np.ndarray, g2: np.ndarray, q_out: np.ndarray) -> None:  # fmt: skip
+def q_kernel(
+    states: np.ndarray,
+    logits: np.ndarray,
+    gate_scale: float,
+    b1: np.ndarray,
+    c1: np.ndarray,
+    s1: np.ndarray,
+    p1: np.ndarray,
+    g1: np.ndarray,
+    b2: np.ndarray,
+    c2: np.ndarray,
+    s2: np.ndarray,
+    p2: np.ndarray,
+    g2: np.ndarray,
+    q_out: np.ndarray,
+) -> None:
     """Q ``[B, A]`` alone (the early maneuver on a greedy step)."""
     gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
     for b in range(states.shape[0]):
@@ -218,10 +257,24 @@ def q_kernel(states: np.ndarray, logits: np.ndarray, gate_scale: float, b1: np.n
 
 
 @_compiled(_M, *_MODEL, float64, _M, _T)
-def attribute_kernel(states: np.ndarray, logits: np.ndarray, gate_scale: float, b1: np.ndarray, c1: np.ndarray,
-                     s1: np.ndarray, p1: np.ndarray, g1: np.ndarray, b2: np.ndarray, c2: np.ndarray, s2: np.ndarray,
-                     p2: np.ndarray, g2: np.ndarray, eps: float, q_out: np.ndarray,
-                     r_out: np.ndarray) -> None:  # fmt: skip
+def attribute_kernel(
+    states: np.ndarray,
+    logits: np.ndarray,
+    gate_scale: float,
+    b1: np.ndarray,
+    c1: np.ndarray,
+    s1: np.ndarray,
+    p1: np.ndarray,
+    g1: np.ndarray,
+    b2: np.ndarray,
+    c2: np.ndarray,
+    s2: np.ndarray,
+    p2: np.ndarray,
+    g2: np.ndarray,
+    eps: float,
+    q_out: np.ndarray,
+    r_out: np.ndarray,
+) -> None:
     """Q ``[B, A]`` and LRP-KAN relevance ``[B, A, F]`` of every state (batch mode: a recorded run)."""
     gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
     for b in range(states.shape[0]):
@@ -232,11 +285,30 @@ def attribute_kernel(states: np.ndarray, logits: np.ndarray, gate_scale: float, 
 
 
 @_compiled(_M, _M, _V, int64, int64, *_MODEL, float64, _M, _T, _T, _M)
-def decision_kernel(states: np.ndarray, noise: np.ndarray, sigma: np.ndarray, metric: int, k: int,
-                    logits: np.ndarray, gate_scale: float, b1: np.ndarray, c1: np.ndarray, s1: np.ndarray,
-                    p1: np.ndarray, g1: np.ndarray, b2: np.ndarray, c2: np.ndarray, s2: np.ndarray, p2: np.ndarray,
-                    g2: np.ndarray, eps: float, q_out: np.ndarray, r_out: np.ndarray, rt_out: np.ndarray,
-                    d_out: np.ndarray) -> None:  # fmt: skip
+def decision_kernel(
+    states: np.ndarray,
+    noise: np.ndarray,
+    sigma: np.ndarray,
+    metric: int,
+    k: int,
+    logits: np.ndarray,
+    gate_scale: float,
+    b1: np.ndarray,
+    c1: np.ndarray,
+    s1: np.ndarray,
+    p1: np.ndarray,
+    g1: np.ndarray,
+    b2: np.ndarray,
+    c2: np.ndarray,
+    s2: np.ndarray,
+    p2: np.ndarray,
+    g2: np.ndarray,
+    eps: float,
+    q_out: np.ndarray,
+    r_out: np.ndarray,
+    rt_out: np.ndarray,
+    d_out: np.ndarray,
+) -> None:
     """Everything of one decision per state: Q and r at s, s̃ = clip(s + noise·σ, −1, 1), r at s̃, D_a."""
     gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
     s_tilde = np.empty(states.shape[1], np.float32)
@@ -317,6 +389,5 @@ class FusedPAEKAN:
         q, change = np.empty((batch, n_actions), np.float32), np.empty((batch, n_actions), np.float32)
         r = np.empty((batch, n_actions, n_features), np.float32)
         r_tilde = np.empty((batch, n_actions, n_features), np.float32)
-        decision_kernel(states, noise, sigma, METRIC_CODES[metric], k, *self.weights, self.eps,
-                        q, r, r_tilde, change)  # fmt: skip
+        decision_kernel(states, noise, sigma, METRIC_CODES[metric], k, *self.weights, self.eps, q, r, r_tilde, change)
         return q, r, r_tilde, change

@@ -171,9 +171,15 @@ class PAEKAN(nn.Module):
     ) -> None:
         super().__init__()
         self.config: dict[str, Any] = {
-            "kind": "paekan", "n_features": n_features, "n_actions": n_actions, "gate": gate, "hidden": hidden,
-            "gate_scale": gate_scale, "grid_size": grid_size, "spline_order": spline_order,
-        }  # fmt: skip
+            "kind": "paekan",
+            "n_features": n_features,
+            "n_actions": n_actions,
+            "gate": gate,
+            "hidden": hidden,
+            "gate_scale": gate_scale,
+            "grid_size": grid_size,
+            "spline_order": spline_order,
+        }
         self.n_features, self.n_actions = n_features, n_actions
         self.gate = PriorAttentionGate(n_features, gate_scale) if gate else None
         kan = {"grid_size": grid_size, "spline_order": spline_order}
@@ -207,8 +213,12 @@ class MLPQNetwork(nn.Module):
     ) -> None:
         super().__init__()
         self.config = {
-            "kind": "mlp", "n_features": n_features, "n_actions": n_actions, "hidden": list(hidden), "dueling": dueling,
-        }  # fmt: skip
+            "kind": "mlp",
+            "n_features": n_features,
+            "n_actions": n_actions,
+            "hidden": list(hidden),
+            "dueling": dueling,
+        }
         self.n_features, self.n_actions = n_features, n_actions
         layers: list[nn.Module] = []
         width = n_features

@@ -82,8 +82,10 @@ class BagMessage:
         try:
             return TYPESTORE.deserialize_cdr(self.data, self.msgtype)
         except Exception as err:  # noqa: BLE001 - rosbags raises SerdeError, struct, Key and Index errors alike
-            raise RecordingError(f"{self.topic} at {self.timestamp_ns} ns: undecodable {self.msgtype or 'untyped'} "
-                                 f"CDR bytes ({type(err).__name__}: {err})") from None  # fmt: skip
+            raise RecordingError(
+                f"{self.topic} at {self.timestamp_ns} ns: undecodable {self.msgtype or 'untyped'} "
+                f"CDR bytes ({type(err).__name__}: {err})"
+            ) from None
 
 
 def is_complete(path: str | Path) -> bool:
@@ -112,8 +114,9 @@ def read_bag(path: str | Path, topics: Sequence[str] | None = None) -> Iterator[
                     done += 1
             return
         except Exception as err:  # noqa: BLE001 - ReaderError, yaml, KeyError...: all mean "scan it instead"
-            log.warning("%s: rosbags cannot read it (%s: %s); scanning its MCAP records instead", path,
-                        type(err).__name__, err)  # fmt: skip
+            log.warning(
+                "%s: rosbags cannot read it (%s: %s); scanning its MCAP records instead", path, type(err).__name__, err
+            )
     files = sorted(path.glob("*.mcap")) if path.is_dir() else [path]
     if not files or not files[0].is_file():
         raise RecordingError(f"{path}: no metadata.yaml and no .mcap file: not a rosbag2 recording")
@@ -126,9 +129,13 @@ def read_bag(path: str | Path, topics: Sequence[str] | None = None) -> Iterator[
                 if count > done:  # what the Reader yielded before it failed is not yielded twice
                     yield message
         clean = clean and scan.clean
-    log.warning("%s was cut short (%s%s): read the %d messages it holds", path,
-                "MCAP unreadable by rosbags" if is_complete(path) else "no metadata.yaml",
-                "" if clean else ", last record incomplete", count)  # fmt: skip
+    log.warning(
+        "%s was cut short (%s%s): read the %d messages it holds",
+        path,
+        "MCAP unreadable by rosbags" if is_complete(path) else "no metadata.yaml",
+        "" if clean else ", last record incomplete",
+        count,
+    )
 
 
 def bag_topics(path: str | Path) -> dict[str, str]:
@@ -188,8 +195,9 @@ class _McapScan:
                 (nbytes,) = struct.unpack_from("<Q", rec, at)
                 inner = rec[at + 8 : at + 8 + nbytes]
                 if compression:
-                    log.warning("%s: skipping a %s-compressed chunk (unsupported in a truncated bag)", self.path,
-                                compression)  # fmt: skip
+                    log.warning(
+                        "%s: skipping a %s-compressed chunk (unsupported in a truncated bag)", self.path, compression
+                    )
                 elif crc and zlib.crc32(inner) != crc:
                     self.clean = False
                     return

@@ -22,11 +22,21 @@ import numpy as np
 
 from agrl_ros.hyperparams import CONVERGENCE, METHODS
 
-CURVES = (("return", "cumulative reward"), ("success", "success rate"), ("avg_speed", "average speed [m/s]"),
-          ("safety_cost", "safety cost"), ("comfort_cost", "comfort cost"))  # fmt: skip
-TEST_COLUMNS = (("return", "Avg. cumulative reward", 1.0), ("success", "Success rate (%)", 100.0),
-                ("avg_speed", "Avg. speed (m/s)", 1.0), ("safety_cost", "Safety cost", 1.0),
-                ("comfort_cost", "Comfort cost", 1.0), ("merge_cost", "Merge-speed cost", 1.0))  # fmt: skip
+CURVES = (
+    ("return", "cumulative reward"),
+    ("success", "success rate"),
+    ("avg_speed", "average speed [m/s]"),
+    ("safety_cost", "safety cost"),
+    ("comfort_cost", "comfort cost"),
+)
+TEST_COLUMNS = (
+    ("return", "Avg. cumulative reward", 1.0),
+    ("success", "Success rate (%)", 100.0),
+    ("avg_speed", "Avg. speed (m/s)", 1.0),
+    ("safety_cost", "Safety cost", 1.0),
+    ("comfort_cost", "Comfort cost", 1.0),
+    ("merge_cost", "Merge-speed cost", 1.0),
+)
 
 
 @dataclass
@@ -120,17 +130,34 @@ def label(method: str) -> str:
 
 def training_table(runs: Sequence[Run], window: int | None = None, threshold: float | None = None) -> str:
     """Markdown like Table 4: training collisions and convergence episodes per method, mean ± std over seeds."""
+
     def settings(scenario: str) -> tuple[int, float]:
         conv = CONVERGENCE[scenario]
         return window or conv.window, threshold if threshold is not None else conv.threshold
 
-    per_scenario = "; ".join(f"{s}: W {settings(s)[0]}, R_th {settings(s)[1]}"
-                             for s in dict.fromkeys(scenario for scenario, _ in group(runs)))  # fmt: skip
-    header = ("Scenario", "Method", "Seeds", "Episodes", "Decisions", "Training collisions",
-              "Collisions / 1,000 decisions", "Convergence episodes", "Convergence decisions", "Reached",
-              "Final return (last W)")  # fmt: skip
-    lines = [f"Convergence: first episode whose W-episode moving average return reaches R_th (eq. 33–34; "
-             f"{per_scenario}).", "", "| " + " | ".join(header) + " |", "|" + "---|" * len(header)]  # fmt: skip
+    per_scenario = "; ".join(
+        f"{s}: W {settings(s)[0]}, R_th {settings(s)[1]}"
+        for s in dict.fromkeys(scenario for scenario, _ in group(runs))
+    )
+    header = (
+        "Scenario",
+        "Method",
+        "Seeds",
+        "Episodes",
+        "Decisions",
+        "Training collisions",
+        "Collisions / 1,000 decisions",
+        "Convergence episodes",
+        "Convergence decisions",
+        "Reached",
+        "Final return (last W)",
+    )
+    lines = [
+        f"Convergence: first episode whose W-episode moving average return reaches R_th (eq. 33–34; {per_scenario}).",
+        "",
+        "| " + " | ".join(header) + " |",
+        "|" + "---|" * len(header),
+    ]
     for (scenario, method), group_runs in group(runs).items():
         w, th = settings(scenario)
         collisions = [r.column("collision").sum() for r in group_runs]
@@ -141,9 +168,19 @@ def training_table(runs: Sequence[Run], window: int | None = None, threshold: fl
         decisions = [r.column("total_steps")[-1] for r in group_runs]
         per_k = [1000 * c / d for c, d in zip(collisions, decisions, strict=True)]
         hit_steps = [r.column("total_steps")[e - 1] for r, e in zip(group_runs, reached, strict=True) if e is not None]
-        cells = (scenario, label(method), len(group_runs), n_eps, _fmt(decisions, digits=0),
-                 _fmt(collisions, digits=1), _fmt(per_k, digits=1), _fmt(hit, digits=1) if hit else "not reached",
-                 _fmt(hit_steps, digits=0) if hit else "—", f"{len(hit)}/{len(group_runs)}", _fmt(final))  # fmt: skip
+        cells = (
+            scenario,
+            label(method),
+            len(group_runs),
+            n_eps,
+            _fmt(decisions, digits=0),
+            _fmt(collisions, digits=1),
+            _fmt(per_k, digits=1),
+            _fmt(hit, digits=1) if hit else "not reached",
+            _fmt(hit_steps, digits=0) if hit else "—",
+            f"{len(hit)}/{len(group_runs)}",
+            _fmt(final),
+        )
         lines.append("| " + " | ".join(map(str, cells)) + " |")
     return "\n".join(lines) + "\n"
 
@@ -169,8 +206,9 @@ def permutation_p(a: Sequence[float], b: Sequence[float], draws: int = 20_000, s
     return hits / total
 
 
-def bootstrap_ci(a: Sequence[float], b: Sequence[float], level: float = 0.95, draws: int = 10_000,
-                 seed: int = 0) -> tuple[float, float]:  # fmt: skip
+def bootstrap_ci(
+    a: Sequence[float], b: Sequence[float], level: float = 0.95, draws: int = 10_000, seed: int = 0
+) -> tuple[float, float]:
     """Percentile bootstrap interval of mean(a) − mean(b), resampling each group's seeds with replacement."""
     rng = np.random.default_rng(seed)
     a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
@@ -195,8 +233,11 @@ def comparison_table(runs: Sequence[Run], focus: str = "agrl") -> str:
     it), and the table says how many were. The difference of means has a 95 % bootstrap interval and a
     two-sided permutation p-value (exact over the C(10, 5) = 252 splits of two 5-seed groups).
     """
-    lines = ["| Scenario | Measure | AGRL | Baseline | Baseline value | Difference (AGRL − baseline) [95 % CI] | "
-             "p (permutation) |", "|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "| Scenario | Measure | AGRL | Baseline | Baseline value | Difference (AGRL − baseline) [95 % CI] | "
+        "p (permutation) |",
+        "|---|---|---|---|---|---|---|",
+    ]
     groups = group(runs)
     for (scenario, method), mine in groups.items():
         if method != focus:
@@ -224,24 +265,30 @@ def test_table(runs: Sequence[Run], references: dict[str, dict[str, dict[str, An
     Reference policies (``references``) follow each scenario's methods as rows of their own: mean ± std over
     their test episodes.
     """
-    lines = ["| Scenario | Method | Seeds | " + " | ".join(c[1] for c in TEST_COLUMNS) + " |",
-             "|---|---|---|" + "---|" * len(TEST_COLUMNS)]  # fmt: skip
+    lines = [
+        "| Scenario | Method | Seeds | " + " | ".join(c[1] for c in TEST_COLUMNS) + " |",
+        "|---|---|---|" + "---|" * len(TEST_COLUMNS),
+    ]
     any_eval = False
     for (scenario, method), group_runs in group(runs).items():
         evals = [r.eval for r in group_runs if r.eval is not None]
         if not evals:
             continue
         any_eval = True
-        cells = [_fmt([e["metrics"][key]["mean"] for e in evals], scale, 3 if scale == 1.0 else 1)
-                 for key, _, scale in TEST_COLUMNS]  # fmt: skip
+        cells = [
+            _fmt([e["metrics"][key]["mean"] for e in evals], scale, 3 if scale == 1.0 else 1)
+            for key, _, scale in TEST_COLUMNS
+        ]
         episodes = evals[0]["episodes"]
         lines.append(f"| {scenario} | {label(method)} | {len(evals)} × {episodes} ep | " + " | ".join(cells) + " |")
     for scenario, by_policy in sorted((references or {}).items()):
         for policy, ref in sorted(by_policy.items()):
             any_eval = True
             m = ref["metrics"]
-            cells = [_pm(scale * m[key]["mean"], scale * m[key]["std"], 3 if scale == 1.0 else 1)
-                     for key, _, scale in TEST_COLUMNS]  # fmt: skip
+            cells = [
+                _pm(scale * m[key]["mean"], scale * m[key]["std"], 3 if scale == 1.0 else 1)
+                for key, _, scale in TEST_COLUMNS
+            ]
             lines.append(f"| {scenario} | reference: {policy} | {ref['episodes']} ep | " + " | ".join(cells) + " |")
     if not any_eval:
         return "(no eval.json in these runs: run `agrl eval --out RUN/eval.json`)\n"
@@ -257,8 +304,13 @@ def _curve(run: Run, key: str, smooth: int, by: str, n: int, grid: np.ndarray | 
     return np.interp(grid, x[ok], y[ok], left=np.nan, right=np.nan) if ok.sum() > 1 else np.full(len(grid), np.nan)
 
 
-def plot_learning_curves(runs: Sequence[Run], out: Path, smooth: int = 10, by: str = "episode",
-                         references: dict[str, dict[str, dict[str, Any]]] | None = None) -> list[Path]:  # fmt: skip
+def plot_learning_curves(
+    runs: Sequence[Run],
+    out: Path,
+    smooth: int = 10,
+    by: str = "episode",
+    references: dict[str, dict[str, dict[str, Any]]] | None = None,
+) -> list[Path]:
     """One PNG per scenario: panels (a)–(e) of Fig. 4, each method's mean over seeds with a ±std band.
 
     ``by="episode"`` is the paper's x axis; ``by="decisions"`` puts runs with equal sample budgets but

@@ -78,8 +78,20 @@ def load_grid(path: str | Path) -> Grid:
         raw = tomllib.loads(path.read_text())
     except (OSError, tomllib.TOMLDecodeError) as err:
         raise GridError(f"{path}: {err}") from None
-    known = {"out", "scenarios", "methods", "seeds", "eval_episodes", "eval_seed", "checkpoint_every", "budget",
-             "prior", "env", "train", "report"}  # fmt: skip
+    known = {
+        "out",
+        "scenarios",
+        "methods",
+        "seeds",
+        "eval_episodes",
+        "eval_seed",
+        "checkpoint_every",
+        "budget",
+        "prior",
+        "env",
+        "train",
+        "report",
+    }
     unknown = set(raw) - known
     if unknown:
         raise GridError(f"{path}: unknown keys {sorted(unknown)}; known: {sorted(known)}")
@@ -109,6 +121,7 @@ def load_grid(path: str | Path) -> Grid:
         raise GridError(f"{path}: [report] {', '.join(unknown)}: not report settings (out, reference, heatmap)")
     paths = {key: (base / report[key]).resolve() if key in report else None for key in ("out", "reference", "heatmap")}
     grid = Grid(path, out, [], report_out=paths["out"], reference=paths["reference"], heatmap=paths["heatmap"])
+
     def env_for(scenario: str) -> dict[str, Any]:
         """[env] keys for every scenario, then [env.<scenario>] on top."""
         return {**{k: v for k, v in env.items() if k not in SCENARIOS}, **env.get(scenario, {})}
@@ -136,10 +149,22 @@ def load_grid(path: str | Path) -> Grid:
         if needs_prior and (prior_method, prior_seed) not in specs:
             specs.insert(0, (prior_method, prior_seed))  # the pretrained policy of stage 1 is a run of its own
         for method, seed in specs:
-            grid.runs.append(RunSpec(
-                scenario, method, seed, out / scenario / f"{method}-s{seed}", episodes, max_steps, scenario_env,
-                dict(train), checkpoint_every, eval_episodes, int(raw.get("eval_seed", 0)),
-                prior_file if method_spec(method).prior else None))  # fmt: skip
+            grid.runs.append(
+                RunSpec(
+                    scenario,
+                    method,
+                    seed,
+                    out / scenario / f"{method}-s{seed}",
+                    episodes,
+                    max_steps,
+                    scenario_env,
+                    dict(train),
+                    checkpoint_every,
+                    eval_episodes,
+                    int(raw.get("eval_seed", 0)),
+                    prior_file if method_spec(method).prior else None,
+                )
+            )
     return grid
 
 
@@ -172,18 +197,38 @@ def train_and_evaluate(run: RunSpec) -> dict[str, Any]:
         shutil.rmtree(run.out)  # a partial run without its replay buffer cannot be continued exactly
     run.out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    with (run.out / "train.log").open("a") as log, contextlib.redirect_stderr(log), \
-            contextlib.redirect_stdout(io.StringIO()):  # fmt: skip
-        summary = train(run.scenario, run.method, run.seed, run.out, episodes=run.episodes, prior=run.prior,
-                        resume=resume, env_config=run.env, checkpoint_every=run.checkpoint_every,
-                        max_steps=run.max_steps, progress=False, tensorboard=False, **run.train)  # fmt: skip
+    with (
+        (run.out / "train.log").open("a") as log,
+        contextlib.redirect_stderr(log),
+        contextlib.redirect_stdout(io.StringIO()),
+    ):
+        summary = train(
+            run.scenario,
+            run.method,
+            run.seed,
+            run.out,
+            episodes=run.episodes,
+            prior=run.prior,
+            resume=resume,
+            env_config=run.env,
+            checkpoint_every=run.checkpoint_every,
+            max_steps=run.max_steps,
+            progress=False,
+            tensorboard=False,
+            **run.train,
+        )
     result = evaluate_checkpoint(run.out / "last.pt", run.eval_episodes, run.eval_seed, run.env)
     (run.out / "eval.json").write_text(json.dumps(result, indent=1) + "\n")
     # training's own clock (episodes.csv wall_s) adds up every resumed segment; this call's clock includes eval
     train_wall = _last_wall(run.out / "episodes.csv")
-    done = {**summary, "run": run.name, "train_wall_s": train_wall, "resumed": resume,
-            "call_wall_s": round(time.perf_counter() - start, 1),
-            "decisions_per_s": round(summary["steps"] / train_wall, 1) if train_wall else None}  # fmt: skip
+    done = {
+        **summary,
+        "run": run.name,
+        "train_wall_s": train_wall,
+        "resumed": resume,
+        "call_wall_s": round(time.perf_counter() - start, 1),
+        "decisions_per_s": round(summary["steps"] / train_wall, 1) if train_wall else None,
+    }
     (run.out / DONE).write_text(json.dumps(done, indent=1) + "\n")
     return done
 
@@ -210,8 +255,9 @@ def make_prior(source: Path, prior_file: Path, states: int, env: dict[str, Any],
 Submit = Callable[..., Future]
 
 
-def run_grid(grid: Grid, submit: Submit, slots: int,
-             on_event: Callable[[str, Any], None] = lambda *_: None) -> dict[str, Any]:  # fmt: skip
+def run_grid(
+    grid: Grid, submit: Submit, slots: int, on_event: Callable[[str, Any], None] = lambda *_: None
+) -> dict[str, Any]:
     """Run every unfinished run of ``grid`` through ``submit(fn, *args) -> Future``; returns what happened.
 
     At most ``slots`` jobs are in flight, taken in grid order as they become ready (a prior as soon as its

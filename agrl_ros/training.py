@@ -25,9 +25,23 @@ from agrl_ros.agents import Agent, build_agent
 from agrl_ros.hyperparams import scenario_config
 
 CSV_COLUMNS = (
-    "episode", "return", "success", "collision", "avg_speed", "safety_cost", "comfort_cost", "merge_cost", "steps",
-    "epsilon", "wall_s", "total_steps", "updates", "explored", "loss", "lane_changes",
-)  # fmt: skip
+    "episode",
+    "return",
+    "success",
+    "collision",
+    "avg_speed",
+    "safety_cost",
+    "comfort_cost",
+    "merge_cost",
+    "steps",
+    "epsilon",
+    "wall_s",
+    "total_steps",
+    "updates",
+    "explored",
+    "loss",
+    "lane_changes",
+)
 LAST = "last.pt"
 
 
@@ -106,9 +120,16 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     episodes = int(episodes if episodes is not None else scenario_config(scenario).episodes)
     csv_path, last = out / "episodes.csv", out / LAST
-    meta = {"scenario": scenario, "method": method, "seed": seed, "episodes": episodes,
-            "max_steps": max_steps,
-            "prior": str(prior) if prior else None, "env_config": env_config or {}, "overrides": overrides}  # fmt: skip
+    meta = {
+        "scenario": scenario,
+        "method": method,
+        "seed": seed,
+        "episodes": episodes,
+        "max_steps": max_steps,
+        "prior": str(prior) if prior else None,
+        "env_config": env_config or {},
+        "overrides": overrides,
+    }
 
     envs = loop_env(scenario, env_config)
     if resume and last.exists():
@@ -181,16 +202,32 @@ def train(
             summary = metrics.summary()
             row = {key: summary[key] for key in CSV_COLUMNS if key in summary}
             wall = round(wall_offset + time.perf_counter() - start, 2)
-            row.update(episode=episode, epsilon=round(epsilon, 5), wall_s=wall,
-                       total_steps=agent.step_count, updates=agent.update_count, explored=explored,
-                       loss=round(float(np.mean(losses)), 6) if losses else "")  # fmt: skip
+            row.update(
+                episode=episode,
+                epsilon=round(epsilon, 5),
+                wall_s=wall,
+                total_steps=agent.step_count,
+                updates=agent.update_count,
+                explored=explored,
+                loss=round(float(np.mean(losses)), 6) if losses else "",
+            )
             row["success"], row["collision"] = int(row["success"]), int(row["collision"])
             rows.append(row)
             with csv_path.open("a", newline="") as f:
                 csv.DictWriter(f, CSV_COLUMNS).writerow(row)
             if writer is not None:
-                for key in ("return", "success", "collision", "avg_speed", "safety_cost", "comfort_cost",
-                            "merge_cost", "steps", "epsilon", "explored"):  # fmt: skip
+                for key in (
+                    "return",
+                    "success",
+                    "collision",
+                    "avg_speed",
+                    "safety_cost",
+                    "comfort_cost",
+                    "merge_cost",
+                    "steps",
+                    "epsilon",
+                    "explored",
+                ):
                     writer.add_scalar(f"episode/{key}", float(row[key]), episode)
                 if losses:
                     writer.add_scalar("learner/td_loss", float(np.mean(losses)), episode)
@@ -208,8 +245,14 @@ def train(
         if writer is not None:
             writer.close()
     collisions = sum(int(r["collision"]) for r in rows)
-    return {"out": str(out), "episodes": len(rows), "collisions": collisions, "checkpoint": str(last),
-            "steps": agent.step_count, "updates": agent.update_count}  # fmt: skip
+    return {
+        "out": str(out),
+        "episodes": len(rows),
+        "collisions": collisions,
+        "checkpoint": str(last),
+        "steps": agent.step_count,
+        "updates": agent.update_count,
+    }
 
 
 def agent_extra(path: Path) -> dict[str, Any]:

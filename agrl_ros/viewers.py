@@ -37,12 +37,17 @@ GAP_PX = 2  # a grey column between two vehicle slots' features
 MARK_PX = 4  # a strip left of the rows: black on the chosen action's row
 GAP_RGB = (128, 128, 128)
 
-# sim_bridge.config.OBSERVATION's ranges (tests/test_viewers.py holds them equal). Repeated here because
+# sim_bridge.config.OBSERVATION's ranges (tests/ros/test_viewers.py holds them equal). Repeated here because
 # importing sim_bridge pulls in highway-env (+1 s at every decision node start) for eight numbers.
 OBSERVATION_SCALE: dict[str, float] = {
-    "x_range": 100.0, "y_range": 20.0, "boundary_range": 24.0, "ego_speed_range": 40.0, "speed_range": 20.0,
-    "vy_range": 5.0, "acc_range": 6.0,
-}  # fmt: skip
+    "x_range": 100.0,
+    "y_range": 20.0,
+    "boundary_range": 24.0,
+    "ego_speed_range": 40.0,
+    "speed_range": 20.0,
+    "vy_range": 5.0,
+    "acc_range": 6.0,
+}
 VEHICLE_SIZE = (5.0, 2.0, 1.5)  # [m] length, width, height: highway-env's Vehicle.LENGTH, WIDTH
 EDGE_SIZE = (200.0, 0.3, 0.05)  # [m] a road boundary drawn as a flat box, ± x_range around the ego
 EDGE_RGBA = (0.6, 0.6, 0.6, 1.0)
@@ -55,8 +60,9 @@ SLOTS = (*VEHICLE_SLOTS, RAMP_SLOT)
 def scale(relevance: np.ndarray | float) -> np.ndarray:
     """The fixed signed-log scale: relevance → [-1, 1] (module docstring)."""
     r = np.asarray(relevance, dtype=np.float64)
-    return np.clip(np.sign(r) * np.log1p(np.abs(r) / RELEVANCE_FLOOR) / np.log1p(RELEVANCE_BOUND / RELEVANCE_FLOOR),
-                   -1.0, 1.0)  # fmt: skip
+    return np.clip(
+        np.sign(r) * np.log1p(np.abs(r) / RELEVANCE_FLOOR) / np.log1p(RELEVANCE_BOUND / RELEVANCE_FLOOR), -1.0, 1.0
+    )
 
 
 def colours(values: np.ndarray) -> np.ndarray:
@@ -109,10 +115,16 @@ def relevance_image(relevance: np.ndarray, chosen: int | None = None, cell: int 
 def decode_observation(obs: np.ndarray, ranges: Mapping[str, float] = OBSERVATION_SCALE) -> np.ndarray:
     """``[slot, feature]`` in metres, m/s, m/s²: ``sim_bridge.observation.decode`` without highway-env."""
     rows = np.asarray(obs, dtype=np.float64).reshape(-1, N_FEATURES)
-    out = rows * np.array([1.0, ranges["x_range"], ranges["y_range"], ranges["speed_range"], ranges["vy_range"],
-                           ranges["acc_range"]])  # fmt: skip
-    out[0, 1:] = rows[0, 1:] * (ranges["boundary_range"], ranges["boundary_range"], ranges["ego_speed_range"],
-                                ranges["vy_range"], ranges["acc_range"])  # fmt: skip
+    out = rows * np.array(
+        [1.0, ranges["x_range"], ranges["y_range"], ranges["speed_range"], ranges["vy_range"], ranges["acc_range"]]
+    )
+    out[0, 1:] = rows[0, 1:] * (
+        ranges["boundary_range"],
+        ranges["boundary_range"],
+        ranges["ego_speed_range"],
+        ranges["vy_range"],
+        ranges["acc_range"],
+    )
     return out
 
 
@@ -174,10 +186,16 @@ def scene(
     # The Q-values in a column beside the left boundary, top to bottom in action order: in a top-down view
     # labels stacked in z would overlap.
     labels = [
-        Label(f"q/{name}", 5.0 * (len(q) // 2 - a), left + 6.0, 0.0,
-              f"{'> ' if a == action else ''}{name}  Q {float(q[a]):+.3f}", CHOSEN_RGBA if a == action else TEXT_RGBA)
+        Label(
+            f"q/{name}",
+            5.0 * (len(q) // 2 - a),
+            left + 6.0,
+            0.0,
+            f"{'> ' if a == action else ''}{name}  Q {float(q[a]):+.3f}",
+            CHOSEN_RGBA if a == action else TEXT_RGBA,
+        )
         for a, name in enumerate(action_names[: len(q)])
-    ]  # fmt: skip
+    ]
     maneuver = action_names[action] + (" (explored)" if explored else "")
     labels.append(Label("maneuver", 0.0, 0.0, height + 1.5, maneuver, CHOSEN_RGBA))
     return boxes, labels

@@ -59,13 +59,32 @@ def _nodes(context: Any) -> list[Any]:
     if actors == 0:
         decision["exploration"] = _truthy(value("exploration"))
     learner = {"checkpoint_dir": value("checkpoint_dir"), **({"prior": value("prior")} if value("prior") else {})}
-    specs = plan(actors, value("namespace"), value("scenario"), value("method"), int(value("seed")),
-                 steps_per_actor=int(value("steps")), episodes=int(value("episodes")),
-                 trainer=_truthy(value("trainer")), use_sim_time=_truthy(value("use_sim_time")),
-                 bridge={"mode": value("mode"), "decision_timeout_s": float(value("decision_timeout_s"))},
-                 decision=decision, learner=learner)  # fmt: skip
-    nodes = [Node(package="agrl_ros", executable=s.executable, name=s.executable, namespace=s.namespace,
-                  parameters=[s.params], remappings=list(s.remap.items()), output="screen") for s in specs]  # fmt: skip
+    specs = plan(
+        actors,
+        value("namespace"),
+        value("scenario"),
+        value("method"),
+        int(value("seed")),
+        steps_per_actor=int(value("steps")),
+        episodes=int(value("episodes")),
+        trainer=_truthy(value("trainer")),
+        use_sim_time=_truthy(value("use_sim_time")),
+        bridge={"mode": value("mode"), "decision_timeout_s": float(value("decision_timeout_s"))},
+        decision=decision,
+        learner=learner,
+    )
+    nodes = [
+        Node(
+            package="agrl_ros",
+            executable=s.executable,
+            name=s.executable,
+            namespace=s.namespace,
+            parameters=[s.params],
+            remappings=list(s.remap.items()),
+            output="screen",
+        )
+        for s in specs
+    ]
     # What ends the run: the trainer, if there is one (it exits once every bridge is done, all their
     # transitions are in and its final checkpoint is announced), else the bridges (every one of them).
     trainers = [node for node, s in zip(nodes, specs, strict=True) if s.executable == "trainer_node"]
@@ -83,8 +102,12 @@ def _nodes(context: Any) -> list[Any]:
 
 
 def generate_launch_description() -> LaunchDescription:
-    return LaunchDescription([
-        *(DeclareLaunchArgument(name, default_value=default, description=text)
-          for name, (default, text) in ARGUMENTS.items()),
-        OpaqueFunction(function=_nodes),
-    ])  # fmt: skip
+    return LaunchDescription(
+        [
+            *(
+                DeclareLaunchArgument(name, default_value=default, description=text)
+                for name, (default, text) in ARGUMENTS.items()
+            ),
+            OpaqueFunction(function=_nodes),
+        ]
+    )

@@ -67,10 +67,12 @@ def _layout(dims: Sequence[tuple[str, int]]) -> Any:
     sizes = [size for _, size in dims]
     strides = [int(np.prod(sizes[i:])) for i in range(len(sizes))]
     return MultiArrayLayout(
-        dim=[MultiArrayDimension(label=label, size=size, stride=stride) for (label, size), stride in
-             zip(dims, strides, strict=True)],
+        dim=[
+            MultiArrayDimension(label=label, size=size, stride=stride)
+            for (label, size), stride in zip(dims, strides, strict=True)
+        ],
         data_offset=HEADER_SIZE,
-    )  # fmt: skip
+    )
 
 
 class ArrayCodec:
@@ -125,8 +127,10 @@ class ArrayCodec:
         if tuple(dims) != self.dims:
             raise SpecError(f"unknown layout: dims {dims}, expected {list(self.dims)}")
         if strides != self.strides:  # a foreign writer's stride 0 would index every element as the first
-            raise SpecError(f"unknown layout: strides {list(strides)}, expected {list(self.strides)} "
-                            "(dim[k].stride = product of the sizes of dims k and after)")  # fmt: skip
+            raise SpecError(
+                f"unknown layout: strides {list(strides)}, expected {list(self.strides)} "
+                "(dim[k].stride = product of the sizes of dims k and after)"
+            )
         if data.size != HEADER_SIZE + self.size:
             raise SpecError(f"wrong length: {data.size} values, expected {HEADER_SIZE} header + {self.size}")
         body = data[HEADER_SIZE:]
@@ -150,10 +154,16 @@ def decode_header(msg: Any) -> StepKey:
     if not all(math.isfinite(v) and v == int(v) for v in head):
         raise SpecError(f"header {head} is not four integers ({', '.join(HEADER_FIELDS)})")
     episode, step, sec, nanosec = (int(v) for v in head)
-    if not (0 <= episode < HEADER_LIMIT and 0 <= step < HEADER_LIMIT and 0 <= sec < HEADER_LIMIT
-            and 0 <= nanosec < 1_000_000_000):  # fmt: skip
-        raise SpecError(f"header out of range: episode {episode}, step {step}, stamp sec {sec}, nanosec {nanosec} "
-                        f"(each in [0, 2**53), nanosec below 1e9)")  # fmt: skip
+    if not (
+        0 <= episode < HEADER_LIMIT
+        and 0 <= step < HEADER_LIMIT
+        and 0 <= sec < HEADER_LIMIT
+        and 0 <= nanosec < 1_000_000_000
+    ):
+        raise SpecError(
+            f"header out of range: episode {episode}, step {step}, stamp sec {sec}, nanosec {nanosec} "
+            f"(each in [0, 2**53), nanosec below 1e9)"
+        )
     return StepKey(episode, step, sec, nanosec)
 
 
@@ -171,8 +181,10 @@ def check_finite_in_range(values: np.ndarray, what: str, bound: float | None = 1
         out = np.abs(values) > bound + RANGE_TOLERANCE
         if out.any():
             i = int(np.flatnonzero(out.reshape(-1))[0])
-            raise SpecError(f"{what} out of range [-{bound}, {bound}] ({int(out.sum())} values; first at index {i}: "
-                            f"{values.flat[i]})")  # fmt: skip
+            raise SpecError(
+                f"{what} out of range [-{bound}, {bound}] ({int(out.sum())} values; first at index {i}: "
+                f"{values.flat[i]})"
+            )
 
 
 # --------------------------------------------------------------------------------------------------------
@@ -232,8 +244,9 @@ class StepCodec(ArrayCodec):
     def __init__(self) -> None:
         super().__init__([("field", len(STEP_FIELDS))])
 
-    def encode_step(self, key: StepKey, reward: float, info: dict[str, Any], terminated: bool, truncated: bool,
-                    action: int) -> Any:  # fmt: skip
+    def encode_step(
+        self, key: StepKey, reward: float, info: dict[str, Any], terminated: bool, truncated: bool, action: int
+    ) -> Any:
         values = {"reward": reward, "terminated": terminated, "truncated": truncated, "action": action}
         row = [float(values[f] if f in values else info.get(f, 0.0)) for f in STEP_FIELDS]
         return self.encode(key, row)
@@ -261,8 +274,16 @@ class TransitionCodec(ArrayCodec):
         self.n_features, self.n_actions = n_features, n_actions
         self._row = np.empty(2 * n_features + 4)
 
-    def encode_transition(self, key: StepKey, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray,
-                          terminated: bool, truncated: bool) -> Any:  # fmt: skip
+    def encode_transition(
+        self,
+        key: StepKey,
+        obs: np.ndarray,
+        action: int,
+        reward: float,
+        next_obs: np.ndarray,
+        terminated: bool,
+        truncated: bool,
+    ) -> Any:
         f, row = self.n_features, self._row
         row[:f], row[f], row[f + 1], row[f + 2 : 2 * f + 2] = obs, action, reward, next_obs
         row[2 * f + 2], row[2 * f + 3] = float(terminated), float(truncated)
@@ -318,9 +339,13 @@ def decode_json(msg: Any, required: Sequence[str] = ()) -> dict[str, Any]:
 def spec_payload(scenario: str, feature_names: Sequence[str], action_names: Sequence[str]) -> dict[str, Any]:
     """What the bridge latches on ``spec``: enough for any subscriber to label every array."""
     return {
-        "version": SPEC_VERSION, "scenario": scenario, "feature_names": list(feature_names),
-        "action_names": list(action_names), "header_fields": list(HEADER_FIELDS), "step_fields": list(STEP_FIELDS),
-    }  # fmt: skip
+        "version": SPEC_VERSION,
+        "scenario": scenario,
+        "feature_names": list(feature_names),
+        "action_names": list(action_names),
+        "header_fields": list(HEADER_FIELDS),
+        "step_fields": list(STEP_FIELDS),
+    }
 
 
 def decode_spec(msg: Any) -> dict[str, Any]:
@@ -332,8 +357,9 @@ def decode_spec(msg: Any) -> dict[str, Any]:
     return spec
 
 
-def spec_mismatch(spec: dict[str, Any], scenario: str, feature_names: Sequence[str],
-                  action_names: Sequence[str]) -> str | None:  # fmt: skip
+def spec_mismatch(
+    spec: dict[str, Any], scenario: str, feature_names: Sequence[str], action_names: Sequence[str]
+) -> str | None:
     """None when ``spec`` (the bridge's or a bag's) has this scenario, features and actions; else what differs,
     e.g. ``"scenario 'yielding' vs 'lane-change', 42 vs 36 features"``."""
     diffs = []
@@ -365,6 +391,8 @@ def check_answer(pending: StepKey | None, answer: StepKey) -> str | None:
     if answer == pending:
         return None
     if (answer.episode, answer.step) < (pending.episode, pending.step):
-        return f"stale maneuver for episode {answer.episode} step {answer.step} (waiting for {pending.episode}/" \
-               f"{pending.step})"  # fmt: skip
+        return (
+            f"stale maneuver for episode {answer.episode} step {answer.step} (waiting for {pending.episode}/"
+            f"{pending.step})"
+        )
     return f"mismatched maneuver {tuple(answer)} for pending observation {tuple(pending)}"

@@ -28,9 +28,17 @@ HEADER_SIZE = len(HEADER_FIELDS)
 
 # Per-step result published by the bridge on `step` after applying a maneuver.
 STEP_FIELDS = (
-    "reward", "speed", "comfort_cost", "safety_cost", "merge_cost", "collision", "lane_change", "terminated",
-    "truncated", "action",
-)  # fmt: skip
+    "reward",
+    "speed",
+    "comfort_cost",
+    "safety_cost",
+    "merge_cost",
+    "collision",
+    "lane_change",
+    "terminated",
+    "truncated",
+    "action",
+)
 
 
 def feature_names(scenario: str) -> tuple[str, ...]:
@@ -99,84 +107,164 @@ class Topic:
 
 HDR = "data[0:4] = episode, step, stamp sec, nanosec (layout.data_offset = 4)"
 OBSERVATION = Topic(
-    "observation", "observation", "std_msgs/msg/Float64MultiArray", LOCKSTEP, "sim_bridge_node",
+    "observation",
+    "observation",
+    "std_msgs/msg/Float64MultiArray",
+    LOCKSTEP,
+    "sim_bridge_node",
     f"{HDR}; dim [feature: F] (F = 36, yielding 42), values in [-1, 1], order of `feature_names`",
-)  # fmt: skip
+)
 MANEUVER = Topic(
-    "maneuver", "maneuver", "std_msgs/msg/Int64MultiArray", LOCKSTEP, "decision_node",
+    "maneuver",
+    "maneuver",
+    "std_msgs/msg/Int64MultiArray",
+    LOCKSTEP,
+    "decision_node",
     f"{HDR} copied from the observation it answers; dim [field: 2] = action index, explored (0/1)",
-)  # fmt: skip
+)
 RELEVANCE = Topic(
-    "relevance", "attribution/relevance", "std_msgs/msg/Float64MultiArray", LOCKSTEP, "decision_node",
+    "relevance",
+    "attribution/relevance",
+    "std_msgs/msg/Float64MultiArray",
+    LOCKSTEP,
+    "decision_node",
     f"{HDR}; dims [action: A, feature: F], row-major: LRP-KAN relevance r_a(s) of each feature for Q_a",
-)  # fmt: skip
+)
 SENSITIVITY = Topic(
-    "sensitivity", "attribution/sensitivity", "std_msgs/msg/Float64MultiArray", LOCKSTEP, "decision_node",
+    "sensitivity",
+    "attribution/sensitivity",
+    "std_msgs/msg/Float64MultiArray",
+    LOCKSTEP,
+    "decision_node",
     f"{HDR}; dim [action: A]: D_a, the attribution change under perturbation (eq. 21 or the chosen metric)",
-)  # fmt: skip
+)
 Q_VALUES = Topic(
-    "q_values", "q_values", "std_msgs/msg/Float64MultiArray", LOCKSTEP, "decision_node",
+    "q_values",
+    "q_values",
+    "std_msgs/msg/Float64MultiArray",
+    LOCKSTEP,
+    "decision_node",
     f"{HDR}; dim [action: A]: Q-values of the PAE-KAN",
-)  # fmt: skip
+)
 STEP = Topic(
-    "step", "step", "std_msgs/msg/Float64MultiArray", LOCKSTEP, "sim_bridge_node",
+    "step",
+    "step",
+    "std_msgs/msg/Float64MultiArray",
+    LOCKSTEP,
+    "sim_bridge_node",
     f"{HDR} of the step acted on; dim [field: 10] = " + ", ".join(STEP_FIELDS),
-)  # fmt: skip
+)
 REPLAY_TOPIC = Topic(
-    "replay", "replay", "std_msgs/msg/Float64MultiArray", REPLAY, "sim_bridge_node",
+    "replay",
+    "replay",
+    "std_msgs/msg/Float64MultiArray",
+    REPLAY,
+    "sim_bridge_node",
     f"{HDR} of s; dim [field: 2F+4] = s (F), action, reward, s' (F), terminated, truncated",
-)  # fmt: skip
+)
 EPISODE = Topic(
-    "episode", "episode", "std_msgs/msg/String", LOCKSTEP, "sim_bridge_node",
+    "episode",
+    "episode",
+    "std_msgs/msg/String",
+    LOCKSTEP,
+    "sim_bridge_node",
     'JSON: {"event": "start"|"end"|"done", "episode", "scenario", ...}; "end" adds the paper\'s metrics '
     "(return, success, collision, avg_speed, safety_cost, comfort_cost, merge_cost, steps) and decision "
     "latency and timeouts",
-)  # fmt: skip
+)
 SPEC = Topic(
-    "spec", "spec", "std_msgs/msg/String", LATCHED, "sim_bridge_node",
+    "spec",
+    "spec",
+    "std_msgs/msg/String",
+    LATCHED,
+    "sim_bridge_node",
     'JSON: {"version", "scenario", "feature_names", "action_names", "header_fields", "step_fields"}',
-)  # fmt: skip
+)
 CHECKPOINT = Topic(
-    "checkpoint", "checkpoint", "std_msgs/msg/String", LATCHED, "trainer_node",
+    "checkpoint",
+    "checkpoint",
+    "std_msgs/msg/String",
+    LATCHED,
+    "trainer_node",
     'JSON: {"path", "step", "scenario", "method"}: a checkpoint file written completely (atomic rename)',
-)  # fmt: skip
+)
 POLICY = Topic(
-    "policy", "policy", "std_msgs/msg/String", LATCHED, "decision_node",
+    "policy",
+    "policy",
+    "std_msgs/msg/String",
+    LATCHED,
+    "decision_node",
     'JSON: {"path", "scenario", "method", "n_features", "n_actions", "reloads"}: the checkpoint now in use',
-)  # fmt: skip
+)
 STATUS = Topic(
-    "status", "decision/status", "std_msgs/msg/String", LATCHED, "decision_node",
+    "status",
+    "decision/status",
+    "std_msgs/msg/String",
+    LATCHED,
+    "decision_node",
     'JSON: {"observations", "decisions", "fallbacks", "dropped", "reasons", "last_fallback"}: counts since '
     "start, republished within 0.25 s of a change (fallback = answered with lane keep)",
-)  # fmt: skip
+)
 TRAINER_STATUS = Topic(
-    "trainer_status", "trainer/status", "std_msgs/msg/String", LATCHED, "trainer_node",
+    "trainer_status",
+    "trainer/status",
+    "std_msgs/msg/String",
+    LATCHED,
+    "trainer_node",
     'JSON: {"actors": {replay topic: {"received", "lost", "rejected"}}, "transitions", "updates", "rejected", '
     '"lost", "last_checkpoint_step"}: republished within 0.25 s of a change (lost = gaps in an actor\'s steps)',
-)  # fmt: skip
+)
 CLOCK = Topic(
-    "clock", "clock", "rosgraph_msgs/msg/Clock", LOCKSTEP, "sim_bridge_node",
+    "clock",
+    "clock",
+    "rosgraph_msgs/msg/Clock",
+    LOCKSTEP,
+    "sim_bridge_node",
     "simulation time of the run, monotonic across episodes (each episode starts one decision period after the "
     "last one ended; data[0] of the headers says which episode), after every reset and step; each bridge "
     "publishes its own in its namespace: point a use_sim_time node at it with `-r /clock:=clock` (or the "
     "absolute name)",
-)  # fmt: skip
+)
 IMAGE = Topic(
-    "image", "attribution/image", "sensor_msgs/msg/Image", VIEWER, "decision_node",
+    "image",
+    "attribution/image",
+    "sensor_msgs/msg/Image",
+    VIEWER,
+    "decision_node",
     "rgb8, stamp of the observation: relevance [action, feature] as 12 x 12 px cells, a fixed signed-log "
     "blue-white-red scale (docs/ros.md), grey gaps between vehicle slots, a black strip on the chosen row",
-)  # fmt: skip
+)
 MARKERS = Topic(
-    "markers", "scene/markers", "visualization_msgs/msg/MarkerArray", VIEWER, "decision_node",
+    "markers",
+    "scene/markers",
+    "visualization_msgs/msg/MarkerArray",
+    VIEWER,
+    "decision_node",
     "frame <namespace>/ego: DELETEALL, a CUBE per present vehicle coloured by its summed relevance for the "
     "chosen action (same scale), the road edges, TEXT_VIEW_FACING Q per action and the maneuver",
-)  # fmt: skip
+)
 
 TOPICS: dict[str, Topic] = {
     t.key: t
-    for t in (OBSERVATION, MANEUVER, RELEVANCE, SENSITIVITY, Q_VALUES, STEP, REPLAY_TOPIC, EPISODE, SPEC,
-              CHECKPOINT, POLICY, STATUS, TRAINER_STATUS, CLOCK, IMAGE, MARKERS)
-}  # fmt: skip
+    for t in (
+        OBSERVATION,
+        MANEUVER,
+        RELEVANCE,
+        SENSITIVITY,
+        Q_VALUES,
+        STEP,
+        REPLAY_TOPIC,
+        EPISODE,
+        SPEC,
+        CHECKPOINT,
+        POLICY,
+        STATUS,
+        TRAINER_STATUS,
+        CLOCK,
+        IMAGE,
+        MARKERS,
+    )
+}
 
 
 def topic_names(namespace: str = DEFAULT_NAMESPACE, keys: Sequence[str] | None = None) -> dict[str, str]:

@@ -42,5 +42,13 @@ def make(scenario: str, render_mode: str | None = None, **config: Any) -> gym.En
     return gym.make(scenario_id(scenario), config=config, render_mode=render_mode)
 
 
-__all__ = ["ACTION_NAMES", "FEATURES_PER_VEHICLE", "SAFE_ACTION", "SCENARIOS", "SLOTS", "feature_names", "make",
-           "scenario_id"]
+__all__ = [
+    "ACTION_NAMES",
+    "FEATURES_PER_VEHICLE",
+    "SAFE_ACTION",
+    "SCENARIOS",
+    "SLOTS",
+    "feature_names",
+    "make",
+    "scenario_id",
+]

@@ -73,8 +73,13 @@ class AgrlEnv(AbstractEnv):
     def _build_road(self, layout: Layout) -> None:
         self.layout = layout
         cfg = self.config
-        self.road = make_road(layout.network, self.np_random, cfg["show_trajectories"], cfg["road_engine"],
-                              cfg["neighbour_vehicles_connected_lanes"])
+        self.road = make_road(
+            layout.network,
+            self.np_random,
+            cfg["show_trajectories"],
+            cfg["road_engine"],
+            cfg["neighbour_vehicles_connected_lanes"],
+        )
         if np.isfinite(layout.merge_end):
             # Lane end of the acceleration lane: IDM drivers (and the ego's sensors) see it and stop; it never
             # collides, so the merging ego's failure is "did not merge", not a crash.
@@ -85,9 +90,17 @@ class AgrlEnv(AbstractEnv):
 
     def _make_ego(self, position: np.ndarray, speed: float, heading: float = 0.0) -> EgoVehicle:
         cfg = self.config
-        ego = EgoVehicle(self.road, position, heading, speed, target_speed=cfg["ego_target_speed"],
-                         longitudinal=cfg["ego_longitudinal"], main_lanes=self.layout.lanes_count,
-                         target_speeds=tuple(cfg["ego_target_speeds"]), speed_step=cfg["ego_speed_step"])
+        ego = EgoVehicle(
+            self.road,
+            position,
+            heading,
+            speed,
+            target_speed=cfg["ego_target_speed"],
+            longitudinal=cfg["ego_longitudinal"],
+            main_lanes=self.layout.lanes_count,
+            target_speeds=tuple(cfg["ego_target_speeds"]),
+            speed_step=cfg["ego_speed_step"],
+        )
         ego.color = VehicleGraphics.EGO_COLOR  # highway-env colours by class, and the ego is an IDMVehicle subclass
         self.road.vehicles.append(ego)
         self.vehicle = ego
@@ -95,8 +108,14 @@ class AgrlEnv(AbstractEnv):
 
     def _observe(self) -> Perceived:
         main_columns = self.layout.lanes_count + int(self._ramp_in_main_slots())
-        self.perceived = observe(self.vehicle, self.road.vehicles + self.road.objects, self.layout,
-                                 self.config["observation"], main_columns, self.with_ramp)
+        self.perceived = observe(
+            self.vehicle,
+            self.road.vehicles + self.road.objects,
+            self.layout,
+            self.config["observation"],
+            main_columns,
+            self.with_ramp,
+        )
         return self.perceived
 
     # ---------------------------------------------------------------- per-scenario hooks
@@ -169,8 +188,15 @@ class AgrlEnv(AbstractEnv):
         acc = float(np.mean(abs_acc))
         # A failed task (merging: the acceleration lane ran out) is charged like a crash. The paper defines no
         # failure cost, but without one a merging ego that never merges still earns a positive return.
-        reward, terms = step_reward(cfg["reward"], float(ego.speed), acc, lane_changed,
-                                    perceived.leader_gap(ego), crashed or self._failed, self._merging_speed())
+        reward, terms = step_reward(
+            cfg["reward"],
+            float(ego.speed),
+            acc,
+            lane_changed,
+            perceived.leader_gap(ego),
+            crashed or self._failed,
+            self._merging_speed(),
+        )
         info: dict[str, Any] = {
             "speed": float(ego.speed),
             "acceleration": acc,

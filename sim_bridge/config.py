@@ -43,7 +43,7 @@ REWARD: dict[str, float] = {
 _COMMON: dict[str, Any] = {
     "simulation_frequency": 5,  # [Hz] 5 sub-steps per decision; highway-env's own "fast" variants use 5
     "policy_frequency": 1,  # [Hz] one decision per second (paper §4.1)
-    "road_engine": "fast",   # "stock" highway-env Road, or "fast" sim_bridge.fast_road.FastRoad
+    "road_engine": "fast",  # "stock" highway-env Road, or "fast" sim_bridge.fast_road.FastRoad
     "neighbour_vehicles_connected_lanes": True,  # see across segment joints, or IDM cars rear-end at joints
     "traffic_speed": [20.0, 25.0],  # [m/s] initial and desired speed of other vehicles when lane_speeds is None
     "lane_speeds": None,  # [[lo, hi] m/s per main lane, left to right]: each lane's band of desired speeds

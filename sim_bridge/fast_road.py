@@ -62,11 +62,19 @@ class FastRoadNetwork(RoadNetwork):
         key = (id(self.graph), self.__dict__.get("_fast_version", 0))
         cached = self.__dict__.get("_fast_lanes")
         if cached is None or cached[0] != key:
-            flat = [(_from, _to, _id, lane) for _from, to_dict in self.graph.items()
-                    for _to, lanes in to_dict.items() for _id, lane in enumerate(lanes)]
-            cached = self.__dict__["_fast_lanes"] = (key, [
-                (rank, (_from, _to, _id), lane, _axis_geometry(lane))
-                for rank, (_from, _to, _id, lane) in enumerate(flat)])
+            flat = [
+                (_from, _to, _id, lane)
+                for _from, to_dict in self.graph.items()
+                for _to, lanes in to_dict.items()
+                for _id, lane in enumerate(lanes)
+            ]
+            cached = self.__dict__["_fast_lanes"] = (
+                key,
+                [
+                    (rank, (_from, _to, _id), lane, _axis_geometry(lane))
+                    for rank, (_from, _to, _id, lane) in enumerate(flat)
+                ],
+            )
         return cached[1]
 
     def closest_lane_indices(self, positions: np.ndarray, headings: np.ndarray) -> list[LaneIndex] | None:
@@ -150,8 +158,15 @@ def _lateral_lower_bound(lane: AbstractLane, px: float, py: float) -> float:
     params = _LANE_PARAMS.get(id(lane))
     if params is None or params[0] is not lane:
         amplitude = abs(float(lane.amplitude)) if kind is SineLane else 0.0
-        params = (lane, float(lane.start[0]), float(lane.start[1]), float(lane.direction[0]),
-                  float(lane.direction[1]), float(lane.length), amplitude)
+        params = (
+            lane,
+            float(lane.start[0]),
+            float(lane.start[1]),
+            float(lane.direction[0]),
+            float(lane.direction[1]),
+            float(lane.length),
+            amplitude,
+        )
         if len(_LANE_PARAMS) > 10_000:  # roads come and go with episodes; keep the cache bounded
             _LANE_PARAMS.clear()
         _LANE_PARAMS[id(lane)] = params
@@ -183,10 +198,12 @@ def _splits_act(kind: type) -> bool:
     value = _SPLIT_ACT.get(kind)
     if value is None:
         value = _SPLIT_ACT[kind] = (
-            issubclass(kind, _FastIDM) and kind.act in (FastIDMVehicle.act, FastEgoVehicle.act)
+            issubclass(kind, _FastIDM)
+            and kind.act in (FastIDMVehicle.act, FastEgoVehicle.act)
             and kind.steering_control is _FastIDM.steering_control
             and kind.set_action in (FastIDMVehicle.set_action, FastEgoVehicle.set_action)
-            and kind.longitudinal_act in (FastIDMVehicle.longitudinal_act, FastEgoVehicle.longitudinal_act))
+            and kind.longitudinal_act in (FastIDMVehicle.longitudinal_act, FastEgoVehicle.longitudinal_act)
+        )
     return value
 
 
@@ -359,8 +376,10 @@ class FastRoad(Road):
             position = entities[order].position
             s_v, lat_v = local_coordinates(lane, position)
             if stock_on_lane:  # AbstractLane.on_lane(position, s_v, lat_v, margin=1) on Python floats
-                on = (abs(lat_v) <= lane.width_at(s_v) / 2 + 1
-                      and -lane.VEHICLE_LENGTH <= s_v < lane.length + lane.VEHICLE_LENGTH)
+                on = (
+                    abs(lat_v) <= lane.width_at(s_v) / 2 + 1
+                    and -lane.VEHICLE_LENGTH <= s_v < lane.length + lane.VEHICLE_LENGTH
+                )
             else:
                 on = lane.on_lane(position, s_v, lat_v, margin=1)
             if on:
@@ -420,11 +439,14 @@ class FastRoad(Road):
             else:
                 vehicle._move(dt, beta)
         if moved:
-            lanes = network.closest_lane_indices(np.array([v.position for v in moved], dtype=float).reshape(-1, 2),
-                                                 np.array([v.heading for v in moved], dtype=float))  # fmt: skip
+            lanes = network.closest_lane_indices(
+                np.array([v.position for v in moved], dtype=float).reshape(-1, 2),
+                np.array([v.heading for v in moved], dtype=float),
+            )
             for k, vehicle in enumerate(moved):  # Vehicle.on_state_update with the lane found above
-                vehicle.lane_index = lanes[k] if lanes is not None else network.get_closest_lane_index(
-                    vehicle.position, vehicle.heading)
+                vehicle.lane_index = (
+                    lanes[k] if lanes is not None else network.get_closest_lane_index(vehicle.position, vehicle.heading)
+                )
                 vehicle.lane = network.get_lane(vehicle.lane_index)
                 if self.record_history:
                     vehicle.history.appendleft(vehicle.create_from(vehicle))

@@ -45,8 +45,9 @@ if TYPE_CHECKING:
 def _pick(np_fn: np.ufunc, math_fn: Callable[[float], float], low: float, high: float) -> Callable[[float], float]:
     """``math_fn`` if it gives numpy's bits on samples of [low, high] (and a few special values), else numpy's."""
     rng = np.random.default_rng(12345)
-    samples = np.concatenate([rng.uniform(low, high, 4000), rng.uniform(low, high, 1000) * 1e-3,
-                              [0.0, -0.0, low, high, 1e-300, -1e-300]])
+    samples = np.concatenate(
+        [rng.uniform(low, high, 4000), rng.uniform(low, high, 1000) * 1e-3, [0.0, -0.0, low, high, 1e-300, -1e-300]]
+    )
     if all(math_fn(x) == float(np_fn(x)) for x in samples.tolist()):
         return math_fn
     return lambda x: float(np_fn(x))
@@ -281,8 +282,9 @@ def batch_steering(vehicles: list[_FastIDM]) -> list[float]:
         heading_rate_command = v.KP_HEADING * (((heading_ref - v.heading + np.pi) % _TWO_PI) - np.pi)
         second.append(min(max(v.LENGTH / 2 / utils.not_zero(v.speed) * heading_rate_command, -1), 1))
     steering = np.arctan(2 * np.tan(np.arcsin(np.array(second, dtype=float)))).tolist()
-    return [float(min(max(a, -v.MAX_STEERING_ANGLE), v.MAX_STEERING_ANGLE)) for v, a in zip(vehicles, steering,
-                                                                                            strict=True)]
+    return [
+        float(min(max(a, -v.MAX_STEERING_ANGLE), v.MAX_STEERING_ANGLE)) for v, a in zip(vehicles, steering, strict=True)
+    ]
 
 
 def batch_slip(steering: list[float]) -> list[float]:
@@ -353,5 +355,6 @@ class FastEgoVehicle(_FastIDM, EgoVehicle):
 
     def set_action(self, steering: float, acceleration: float) -> None:
         max_steering = self.MAX_STEERING_ANGLE
-        Vehicle.act(self, {"steering": float(min(max(steering, -max_steering), max_steering)),
-                           "acceleration": acceleration})  # fmt: skip
+        Vehicle.act(
+            self, {"steering": float(min(max(steering, -max_steering), max_steering)), "acceleration": acceleration}
+        )

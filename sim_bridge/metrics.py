@@ -11,8 +11,18 @@ class EpisodeMetrics:
     Costs are summed over the episode (like the return); ``avg_speed`` is the mean over steps.
     """
 
-    KEYS = ("return", "success", "collision", "avg_speed", "safety_cost", "comfort_cost", "merge_cost", "steps",
-            "lane_changes", "sim_time")
+    KEYS = (
+        "return",
+        "success",
+        "collision",
+        "avg_speed",
+        "safety_cost",
+        "comfort_cost",
+        "merge_cost",
+        "steps",
+        "lane_changes",
+        "sim_time",
+    )
 
     def __init__(self) -> None:
         self.reset()

@@ -81,8 +81,14 @@ def observe(
     else:
         right = layout.right_edge(ego.position[0], column) - y
     vel = ego.velocity
-    out[0] = (1.0, (y + WIDTH / 2) / cfg["boundary_range"], right / cfg["boundary_range"],
-              vel[0] / cfg["ego_speed_range"], vel[1] / cfg["vy_range"], ego.action["acceleration"] / cfg["acc_range"])
+    out[0] = (
+        1.0,
+        (y + WIDTH / 2) / cfg["boundary_range"],
+        right / cfg["boundary_range"],
+        vel[0] / cfg["ego_speed_range"],
+        vel[1] / cfg["vy_range"],
+        ego.action["acceleration"] / cfg["acc_range"],
+    )
     slots["ego"] = ego
 
     scale = np.array([cfg["x_range"], cfg["y_range"], cfg["speed_range"], cfg["vy_range"], cfg["acc_range"]])
@@ -101,9 +107,13 @@ def observe(
             slots[name] = None  # absent: presence 0 and zeros
 
     ahead, behind = dx > 0, dx <= 0
-    for row, name, offset, front in ((1, "leader", 0, True), (2, "left_leader", -1, True),
-                                     (3, "left_follower", -1, False), (4, "right_leader", 1, True),
-                                     (5, "right_follower", 1, False)):
+    for row, name, offset, front in (
+        (1, "leader", 0, True),
+        (2, "left_leader", -1, True),
+        (3, "left_follower", -1, False),
+        (4, "right_leader", 1, True),
+        (5, "right_follower", 1, False),
+    ):
         lane = column + offset
         valid = 0 <= lane < main_columns
         mask = in_range & (columns == lane) & (ahead if front else behind) & valid
@@ -127,6 +137,11 @@ def decode(obs: np.ndarray, cfg: dict[str, Any]) -> np.ndarray:
     rows = np.asarray(obs, dtype=np.float64).reshape(-1, len(FEATURES))
     scale = np.array([1.0, cfg["x_range"], cfg["y_range"], cfg["speed_range"], cfg["vy_range"], cfg["acc_range"]])
     out = rows * scale
-    out[0, 1:] = rows[0, 1:] * (cfg["boundary_range"], cfg["boundary_range"], cfg["ego_speed_range"],
-                                cfg["vy_range"], cfg["acc_range"])
+    out[0, 1:] = rows[0, 1:] * (
+        cfg["boundary_range"],
+        cfg["boundary_range"],
+        cfg["ego_speed_range"],
+        cfg["vy_range"],
+        cfg["acc_range"],
+    )
     return out

@@ -80,8 +80,9 @@ class Expert:
         ):
             return False
         closing = o[ROW[follower], 3]
-        return not (self._present(o, follower) and -o[ROW[follower], 1] - LENGTH < self._gap(v + closing, closing,
-                                                                                            headway))
+        return not (
+            self._present(o, follower) and -o[ROW[follower], 1] - LENGTH < self._gap(v + closing, closing, headway)
+        )
 
     def _gap(self, v_behind: float, closing: float, headway: float | None = None) -> float:
         """Gap the rear car needs: a standstill margin, a time gap, and room to shed the closing speed gently."""

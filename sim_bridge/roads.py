@@ -52,8 +52,14 @@ class Layout:
 
 def highway(lanes: int, length: float = 10_000.0) -> Layout:
     net = RoadNetwork.straight_road_network(lanes, length=length, speed_limit=SPEED_LIMIT)
-    return Layout(network=net, lanes_count=lanes, x_start=0.0, x_end=length,
-                  columns={("0", "1", i): i for i in range(lanes)}, segments=[(0.0, ("0", "1"))])
+    return Layout(
+        network=net,
+        lanes_count=lanes,
+        x_start=0.0,
+        x_end=length,
+        columns={("0", "1", i): i for i in range(lanes)},
+        segments=[(0.0, ("0", "1"))],
+    )
 
 
 TAIL = 1500.0  # [m] of road past the success line: episodes run for a fixed time, at up to 40 m/s
@@ -74,8 +80,15 @@ def merge(lanes: int, before: float, ramp: float, merge_length: float, after: fl
             net.add_lane(a, b, lane)
     y_merge = lanes * WIDTH
     ramp_lane: AbstractLane = SineLane(
-        [x1 - ramp, y_merge + RAMP_AMPLITUDE], [x1, y_merge + RAMP_AMPLITUDE], RAMP_AMPLITUDE,
-        2 * np.pi / (2 * ramp), np.pi / 2, line_types=(C, C), forbidden=True, speed_limit=SPEED_LIMIT)
+        [x1 - ramp, y_merge + RAMP_AMPLITUDE],
+        [x1, y_merge + RAMP_AMPLITUDE],
+        RAMP_AMPLITUDE,
+        2 * np.pi / (2 * ramp),
+        np.pi / 2,
+        line_types=(C, C),
+        forbidden=True,
+        speed_limit=SPEED_LIMIT,
+    )
     accel = StraightLane([x1, y_merge], [x2, y_merge], line_types=(N, C), forbidden=True, speed_limit=SPEED_LIMIT)
     net.add_lane("k", "b", ramp_lane)
     net.add_lane("b", "c", accel)
@@ -83,8 +96,15 @@ def merge(lanes: int, before: float, ramp: float, merge_length: float, after: fl
     columns[("k", "b", 0)] = lanes
     columns[("b", "c", lanes)] = lanes
     return Layout(
-        network=net, lanes_count=lanes, x_start=0.0, x_end=x3, columns=columns,
-        ramp_lanes=frozenset({("k", "b", 0), ("b", "c", lanes)}), blind_roads=frozenset({("k", "b")}),
-        segments=[(0.0, ("a", "b")), (x1, ("b", "c")), (x2, ("c", "d"))], merge_start=x1, merge_end=x2,
+        network=net,
+        lanes_count=lanes,
+        x_start=0.0,
+        x_end=x3,
+        columns=columns,
+        ramp_lanes=frozenset({("k", "b", 0), ("b", "c", lanes)}),
+        blind_roads=frozenset({("k", "b")}),
+        segments=[(0.0, ("a", "b")), (x1, ("b", "c")), (x2, ("c", "d"))],
+        merge_start=x1,
+        merge_end=x2,
         success_x=x2 + after,
     )

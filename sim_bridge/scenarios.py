@@ -29,8 +29,15 @@ class LaneChangeEnv(AgrlEnv):
 class _MergeAreaEnv(AgrlEnv):
     def _build(self) -> None:
         cfg = self.config
-        self._build_road(merge(int(cfg["lanes_count"]), float(cfg["before_length"]), float(cfg["ramp_length"]),
-                               float(cfg["merge_length"]), float(cfg["after_length"])))
+        self._build_road(
+            merge(
+                int(cfg["lanes_count"]),
+                float(cfg["before_length"]),
+                float(cfg["ramp_length"]),
+                float(cfg["merge_length"]),
+                float(cfg["after_length"]),
+            )
+        )
 
     def _goal_reached(self) -> bool:
         return bool(self.vehicle.position[0] >= self.layout.success_x and self._merged())
@@ -52,9 +59,15 @@ class YieldingEnv(_MergeAreaEnv):
         ramp_lane = self.road.network.get_lane(RAMP)
         s = float(self.np_random.uniform(0.0, 10.0))
         v_ramp = float(self.np_random.uniform(*cfg["ramp_speed"]))
-        ramp = RampVehicle(self.road, ramp_lane.position(s, 0.0), ramp_lane.heading_at(s), v_ramp,
-                           target_speed=float(cfg["ramp_target_speed"]), blind_roads=layout.blind_roads,
-                           visible_lanes=layout.ramp_lanes)
+        ramp = RampVehicle(
+            self.road,
+            ramp_lane.position(s, 0.0),
+            ramp_lane.heading_at(s),
+            v_ramp,
+            target_speed=float(cfg["ramp_target_speed"]),
+            blind_roads=layout.blind_roads,
+            visible_lanes=layout.ramp_lanes,
+        )
         ramp.LANE_CHANGE_MAX_BRAKING_IMPOSED = float(cfg["ramp_max_braking_imposed"])
         self.ramp_vehicle = ramp
         # Start the ego (rightmost lane) where it meets the ramp vehicle soon after the acceleration lane begins.

@@ -50,8 +50,9 @@ class Traffic:
         lo, hi = self.bands[lane]
         target = float(self.rng.uniform(lo, hi))
         # Main lanes are straight along +x at y = lane * WIDTH (roads.py), so this is on the lane centre.
-        v = self.vehicle_class(self.road, np.array([x, lane * WIDTH]), speed=target if speed is None else speed,
-                              target_speed=target)
+        v = self.vehicle_class(
+            self.road, np.array([x, lane * WIDTH]), speed=target if speed is None else speed, target_speed=target
+        )
         v.check_collisions = self.collisions
         if self.politeness:
             v.POLITENESS = self.politeness
@@ -73,8 +74,11 @@ class Traffic:
         """Drop vehicles out of the window, then refill each lane at its front and back ends."""
         ego_x = ego.position[0]
         margin = 10.0
-        gone = [v for v in self.vehicles
-                if not (ego_x - self.behind - margin <= v.position[0] <= ego_x + self.ahead + margin)]
+        gone = [
+            v
+            for v in self.vehicles
+            if not (ego_x - self.behind - margin <= v.position[0] <= ego_x + self.ahead + margin)
+        ]
         for v in gone:
             self.vehicles.remove(v)
             self.road.vehicles.remove(v)

@@ -80,7 +80,7 @@ class InlineFirstVectorEnv(gym.vector.VectorEnv):
     (so autoreset is gymnasium's own) behind ``EnvProcess``'s polling pipe, the training loop's one hand-over
     mechanism, rather than gymnasium's ``AsyncVectorEnv`` (blocking; no measurable difference in
     ``agrl bench sim``'s 2-vs-1 figure, where the lock step's wait dominates). Observations, rewards,
-    flags and infos are those of ``SyncVectorEnv`` on the same envs (``tests/test_fast_road.py``).
+    flags and infos are those of ``SyncVectorEnv`` on the same envs (``tests/sim/test_fast_road.py``).
     """
 
     def __init__(self, env_fns: list, autoreset_mode: AutoresetMode = AutoresetMode.NEXT_STEP) -> None:
@@ -162,8 +162,9 @@ def _merge_infos(a: dict, na: int, b: dict, nb: int) -> dict:
                 return np.full(n, None, dtype=object) if dtype.kind == "O" else np.zeros(n, dtype=dtype)
 
             out[key] = np.concatenate([va if va is not None else empty(na), vb if vb is not None else empty(nb)])
-        out[f"_{key}"] = np.concatenate([a.get(f"_{key}", np.zeros(na, dtype=bool)),
-                                         b.get(f"_{key}", np.zeros(nb, dtype=bool))])  # fmt: skip
+        out[f"_{key}"] = np.concatenate(
+            [a.get(f"_{key}", np.zeros(na, dtype=bool)), b.get(f"_{key}", np.zeros(nb, dtype=bool))]
+        )
     return out
 
 
@@ -183,8 +184,9 @@ class EnvProcess:
 
         ctx = mp.get_context("fork")
         self._pipe, child = ctx.Pipe()
-        self._process = ctx.Process(target=_env_process_main, args=(child, self._pipe, factory), daemon=True,
-                                    name="env-process")  # fmt: skip
+        self._process = ctx.Process(
+            target=_env_process_main, args=(child, self._pipe, factory), daemon=True, name="env-process"
+        )
         self._process.start()
         child.close()
         self._pending = True  # the child's first message: the env's names, or why it could not be built
@@ -305,7 +307,7 @@ class EpisodeEnvs:
     """A scenario env in-process and (``apart=True``) a copy in a child process; each episode runs on one.
 
     For a loop that starts every episode with ``reset(seed=...)``: that reset fixes the whole episode (the
-    scenarios rebuild road, traffic and RNG from the seed; ``tests/test_speed_training.py`` checks it), so
+    scenarios rebuild road, traffic and RNG from the seed; ``tests/sim/test_training_overlap.py`` checks it), so
     which copy runs an episode changes nothing but the wall clock. The child lets the caller compute while
     the env steps (``step_async`` / ``step_wait``); the in-process env has no hand-over, which is what wins on
     a machine whose cores are all busy (each hand-over then waits for the scheduler). ``pick`` chooses per
@@ -317,8 +319,9 @@ class EpisodeEnvs:
     WINDOW = 5  # recent episodes per copy that the choice looks at
     MAX_BACKOFF = 8  # a probe that loses doubles the interval to the next, up to this many times probe_every
 
-    def __init__(self, scenario: str, config: dict[str, Any], local: bool = True, apart: bool = True,
-                 probe_every: int = 10) -> None:  # fmt: skip
+    def __init__(
+        self, scenario: str, config: dict[str, Any], local: bool = True, apart: bool = True, probe_every: int = 10
+    ) -> None:
         if not (local or apart):
             raise ValueError("EpisodeEnvs needs at least one of the two copies")
         self.local = make_env(scenario, **config) if local else None
@@ -333,7 +336,7 @@ class EpisodeEnvs:
         self.unwrapped = names.unwrapped  # feature_names, action_names
 
     def _rate(self, apart: bool) -> float:
-        recent = self._times[apart][-self.WINDOW:]
+        recent = self._times[apart][-self.WINDOW :]
         return sum(t for t, _ in recent) / max(1, sum(n for _, n in recent))
 
     def pick(self, overlap: bool = True) -> tuple[Any, bool]:

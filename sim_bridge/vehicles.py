@@ -13,7 +13,8 @@ from msg_spec.topics import ACTION_NAMES
 
 # Action indices by name from the topic contract (msg_spec), so the two cannot drift apart.
 LANE_LEFT, LANE_KEEP, LANE_RIGHT, ACCELERATE, DECELERATE = (
-    ACTION_NAMES.index(name) for name in ("lane_left", "lane_keep", "lane_right", "accelerate", "decelerate"))
+    ACTION_NAMES.index(name) for name in ("lane_left", "lane_keep", "lane_right", "accelerate", "decelerate")
+)
 
 
 class EgoVehicle(IDMVehicle):
@@ -80,8 +81,9 @@ class EgoVehicle(IDMVehicle):
         if self.crashed:
             return
         self.follow_road()
-        steering = float(np.clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
-                                 self.MAX_STEERING_ANGLE))
+        steering = float(
+            np.clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+        )
         if self.longitudinal == "idm":
             acc = self.acceleration(ego_vehicle=self, front_vehicle=self._leader(self.lane_index))
             if self.lane_index != self.target_lane_index:  # changing lane: respect both lanes' leaders
@@ -156,8 +158,11 @@ class RampVehicle(IDMVehicle):
         _from, _to, _id = self.lane_index
         target = (_from, _to, _id - 1)
         lanes = self.road.network.graph[_from][_to]
-        if 0 <= target[2] < len(lanes) and lanes[target[2]].is_reachable_from(self.position) \
-                and self.gap_acceptable(target):
+        if (
+            0 <= target[2] < len(lanes)
+            and lanes[target[2]].is_reachable_from(self.position)
+            and self.gap_acceptable(target)
+        ):
             self.target_lane_index = target
 
     def step(self, dt: float) -> None:
@@ -174,8 +179,9 @@ class RampVehicle(IDMVehicle):
             return
         self.follow_road()
         self.merge_policy()
-        steering = float(np.clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE,
-                                 self.MAX_STEERING_ANGLE))
+        steering = float(
+            np.clip(self.steering_control(self.target_lane_index), -self.MAX_STEERING_ANGLE, self.MAX_STEERING_ANGLE)
+        )
         acc = self.acceleration(ego_vehicle=self, front_vehicle=self.visible_leader())
         if self.target_lane_index != self.lane_index:  # merging: mind the new leader too
             leader, _ = self.road.neighbour_vehicles(self, self.target_lane_index)

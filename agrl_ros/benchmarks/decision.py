@@ -98,14 +98,17 @@ def main(args: argparse.Namespace) -> int:
         for a in actions:
             ig.attribute(state_t, target=a, n_steps=32)
 
-    results = time_rounds({
-        "decision": lambda: policy.decide(state, epsilon=1.0),
-        "decision_numpy": lambda: reference.decide(state, epsilon=1.0),
-        "greedy_q": greedy(policy),
-        "greedy_q_numpy": greedy(reference),
-        "attribution": lrp_all_actions(policy),
-        "attribution_numpy": lrp_all_actions(reference),
-    }, args.repeats)  # fmt: skip
+    results = time_rounds(
+        {
+            "decision": lambda: policy.decide(state, epsilon=1.0),
+            "decision_numpy": lambda: reference.decide(state, epsilon=1.0),
+            "greedy_q": greedy(policy),
+            "greedy_q_numpy": greedy(reference),
+            "attribution": lrp_all_actions(policy),
+            "attribution_numpy": lrp_all_actions(reference),
+        },
+        args.repeats,
+    )
     results |= {
         "attribution_torch": time_call(lrp_torch, args.repeats),
         "baseline_attribution": time_call(input_x_gradient, args.baseline_repeats, warmup=50),
@@ -138,13 +141,21 @@ def main(args: argparse.Namespace) -> int:
         print(f"  {labels[key]:<62} p50 {np.median(samples):9.1f} us   p99 {np.percentile(samples, 99):9.1f} us")
     speedup = np.median(results["baseline_attribution"]) / np.median(results["attribution"])
     print(f"  LRP-KAN vs InputXGradient: {speedup:.1f}x faster (medians, same run)")
-    print(f"  {engine} vs NumPy path: decision {ratio('decision')}x, greedy Q {ratio('greedy_q')}x, "
-          f"LRP-KAN {ratio('attribution')}x faster (medians, same run)")  # fmt: skip
-    print(f"  batch mode, relevance for {args.batch} states: {engine} {batch_rate['batch']:,.0f} states/s, NumPy "
-          f"path {batch_rate['batch_numpy']:,.0f} states/s ({batch_rate['batch'] / batch_rate['batch_numpy']:.1f}x)")
+    print(
+        f"  {engine} vs NumPy path: decision {ratio('decision')}x, greedy Q {ratio('greedy_q')}x, "
+        f"LRP-KAN {ratio('attribution')}x faster (medians, same run)"
+    )
+    print(
+        f"  batch mode, relevance for {args.batch} states: {engine} {batch_rate['batch']:,.0f} states/s, NumPy "
+        f"path {batch_rate['batch_numpy']:,.0f} states/s ({batch_rate['batch'] / batch_rate['batch_numpy']:.1f}x)"
+    )
     if args.json:
-        summary = {"params": count_parameters(model), "threads": 1, "engine": engine,
-                   "lrp_vs_baseline": round(float(speedup), 2)}  # fmt: skip
+        summary = {
+            "params": count_parameters(model),
+            "threads": 1,
+            "engine": engine,
+            "lrp_vs_baseline": round(float(speedup), 2),
+        }
         for key, samples in results.items():
             summary[f"{key}_p50_us"] = round(float(np.median(samples)), 1)
             summary[f"{key}_p99_us"] = round(float(np.percentile(samples, 99)), 1)

@@ -50,8 +50,10 @@ def burst_ingest(n: int, method: str) -> dict[str, Any]:
         spec.publish(encode_json(spec_payload("lane-change", features, ("lane_left", "lane_keep", "lane_right"))))
         client.spin_until(lambda: False, 1.0)
         obs = rng.uniform(-1, 1, (n + 1, len(features)))
-        messages = [codec.encode_transition(StepKey(0, i, i, 0), obs[i], int(i % 3), 0.5, obs[i + 1], False, False)
-                    for i in range(n)]  # fmt: skip
+        messages = [
+            codec.encode_transition(StepKey(0, i, i, 0), obs[i], int(i % 3), 0.5, obs[i + 1], False, False)
+            for i in range(n)
+        ]
         sent = time.perf_counter()
         waited = sum(publish_waiting(client.node, replay, msg, "the trainer is behind") for msg in messages)
         publish_s = time.perf_counter() - sent
@@ -68,9 +70,15 @@ def burst_ingest(n: int, method: str) -> dict[str, Any]:
                 last, quiet_since, done_at = c["received"] + c.get("lost", 0), time.perf_counter(), time.perf_counter()
         c = counts()
     taken = done_at - sent
-    return {"burst": n, "publish_s": publish_s, "backpressure_s": waited, "received": c["received"],
-            "lost_counted": c.get("lost", 0), "missing": n - c["received"],
-            "ingest_per_s": c["received"] / taken if taken > 0 else 0.0}  # fmt: skip
+    return {
+        "burst": n,
+        "publish_s": publish_s,
+        "backpressure_s": waited,
+        "received": c["received"],
+        "lost_counted": c.get("lost", 0),
+        "missing": n - c["received"],
+        "ingest_per_s": c["received"] / taken if taken > 0 else 0.0,
+    }
 
 
 def main(args: argparse.Namespace) -> int:
@@ -79,23 +87,34 @@ def main(args: argparse.Namespace) -> int:
     runs = []
     for n in args.actors:
         print(f"fleet of {n}: {n} x {args.steps_per_actor} decisions ...", file=sys.stderr, flush=True)
-        result = run_fleet(n, "lane-change", args.method, n * args.steps_per_actor, out=f"/tmp/agrl-bench-fleet-{n}",
-                           checkpoint_every=max(100, args.steps_per_actor), progress=False)  # fmt: skip
+        result = run_fleet(
+            n,
+            "lane-change",
+            args.method,
+            n * args.steps_per_actor,
+            out=f"/tmp/agrl-bench-fleet-{n}",
+            checkpoint_every=max(100, args.steps_per_actor),
+            progress=False,
+        )
         result["problems"] = problems(result)
         runs.append(result)
-        print(f"  N = {n}: {result['fleet_decisions_per_s']:.1f} decisions/s over the fleet "
-              f"({result['fleet_decisions_per_s'] / n:.1f} per actor), trainer ingest "
-              f"{result['trainer_ingest_per_s']:.1f} transitions/s, {result['received']} of {result['published']} "
-              f"transitions received ({result['lost']} lost), {result['fallbacks']} fallbacks, "
-              f"{result['updates']} updates")  # fmt: skip
+        print(
+            f"  N = {n}: {result['fleet_decisions_per_s']:.1f} decisions/s over the fleet "
+            f"({result['fleet_decisions_per_s'] / n:.1f} per actor), trainer ingest "
+            f"{result['trainer_ingest_per_s']:.1f} transitions/s, {result['received']} of {result['published']} "
+            f"transitions received ({result['lost']} lost), {result['fallbacks']} fallbacks, "
+            f"{result['updates']} updates"
+        )
     out: dict[str, Any] = {"runs": runs}
     if args.burst:
         burst = burst_ingest(args.burst, args.method)
         out["burst"] = burst
-        print(f"learner limit: a burst of {burst['burst']} transitions (published in {burst['publish_s']:.2f} s, "
-              f"{burst['backpressure_s']:.2f} s of it waiting for the trainer) was "
-              f"taken at {burst['ingest_per_s']:.0f} transitions/s; {burst['received']} received, "
-              f"{burst['lost_counted']} counted lost by the trainer, {burst['missing']} missing")  # fmt: skip
+        print(
+            f"learner limit: a burst of {burst['burst']} transitions (published in {burst['publish_s']:.2f} s, "
+            f"{burst['backpressure_s']:.2f} s of it waiting for the trainer) was "
+            f"taken at {burst['ingest_per_s']:.0f} transitions/s; {burst['received']} received, "
+            f"{burst['lost_counted']} counted lost by the trainer, {burst['missing']} missing"
+        )
     out["zero_lost"] = all(r["lost"] == 0 for r in runs)
     if args.json:
         print(json.dumps(out))

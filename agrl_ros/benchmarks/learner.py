@@ -15,8 +15,13 @@ import time
 import numpy as np
 import torch
 
-BACKBONES = {"dqn": "MLP [256, 256]", "ddqn": "MLP [256, 256], double", "dueling": "MLP [256, 256], dueling",
-             "kan-idrl": "KAN [36-6-(1+A)]", "agrl-uniform-pa": "PAE-KAN (gate)"}  # fmt: skip
+BACKBONES = {
+    "dqn": "MLP [256, 256]",
+    "ddqn": "MLP [256, 256], double",
+    "dueling": "MLP [256, 256], dueling",
+    "kan-idrl": "KAN [36-6-(1+A)]",
+    "agrl-uniform-pa": "PAE-KAN (gate)",
+}
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -55,8 +60,17 @@ def decisions_per_second(method: str, scenario: str, steps: int, learn: bool, pr
 
     env = make_env(scenario, {"road_engine": "fast"})
     names = env.unwrapped.feature_names, env.unwrapped.action_names
-    agent = build_agent(method, *names, scenario, 0, prior=prior if method.startswith("agrl") else None,
-                        buffer_size=10_000, eps_decay=0.0, eps_start=0.3, eps_end=0.3)  # fmt: skip
+    agent = build_agent(
+        method,
+        *names,
+        scenario,
+        0,
+        prior=prior if method.startswith("agrl") else None,
+        buffer_size=10_000,
+        eps_decay=0.0,
+        eps_start=0.3,
+        eps_end=0.3,
+    )
     _fill(agent, 300, np.random.default_rng(0))
     obs, _ = env.reset(seed=0)
     agent_s, start = 0.0, time.perf_counter()
@@ -94,8 +108,10 @@ def main(args: argparse.Namespace) -> int:
             loop, agent_only = decisions_per_second(method, args.scenario, args.steps, learn, prior)
             key = f"{method}{'+learn' if learn else ''}"
             result["decisions_per_s"][key] = {"loop": round(loop, 2), "agent_only": round(agent_only, 1)}
-            print(f"decide  {key:<22} ε=0.3 {loop:8.1f} decisions/s with the {args.scenario} simulator, "
-                  f"{agent_only:8.1f}/s agent alone")
+            print(
+                f"decide  {key:<22} ε=0.3 {loop:8.1f} decisions/s with the {args.scenario} simulator, "
+                f"{agent_only:8.1f}/s agent alone"
+            )
     if args.json:
         print(json.dumps(result))
     return 0

@@ -99,8 +99,9 @@ def closed_loops(policy: Any, env_config: dict[str, Any], episodes: int) -> dict
     from agrl_ros.nodes.sim_bridge_node import SimBridgeNode
     from msg_spec import DEFAULT_NAMESPACE
 
-    bridge = SimBridgeNode(namespace=DEFAULT_NAMESPACE,
-                           parameter_overrides=[Parameter("scenario_config", value=json.dumps(env_config))])
+    bridge = SimBridgeNode(
+        namespace=DEFAULT_NAMESPACE, parameter_overrides=[Parameter("scenario_config", value=json.dumps(env_config))]
+    )
     executor = SingleThreadedExecutor()
     executor.add_node(bridge)
     env = bridge.env
@@ -144,10 +145,15 @@ def closed_loops(policy: Any, env_config: dict[str, Any], episodes: int) -> dict
         bridge.destroy_node()
         executor.shutdown()
     ros_rate, inproc_rate = (totals[k][0] / totals[k][1] for k in ("ros", "inprocess"))
-    return {"ros_decisions_per_s": ros_rate, "inprocess_decisions_per_s": inproc_rate,
-            "ros_vs_inprocess": ros_rate / inproc_rate, "ros_vs_inprocess_pairs": pairs,
-            "ros_vs_inprocess_pair_median": float(np.median(pairs)), "closed_loop_steps": totals["ros"][0],
-            "rejected_maneuvers": rejected[0]}  # fmt: skip
+    return {
+        "ros_decisions_per_s": ros_rate,
+        "inprocess_decisions_per_s": inproc_rate,
+        "ros_vs_inprocess": ros_rate / inproc_rate,
+        "ros_vs_inprocess_pairs": pairs,
+        "ros_vs_inprocess_pair_median": float(np.median(pairs)),
+        "closed_loop_steps": totals["ros"][0],
+        "rejected_maneuvers": rejected[0],
+    }
 
 
 def main(args: argparse.Namespace) -> int:
@@ -181,22 +187,32 @@ def main(args: argparse.Namespace) -> int:
             whole_blocks.append(whole)
             warm_blocks.append(inprocess_decisions(policy, chunk, 0.0)[0])
         procs.stop("echo_node")
-        print(f"closed loop: {args.episodes} ROS and {args.episodes} in-process episodes in turn ...", file=sys.stderr,
-              flush=True)  # fmt: skip
+        print(
+            f"closed loop: {args.episodes} ROS and {args.episodes} in-process episodes in turn ...",
+            file=sys.stderr,
+            flush=True,
+        )
         loops = closed_loops(policy, env_config, args.episodes)
         client.spin_until(lambda: bool(statuses), 2.0)
         status = decode_json(statuses[-1]) if statuses else {}
     echo, decision = np.concatenate(echo_blocks), np.concatenate(decision_blocks)
     paced, whole, warm = (np.concatenate(b) for b in (paced_blocks, whole_blocks, warm_blocks))
     result = {
-        "echo_p50_ms": _pct(echo, 50), "echo_p99_ms": _pct(echo, 99),
-        "roundtrip_p50_ms": _pct(decision, 50), "roundtrip_p99_ms": _pct(decision, 99),
-        "decision_inprocess_p50_ms": _pct(paced, 50), "decision_inprocess_p99_ms": _pct(paced, 99),
-        "decision_inprocess_back_to_back_p50_ms": _pct(warm, 50), "decision_inprocess_whole_p50_ms": _pct(whole, 50),
-        **loops, "probes": args.probes, "domain_id": int(ros_env["ROS_DOMAIN_ID"]),
-        "fallbacks": int(status.get("fallbacks", 0)), "dropped_observations": int(status.get("dropped", 0)),
+        "echo_p50_ms": _pct(echo, 50),
+        "echo_p99_ms": _pct(echo, 99),
+        "roundtrip_p50_ms": _pct(decision, 50),
+        "roundtrip_p99_ms": _pct(decision, 99),
+        "decision_inprocess_p50_ms": _pct(paced, 50),
+        "decision_inprocess_p99_ms": _pct(paced, 99),
+        "decision_inprocess_back_to_back_p50_ms": _pct(warm, 50),
+        "decision_inprocess_whole_p50_ms": _pct(whole, 50),
+        **loops,
+        "probes": args.probes,
+        "domain_id": int(ros_env["ROS_DOMAIN_ID"]),
+        "fallbacks": int(status.get("fallbacks", 0)),
+        "dropped_observations": int(status.get("dropped", 0)),
         "decision_node_status": bool(status),
-    }  # fmt: skip
+    }
     overhead = result["roundtrip_p50_ms"] - result["decision_inprocess_p50_ms"]
     result["ros_overhead_p50_ms"] = overhead
     result["overhead_vs_echo"] = overhead / result["echo_p50_ms"] if result["echo_p50_ms"] else 0.0
@@ -207,25 +223,40 @@ def main(args: argparse.Namespace) -> int:
     }
     result["targets_met"] = all(targets.values())
     print(f"bare rclpy echo round trip      p50 {result['echo_p50_ms']:.3f} ms   p99 {result['echo_p99_ms']:.3f} ms")
-    print(f"decision round trip over ROS    p50 {result['roundtrip_p50_ms']:.3f} ms   p99 "
-          f"{result['roundtrip_p99_ms']:.3f} ms")  # fmt: skip
-    print(f"in-process decision, paced      p50 {result['decision_inprocess_p50_ms']:.3f} ms   p99 "
-          f"{result['decision_inprocess_p99_ms']:.3f} ms   to the action (back to back p50 "
-          f"{result['decision_inprocess_back_to_back_p50_ms']:.3f} ms; with the attributions, paced p50 "
-          f"{result['decision_inprocess_whole_p50_ms']:.3f} ms)")  # fmt: skip
+    print(
+        f"decision round trip over ROS    p50 {result['roundtrip_p50_ms']:.3f} ms   p99 "
+        f"{result['roundtrip_p99_ms']:.3f} ms"
+    )
+    print(
+        f"in-process decision, paced      p50 {result['decision_inprocess_p50_ms']:.3f} ms   p99 "
+        f"{result['decision_inprocess_p99_ms']:.3f} ms   to the action (back to back p50 "
+        f"{result['decision_inprocess_back_to_back_p50_ms']:.3f} ms; with the attributions, paced p50 "
+        f"{result['decision_inprocess_whole_p50_ms']:.3f} ms)"
+    )
     print(f"ROS overhead (p50)              {overhead:.3f} ms = {result['overhead_vs_echo']:.2f} x echo p50")
-    print(f"closed loop: {result['ros_decisions_per_s']:.1f} decisions/s over ROS, "
-          f"{result['inprocess_decisions_per_s']:.1f} in-process = {result['ros_vs_inprocess']:.3f} x "
-          f"(median of {len(result['ros_vs_inprocess_pairs'])} episode pairs "
-          f"{result['ros_vs_inprocess_pair_median']:.3f} x)")  # fmt: skip
+    print(
+        f"closed loop: {result['ros_decisions_per_s']:.1f} decisions/s over ROS, "
+        f"{result['inprocess_decisions_per_s']:.1f} in-process = {result['ros_vs_inprocess']:.3f} x "
+        f"(median of {len(result['ros_vs_inprocess_pairs'])} episode pairs "
+        f"{result['ros_vs_inprocess_pair_median']:.3f} x)"
+    )
     for name, ok in targets.items():
         print(f"  target {name}: {'met' if ok else 'NOT met'}")
-    print(f"decision node: {result['fallbacks']} lane-keep fallbacks, {result['dropped_observations']} dropped "
-          f"observations; bridge: {result['rejected_maneuvers']} rejected maneuvers")
+    print(
+        f"decision node: {result['fallbacks']} lane-keep fallbacks, {result['dropped_observations']} dropped "
+        f"observations; bridge: {result['rejected_maneuvers']} rejected maneuvers"
+    )
     if args.json:
         print(json.dumps(result))
     if not status or result["fallbacks"] or result["rejected_maneuvers"]:
-        print("agrl bench ros: " + ("no status from the decision node: its fallbacks are unknown" if not status else
-              "some answers were fallbacks or rejected: the figures do not measure the policy"), file=sys.stderr)
+        print(
+            "agrl bench ros: "
+            + (
+                "no status from the decision node: its fallbacks are unknown"
+                if not status
+                else "some answers were fallbacks or rejected: the figures do not measure the policy"
+            ),
+            file=sys.stderr,
+        )
         return 1
     return 0

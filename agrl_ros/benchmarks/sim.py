@@ -45,8 +45,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--repeats", type=int, default=3, help="repeats per figure (the median is reported)")
     parser.add_argument("--vehicles", type=int, nargs="+", default=[20, 50, 100], help="traffic sizes for fast/stock")
     parser.add_argument("--workers", type=int, nargs="+", default=[1, 2], help="vector env sizes")
-    parser.add_argument("--vector-decisions", type=at_least(1), default=300,
-                        help="timed decisions per env and repeat for the vector and plain-process figures")
+    parser.add_argument(
+        "--vector-decisions",
+        type=at_least(1),
+        default=300,
+        help="timed decisions per env and repeat for the vector and plain-process figures",
+    )
     parser.add_argument("--json", action="store_true", help="end with one JSON line")
 
 
@@ -55,8 +59,12 @@ def lane_change_traffic(vehicles: int) -> dict[str, Any]:
     length = vehicles * SPACING / LANE_CHANGE_LANES
     behind = length * 110.0 / 270.0  # keep the scenario's default 110:160 split around the ego
     # the paper's dense 30 m spacing (the calibrated scenario uses 60 m), so that many vehicles fit a short window
-    return {"vehicles_count": vehicles, "traffic_window": [behind, length - behind], "spacing_mean": SPACING,
-            "spacing_min": 25.0}
+    return {
+        "vehicles_count": vehicles,
+        "traffic_window": [behind, length - behind],
+        "spacing_mean": SPACING,
+        "spacing_min": 25.0,
+    }
 
 
 def run_env(env: gym.Env, decisions: int, seed: int) -> tuple[float, float]:
@@ -129,8 +137,12 @@ def run_parallel(processes: int, decisions: int, seed: int, envs: int) -> float:
     elapsed = 0.0
     for group in range(envs // processes):
         ready, results = ctx.Barrier(processes + 1), ctx.Queue()
-        workers = [ctx.Process(target=_plain_worker, args=(decisions, seed + group * processes + i, ready, results),
-                               daemon=True) for i in range(processes)]  # fmt: skip
+        workers = [
+            ctx.Process(
+                target=_plain_worker, args=(decisions, seed + group * processes + i, ready, results), daemon=True
+            )
+            for i in range(processes)
+        ]
         for w in workers:
             w.start()
         ready.wait()
@@ -148,13 +160,18 @@ def main(args: argparse.Namespace) -> int:
     jobs: list[tuple[str, Callable[[int], tuple[float, float]]]] = []
     for name in SCENARIOS:
         jobs.append((name, lambda seed, name=name: run_env(sim_bridge.make(name), args.decisions, seed)))
-    jobs.append(("stock_highway_v0", lambda seed: run_env(gym.make("highway-v0", config=STOCK_HIGHWAY),
-                                                          args.decisions, seed)))
+    jobs.append(
+        ("stock_highway_v0", lambda seed: run_env(gym.make("highway-v0", config=STOCK_HIGHWAY), args.decisions, seed))
+    )
     for n in args.vehicles:
         for engine in ("fast", "stock"):
             config = {**lane_change_traffic(n), "road_engine": engine}
-            jobs.append((f"{engine}@{n}", lambda seed, config=config: run_env(sim_bridge.make("lane-change", **config),
-                                                                               args.decisions, seed)))
+            jobs.append(
+                (
+                    f"{engine}@{n}",
+                    lambda seed, config=config: run_env(sim_bridge.make("lane-change", **config), args.decisions, seed),
+                )
+            )
     envs, steps = math.lcm(*args.workers), args.vector_decisions
     for k in args.workers:
         jobs.append((f"vector@{k}", lambda seed, k=k: (run_vector(k, steps, 100 * seed, envs), float("nan"))))
@@ -171,8 +188,12 @@ def main(args: argparse.Namespace) -> int:
     count = {key: statistics.median(c for _, c in values) for key, values in samples.items()}
 
     engines = {
-        str(n): {"fast": rate[f"fast@{n}"], "stock": rate[f"stock@{n}"],
-                 "ratio": rate[f"fast@{n}"] / rate[f"stock@{n}"], "vehicles": count[f"fast@{n}"]}
+        str(n): {
+            "fast": rate[f"fast@{n}"],
+            "stock": rate[f"stock@{n}"],
+            "ratio": rate[f"fast@{n}"] / rate[f"stock@{n}"],
+            "vehicles": count[f"fast@{n}"],
+        }
         for n in args.vehicles
     }
     vector = {str(k): rate[f"vector@{k}"] for k in args.workers}
@@ -182,22 +203,34 @@ def main(args: argparse.Namespace) -> int:
         print(f"  {key:<18} {rate[key]:8.1f}   ({count[key]:.0f} vehicles)")
     print("lane change, fast vs stock engine (road and vehicles):")
     for n, row in engines.items():
-        print(f"  {n:>4} vehicles (~{row['vehicles']:.0f} alive)  fast {row['fast']:7.1f}  stock {row['stock']:7.1f}"
-              f"  ratio {row['ratio']:5.2f}")
-    print(f"lane change (fast) vectorised, the same {envs} envs x {steps} decisions each, total decisions/s "
-          "(plain processes: the machine's ceiling):")
+        print(
+            f"  {n:>4} vehicles (~{row['vehicles']:.0f} alive)  fast {row['fast']:7.1f}  stock {row['stock']:7.1f}"
+            f"  ratio {row['ratio']:5.2f}"
+        )
+    print(
+        f"lane change (fast) vectorised, the same {envs} envs x {steps} decisions each, total decisions/s "
+        "(plain processes: the machine's ceiling):"
+    )
     for k, value in vector.items():
         print(f"  {k} worker(s)  {value:7.1f}   {k} plain process(es) {parallel[k]:7.1f}")
     scaling = {}
     if "1" in vector and "2" in vector:
         scaling = {"vector_2_vs_1": vector["2"] / vector["1"], "parallel_2_vs_1": parallel["2"] / parallel["1"]}
-        print(f"  2 vs 1: vector env {scaling['vector_2_vs_1']:.2f}x, "
-              f"plain processes {scaling['parallel_2_vs_1']:.2f}x")
+        print(
+            f"  2 vs 1: vector env {scaling['vector_2_vs_1']:.2f}x, plain processes {scaling['parallel_2_vs_1']:.2f}x"
+        )
     if args.json:
         result: dict[str, Any] = {key: rate[key] for key in (*SCENARIOS, "stock_highway_v0")}
         if "50" in engines:
             result["fast_vs_stock_50"] = engines["50"]["ratio"]
-        result.update(scaling, engines=engines, vector=vector, parallel=parallel, decisions=args.decisions,
-                      vector_decisions=steps, repeats=args.repeats)
+        result.update(
+            scaling,
+            engines=engines,
+            vector=vector,
+            parallel=parallel,
+            decisions=args.decisions,
+            vector_decisions=steps,
+            repeats=args.repeats,
+        )
         print(json.dumps(result))
     return 0

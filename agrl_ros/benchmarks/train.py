@@ -47,8 +47,18 @@ def run_agrl(scenario: str, decisions: int, seed: int) -> dict[str, float]:
 
     with tempfile.TemporaryDirectory(prefix="agrl-bench-train-") as out:
         start = time.perf_counter()
-        summary = train(scenario, METHOD, seed, out, episodes=10**6, env_config=_env_config(),
-                        checkpoint_every=10**6, max_steps=decisions, progress=False, tensorboard=False)  # fmt: skip
+        summary = train(
+            scenario,
+            METHOD,
+            seed,
+            out,
+            episodes=10**6,
+            env_config=_env_config(),
+            checkpoint_every=10**6,
+            max_steps=decisions,
+            progress=False,
+            tensorboard=False,
+        )
         elapsed = time.perf_counter() - start
     return {"decisions_per_s": summary["steps"] / elapsed, "steps": summary["steps"], "updates": summary["updates"]}
 
@@ -69,12 +79,25 @@ def _sb3_model(scenario: str, seed: int):
 
     cfg = scenario_config(scenario)
     return DQN(
-        "MlpPolicy", make_env(scenario, _env_config()), learning_rate=cfg.lr, buffer_size=cfg.buffer_size,
-        learning_starts=max(cfg.batch_size, cfg.learning_starts), batch_size=cfg.batch_size, tau=cfg.tau,
-        gamma=cfg.gamma, train_freq=cfg.train_every, gradient_steps=1, target_update_interval=1,
-        exploration_initial_eps=cfg.eps_start, exploration_final_eps=cfg.eps_end, max_grad_norm=cfg.grad_clip,
-        policy_kwargs={"net_arch": HIDDEN}, seed=seed, device="cpu", verbose=0,
-    )  # fmt: skip
+        "MlpPolicy",
+        make_env(scenario, _env_config()),
+        learning_rate=cfg.lr,
+        buffer_size=cfg.buffer_size,
+        learning_starts=max(cfg.batch_size, cfg.learning_starts),
+        batch_size=cfg.batch_size,
+        tau=cfg.tau,
+        gamma=cfg.gamma,
+        train_freq=cfg.train_every,
+        gradient_steps=1,
+        target_update_interval=1,
+        exploration_initial_eps=cfg.eps_start,
+        exploration_final_eps=cfg.eps_end,
+        max_grad_norm=cfg.grad_clip,
+        policy_kwargs={"net_arch": HIDDEN},
+        seed=seed,
+        device="cpu",
+        verbose=0,
+    )
 
 
 def run_sb3(scenario: str, decisions: int, seed: int) -> dict[str, float]:
@@ -141,27 +164,38 @@ def main(args: argparse.Namespace) -> int:
     with_sb3 = sb3_available()
     _warm(with_sb3)
     if not with_sb3:
-        print("stable-baselines3 is not installed: SB3 rows skipped "
-              "(.venv/bin/pip install -r requirements-bench.txt)")  # fmt: skip
+        print("stable-baselines3 is not installed: SB3 rows skipped (.venv/bin/pip install -r requirements-bench.txt)")
     runs: dict[str, list[dict[str, float]]] = {"agrl": [], "sb3": []}
     for repeat in range(args.repeats):
         runs["agrl"].append(run_agrl(args.scenario, args.decisions, args.seed + repeat))
         if with_sb3:
             runs["sb3"].append(run_sb3(args.scenario, args.decisions, args.seed + repeat))
-    result: dict[str, Any] = {"scenario": args.scenario, "decisions": args.decisions, "repeats": args.repeats,
-                              "method": METHOD, "threads": torch.get_num_threads(), "sb3": with_sb3}  # fmt: skip
+    result: dict[str, Any] = {
+        "scenario": args.scenario,
+        "decisions": args.decisions,
+        "repeats": args.repeats,
+        "method": METHOD,
+        "threads": torch.get_num_threads(),
+        "sb3": with_sb3,
+    }
     result["agrl_decisions_per_s"] = statistics.median(r["decisions_per_s"] for r in runs["agrl"])
     result["agrl_updates"] = runs["agrl"][-1]["updates"]
-    print(f"agrl train --method {METHOD}: {result['agrl_decisions_per_s']:7.1f} decisions/s "
-          f"({args.decisions} decisions, {result['agrl_updates']} updates, median of {args.repeats})")  # fmt: skip
+    print(
+        f"agrl train --method {METHOD}: {result['agrl_decisions_per_s']:7.1f} decisions/s "
+        f"({args.decisions} decisions, {result['agrl_updates']} updates, median of {args.repeats})"
+    )
     if with_sb3:
         result["sb3_decisions_per_s"] = statistics.median(r["decisions_per_s"] for r in runs["sb3"])
         result["agrl_vs_sb3"] = result["agrl_decisions_per_s"] / result["sb3_decisions_per_s"]
-        result["agrl_vs_sb3_pairs"] = [a["decisions_per_s"] / b["decisions_per_s"]
-                                       for a, b in zip(runs["agrl"], runs["sb3"], strict=True)]  # fmt: skip
+        result["agrl_vs_sb3_pairs"] = [
+            a["decisions_per_s"] / b["decisions_per_s"] for a, b in zip(runs["agrl"], runs["sb3"], strict=True)
+        ]
         print(f"SB3 DQN {HIDDEN}:              {result['sb3_decisions_per_s']:7.1f} decisions/s")
-        print(f"agrl / SB3: {result['agrl_vs_sb3']:.2f}x (pairs: "
-              + ", ".join(f"{r:.2f}" for r in result["agrl_vs_sb3_pairs"]) + ")")
+        print(
+            f"agrl / SB3: {result['agrl_vs_sb3']:.2f}x (pairs: "
+            + ", ".join(f"{r:.2f}" for r in result["agrl_vs_sb3_pairs"])
+            + ")"
+        )
     breakdown = parts(args.scenario, args.parts, args.seed, with_sb3)
     result.update({key: round(value, 3) for key, value in breakdown.items()})
     print("parts (median ms): " + ", ".join(f"{key} {value:.2f}" for key, value in breakdown.items()))

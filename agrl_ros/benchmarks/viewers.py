@@ -67,11 +67,15 @@ def main(args: argparse.Namespace) -> int:
         viewers = node.viewers
         unwatched = _time(node, viewers, msgs, args.passes, gap)
         with NodeProcesses() as procs:
-            procs.start("recorder_node", {"output": tempfile.mkdtemp(prefix="agrl-bench-viewers-") + "/bag",
-                                          "topics": ["image", "markers"]}, namespace=NS)  # fmt: skip
+            procs.start(
+                "recorder_node",
+                {"output": tempfile.mkdtemp(prefix="agrl-bench-viewers-") + "/bag", "topics": ["image", "markers"]},
+                namespace=NS,
+            )
             deadline = time.monotonic() + 60.0
-            while time.monotonic() < deadline and not (viewers.pub_image.get_subscription_count()
-                                                       and viewers.pub_markers.get_subscription_count()):  # fmt: skip
+            while time.monotonic() < deadline and not (
+                viewers.pub_image.get_subscription_count() and viewers.pub_markers.get_subscription_count()
+            ):
                 time.sleep(0.05)
             result["watched"] = bool(viewers.pub_image.get_subscription_count())
             paced, warm = _time(node, viewers, msgs, args.passes, gap), _time(node, viewers, msgs, args.passes, 0.0)
@@ -80,11 +84,17 @@ def main(args: argparse.Namespace) -> int:
         rclpy.try_shutdown()
     for name, t in (("paced", paced), ("back_to_back", warm), ("unwatched_paced", unwatched)):
         on, off = (float(np.median(t[k]) * 1e3) for k in ("on", "off"))
-        result[name] = {"on_p50_ms": on, "off_p50_ms": off, "added_p50_ms": on - off,
-                        "on_p99_ms": float(np.percentile(t["on"], 99) * 1e3),
-                        "off_p99_ms": float(np.percentile(t["off"], 99) * 1e3)}  # fmt: skip
-        print(f"{name:16s} per observation p50: viewers on {on:.3f} ms, off {off:.3f} ms, added {on - off:+.3f} ms "
-              f"(p99 {result[name]['on_p99_ms']:.3f} / {result[name]['off_p99_ms']:.3f} ms)")  # fmt: skip
+        result[name] = {
+            "on_p50_ms": on,
+            "off_p50_ms": off,
+            "added_p50_ms": on - off,
+            "on_p99_ms": float(np.percentile(t["on"], 99) * 1e3),
+            "off_p99_ms": float(np.percentile(t["off"], 99) * 1e3),
+        }
+        print(
+            f"{name:16s} per observation p50: viewers on {on:.3f} ms, off {off:.3f} ms, added {on - off:+.3f} ms "
+            f"(p99 {result[name]['on_p99_ms']:.3f} / {result[name]['off_p99_ms']:.3f} ms)"
+        )
     if not result["watched"]:
         print("agrl bench viewers: the recorder never subscribed; the watched figures measure nothing")
     if args.json:

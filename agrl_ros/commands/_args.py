@@ -64,8 +64,13 @@ def train_overrides(items: list[str]) -> dict[str, Any]:
         if key not in types_by_name:
             raise UsageError(f"--set {key}: not a training setting; known: {', '.join(sorted(types_by_name))}")
         want = types_by_name[key]
-        ok = isinstance(value, int) and not isinstance(value, bool) if want is int else \
-            isinstance(value, int | float) and not isinstance(value, bool) if want is float else True  # fmt: skip
+        ok = (
+            isinstance(value, int) and not isinstance(value, bool)
+            if want is int
+            else isinstance(value, int | float) and not isinstance(value, bool)
+            if want is float
+            else True
+        )
         if not ok:
             raise UsageError(f"--set {key}={value!r}: expected {'an integer' if want is int else 'a number'}")
         if isinstance(value, int | float) and value < 0:

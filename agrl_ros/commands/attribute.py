@@ -27,8 +27,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", help="rosbag2 directory recorded with the observation topic (agrl record)")
     parser.add_argument("--out", required=True, help=".npz to write")
     parser.add_argument("--policy", help="PAE-KAN checkpoint (default: the one shipped for the bag's scenario)")
-    parser.add_argument("--namespace", type=ros_namespace, default="/agrl",
-                        help="namespace of the recorded loop (default /agrl)")  # fmt: skip
+    parser.add_argument(
+        "--namespace", type=ros_namespace, default="/agrl", help="namespace of the recorded loop (default /agrl)"
+    )
     parser.add_argument("--batch", type=at_least(1), default=4096, help="states per kernel call (default 4096)")
 
 
@@ -88,8 +89,10 @@ def main(args: argparse.Namespace) -> int:
         keys, states, rejected, first = decode_observations(messages, len(ckpt.feature_names))
         if not len(states):
             why = f", first: {first}" if first else ""
-            raise UsageError(f"{args.bag}: no usable {obs_topic} messages ({rejected} rejected{why}); its topics: "
-                             f"{sorted(bag_topics(args.bag))}")  # fmt: skip
+            raise UsageError(
+                f"{args.bag}: no usable {obs_topic} messages ({rejected} rejected{why}); its topics: "
+                f"{sorted(bag_topics(args.bag))}"
+            )
     except RecordingError as err:
         raise UsageError(f"cannot read the recording: {err}") from None
 
@@ -103,18 +106,31 @@ def main(args: argparse.Namespace) -> int:
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     np.savez_compressed(
-        out, states=states, q=q, relevance=relevance,
-        episode=np.array([k.episode for k, _ in keys], np.int64), step=np.array([k.step for k, _ in keys], np.int64),
+        out,
+        states=states,
+        q=q,
+        relevance=relevance,
+        episode=np.array([k.episode for k, _ in keys], np.int64),
+        step=np.array([k.step for k, _ in keys], np.int64),
         stamp_ns=np.array([k.sec * 1_000_000_000 + k.nanosec for k, _ in keys], np.int64),
         bag_time_ns=np.array([t for _, t in keys], np.int64),
-        feature_names=np.array(ckpt.feature_names), action_names=np.array(ckpt.action_names),
-    )  # fmt: skip
+        feature_names=np.array(ckpt.feature_names),
+        action_names=np.array(ckpt.action_names),
+    )
     greedy = relevance[np.arange(len(q)), q.argmax(1)]  # [N, F]: each state's relevance for its greedy action
     mean_abs = np.abs(greedy).mean(0)
     top = np.argsort(mean_abs)[::-1][:8]
-    print(json.dumps({
-        "out": str(out), "states": int(len(states)), "rejected": rejected, "engine": type(engine).__name__,
-        "states_per_s": round(len(states) / elapsed) if elapsed > 0 else None, "policy": str(args.policy or "shipped"),
-        "top_features": [[ckpt.feature_names[i], round(float(mean_abs[i]), 5)] for i in top],
-    }))  # fmt: skip
+    print(
+        json.dumps(
+            {
+                "out": str(out),
+                "states": int(len(states)),
+                "rejected": rejected,
+                "engine": type(engine).__name__,
+                "states_per_s": round(len(states) / elapsed) if elapsed > 0 else None,
+                "policy": str(args.policy or "shipped"),
+                "top_features": [[ckpt.feature_names[i], round(float(mean_abs[i]), 5)] for i in top],
+            }
+        )
+    )
     return 0

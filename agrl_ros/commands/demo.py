@@ -33,8 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default="", help="policy checkpoint (default: the scenario's shipped policy)")
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--explore", action="store_true", help="attribution-guided exploration instead of greedy")
-    parser.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
-                        help=f"scenario config overrides (defaults {DEFAULT_ENV})")  # fmt: skip
+    parser.add_argument(
+        "--env", nargs="*", default=[], metavar="KEY=VALUE", help=f"scenario config overrides (defaults {DEFAULT_ENV})"
+    )
     parser.add_argument("--decision-timeout", type=float, default=1.0, help="bridge's wait per maneuver [s]")
     parser.add_argument("--timeout", type=float, default=900.0, help="give up after this long [s]")
 
@@ -42,15 +43,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def _fmt(e: dict[str, Any]) -> str:
     p50, p99 = e.get("decision_latency_p50_ms"), e.get("decision_latency_p99_ms")
     lat = f"{p50:.2f} / {p99:.2f} ms" if p50 is not None else "n/a"
-    return (f"episode {e['episode']}: return {e['return']:7.2f}  success {'yes' if e['success'] else 'no ':3}  "
-            f"collision {'yes' if e['collision'] else 'no ':3}  avg speed {e['avg_speed']:5.1f} m/s  "
-            f"steps {e['steps']:4d}  {e['steps_per_s']:5.1f} steps/s  decision latency p50/p99 {lat}  "
-            f"timeouts {e['decision_timeouts']}")  # fmt: skip
+    return (
+        f"episode {e['episode']}: return {e['return']:7.2f}  success {'yes' if e['success'] else 'no ':3}  "
+        f"collision {'yes' if e['collision'] else 'no ':3}  avg speed {e['avg_speed']:5.1f} m/s  "
+        f"steps {e['steps']:4d}  {e['steps_per_s']:5.1f} steps/s  decision latency p50/p99 {lat}  "
+        f"timeouts {e['decision_timeouts']}"
+    )
 
 
 def summarise(ends: list[dict[str, Any]]) -> dict[str, Any]:
-    lat = np.concatenate([np.asarray(e.get("decision_latency_ms", []), dtype=float) for e in ends]) if ends else \
-        np.zeros(0)  # fmt: skip
+    lat = (
+        np.concatenate([np.asarray(e.get("decision_latency_ms", []), dtype=float) for e in ends])
+        if ends
+        else np.zeros(0)
+    )
     steps = sum(int(e["steps"]) for e in ends)
     wall = sum(float(e["wall_s"]) for e in ends)
     return {
@@ -100,29 +106,46 @@ def _run(args: argparse.Namespace) -> int:
     with AgrlClient(name="agrl_demo") as client, NodeProcesses() as procs:
         client.on_event = lambda e: print(_fmt(e), flush=True) if e["event"] == "end" else None
         statuses = client.collect("status")
-        decider = procs.start("decision_node", {"checkpoint": args.checkpoint, "exploration": args.explore,
-                                                "seed": args.seed, "scenario": args.scenario})  # fmt: skip
-        bridge = procs.start("sim_bridge_node", {
-            "scenario": args.scenario, "episodes": args.episodes, "seed": args.seed,
-            "scenario_config": json.dumps(env_config), "decision_timeout_s": args.decision_timeout,
-            "wait_for_subscribers": ["episode"],  # this process prints the episodes: do not start without it
-        })  # fmt: skip
-        print(f"agrl demo: {args.episodes} {args.scenario} episodes over ROS 2 (ROS_DOMAIN_ID "
-              f"{ros_env['ROS_DOMAIN_ID']}, logs in {procs.log_dir})", file=sys.stderr, flush=True)  # fmt: skip
+        decider = procs.start(
+            "decision_node",
+            {"checkpoint": args.checkpoint, "exploration": args.explore, "seed": args.seed, "scenario": args.scenario},
+        )
+        bridge = procs.start(
+            "sim_bridge_node",
+            {
+                "scenario": args.scenario,
+                "episodes": args.episodes,
+                "seed": args.seed,
+                "scenario_config": json.dumps(env_config),
+                "decision_timeout_s": args.decision_timeout,
+                "wait_for_subscribers": ["episode"],  # this process prints the episodes: do not start without it
+            },
+        )
+        print(
+            f"agrl demo: {args.episodes} {args.scenario} episodes over ROS 2 (ROS_DOMAIN_ID "
+            f"{ros_env['ROS_DOMAIN_ID']}, logs in {procs.log_dir})",
+            file=sys.stderr,
+            flush=True,
+        )
         ends = client.wait_done(args.timeout, alive=lambda: bridge.poll() is None and decider.poll() is None)
         for label, proc in (("decision_node", decider), ("sim_bridge_node", bridge)):
             # the decision node never exits on its own; the bridge exits 0 after its episodes
             if proc.poll() is not None and (label == "decision_node" or proc.poll() != 0):
-                print(f"agrl demo: {label} exited with status {proc.poll()}: {_last_error(procs.log(label))}",
-                      file=sys.stderr)  # fmt: skip
+                print(
+                    f"agrl demo: {label} exited with status {proc.poll()}: {_last_error(procs.log(label))}",
+                    file=sys.stderr,
+                )
                 return 1
         if bridge.poll() is None:
             procs.wait("sim_bridge_node", 5.0)
         code = bridge.poll()
         if len(ends) < args.episodes:
-            print(f"agrl demo: only {len(ends)} of {args.episodes} episodes completed (bridge exit {code}); "
-                  f"bridge log tail:\n{procs.log('sim_bridge_node')[-2000:]}\ndecision node log tail:\n"
-                  f"{procs.log('decision_node')[-2000:]}", file=sys.stderr)  # fmt: skip
+            print(
+                f"agrl demo: only {len(ends)} of {args.episodes} episodes completed (bridge exit {code}); "
+                f"bridge log tail:\n{procs.log('sim_bridge_node')[-2000:]}\ndecision node log tail:\n"
+                f"{procs.log('decision_node')[-2000:]}",
+                file=sys.stderr,
+            )
         steps = sum(int(e["steps"]) for e in ends)
         # The decision node's counts arrive latched within its status period of a change: wait for all steps.
         client.spin_until(lambda: bool(statuses) and decode_json(statuses[-1]).get("observations", 0) >= steps, 2.0)
@@ -133,20 +156,24 @@ def _run(args: argparse.Namespace) -> int:
     summary["dropped_observations"] = int(status.get("dropped", 0))
     summary["rejected_maneuvers"] = sum(int(e.get("rejected_maneuvers", 0)) for e in ends)
     p50 = summary["decision_latency_p50_ms"]
-    print(f"{summary['episodes']} episodes: success rate {summary['success_rate']:.2f}, collision rate "
-          f"{summary['collision_rate']:.2f}, mean return {summary['mean_return']:.2f}, "
-          f"{summary['decisions_per_s']:.1f} decisions/s, decision latency p50 "
-          f"{p50 if p50 is None else round(p50, 3)} ms, {summary['decision_timeouts']} timeouts, "
-          f"{summary['fallbacks']} lane-keep fallbacks, {summary['rejected_maneuvers']} rejected "
-          "maneuvers")  # fmt: skip
+    print(
+        f"{summary['episodes']} episodes: success rate {summary['success_rate']:.2f}, collision rate "
+        f"{summary['collision_rate']:.2f}, mean return {summary['mean_return']:.2f}, "
+        f"{summary['decisions_per_s']:.1f} decisions/s, decision latency p50 "
+        f"{p50 if p50 is None else round(p50, 3)} ms, {summary['decision_timeouts']} timeouts, "
+        f"{summary['fallbacks']} lane-keep fallbacks, {summary['rejected_maneuvers']} rejected "
+        "maneuvers"
+    )
     if args.json:
         print(json.dumps(summary))
     if not status:
         print("agrl demo: no status from the decision node: its fallbacks are unknown", file=sys.stderr)
         return 1
     if summary["fallbacks"]:
-        print(f"agrl demo: {summary['fallbacks']} of {status.get('observations')} observations were answered with "
-              f"lane keep instead of the policy ({status.get('reasons')}; last: {status.get('last_fallback')})",
-              file=sys.stderr)  # fmt: skip
+        print(
+            f"agrl demo: {summary['fallbacks']} of {status.get('observations')} observations were answered with "
+            f"lane keep instead of the policy ({status.get('reasons')}; last: {status.get('last_fallback')})",
+            file=sys.stderr,
+        )
         return 1
     return 0 if summary["episodes"] == args.episodes else 1

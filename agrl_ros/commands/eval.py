@@ -15,11 +15,19 @@ from agrl_ros.commands._args import at_least
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default=None, help="policy checkpoint (default: the shipped policy)")
-    parser.add_argument("--policy", choices=("keep", "random", "expert"), default=None,
-                        help="a reference policy instead of a checkpoint (needs --scenario)")
-    parser.add_argument("--scenario", choices=("lane-change", "yielding", "merging"), default=None,
-                        help="scenario of a reference policy or of the shipped policy to run (default lane-change); "
-                             "a checkpoint knows its own")
+    parser.add_argument(
+        "--policy",
+        choices=("keep", "random", "expert"),
+        default=None,
+        help="a reference policy instead of a checkpoint (needs --scenario)",
+    )
+    parser.add_argument(
+        "--scenario",
+        choices=("lane-change", "yielding", "merging"),
+        default=None,
+        help="scenario of a reference policy or of the shipped policy to run (default lane-change); "
+        "a checkpoint knows its own",
+    )
     parser.add_argument("--episodes", type=at_least(1), default=20)
     parser.add_argument("--seed", type=int, default=0, help="picks the test episodes (never the training ones)")
     parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
@@ -54,8 +62,15 @@ def main(args: argparse.Namespace) -> int:
             json.dump(result, f, indent=2)
     m = result["metrics"]
     print(f"{result['method']} on {result['scenario']}, {args.episodes} greedy episodes ({path})")
-    for key, scale in (("return", 1), ("success", 100), ("avg_speed", 1), ("safety_cost", 1), ("comfort_cost", 1),
-                       ("merge_cost", 1), ("steps", 1)):  # fmt: skip
+    for key, scale in (
+        ("return", 1),
+        ("success", 100),
+        ("avg_speed", 1),
+        ("safety_cost", 1),
+        ("comfort_cost", 1),
+        ("merge_cost", 1),
+        ("steps", 1),
+    ):
         unit = " %" if key == "success" else ""
         print(f"  {key:<13} {m[key]['mean'] * scale:9.4f} ± {m[key]['std'] * scale:.4f}{unit}")
     if args.json:

@@ -30,25 +30,42 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--actors", type=at_least(1), default=2, help="actor pairs (bridge + decision node)")
     parser.add_argument("--scenario", default="lane-change", choices=SCENARIOS)
     parser.add_argument("--method", default="agrl", help="learning method of the trainer (agrl_ros.hyperparams)")
-    parser.add_argument("--steps", type=at_least(1), default=2000,
-                        help="decisions of the whole fleet, split evenly over the actors (each finishes its episode)")
+    parser.add_argument(
+        "--steps",
+        type=at_least(1),
+        default=2000,
+        help="decisions of the whole fleet, split evenly over the actors (each finishes its episode)",
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--namespace", type=ros_namespace, default="/agrl",
-                        help="the fleet's namespace; actors are <ns>/actor<i>")  # fmt: skip
+    parser.add_argument(
+        "--namespace", type=ros_namespace, default="/agrl", help="the fleet's namespace; actors are <ns>/actor<i>"
+    )
     parser.add_argument("--out", default="runs/fleet", help="the trainer's checkpoint directory")
     parser.add_argument("--checkpoint-every", type=at_least(1), default=500, help="transitions between checkpoints")
     parser.add_argument("--prior", default="", help="prior for the gated methods (default: the shipped one)")
     parser.add_argument("--agent", nargs="*", default=[], metavar="KEY=VALUE", help="TrainConfig overrides")
-    parser.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE",
-                        help="scenario config overrides (default road_engine=fast)")  # fmt: skip
+    parser.add_argument(
+        "--env", nargs="*", default=[], metavar="KEY=VALUE", help="scenario config overrides (default road_engine=fast)"
+    )
     parser.add_argument("--timeout", type=float, default=3600.0, help="give up after this long [s]")
     parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
 
 
-def run_fleet(actors: int, scenario: str, method: str, steps: int, seed: int = 0, namespace: str = "/agrl",
-              out: str | Path = "runs/fleet", checkpoint_every: int = 500, prior: str = "",
-              agent: dict[str, Any] | None = None, env: dict[str, Any] | None = None, timeout: float = 3600.0,
-              progress: bool = True) -> dict[str, Any]:  # fmt: skip
+def run_fleet(
+    actors: int,
+    scenario: str,
+    method: str,
+    steps: int,
+    seed: int = 0,
+    namespace: str = "/agrl",
+    out: str | Path = "runs/fleet",
+    checkpoint_every: int = 500,
+    prior: str = "",
+    agent: dict[str, Any] | None = None,
+    env: dict[str, Any] | None = None,
+    timeout: float = 3600.0,
+    progress: bool = True,
+) -> dict[str, Any]:
     """Start the fleet, run it to ``steps`` decisions, drain and stop it; the per-actor and total figures."""
     from tqdm import tqdm
 
@@ -61,13 +78,19 @@ def run_fleet(actors: int, scenario: str, method: str, steps: int, seed: int = 0
     ensure_ros_env()
     namespace = "/" + namespace.strip("/")
     per_actor = math.ceil(steps / actors)
-    learner = {"checkpoint_dir": str(Path(out).resolve()), "checkpoint_every": checkpoint_every,
-               "agent_overrides": json.dumps(agent or {}), **({"prior": prior} if prior else {})}  # fmt: skip
-    bridge = {"scenario_config": json.dumps({"road_engine": "fast", **(env or {})}),
-              # the trainer and this process both count each actor's episodes; 300 s: 2 cores, N torch imports
-              "wait_for_subscribers": ["episode:2", "replay"], "wait_for_decider_s": 300.0}
-    nodes = plan(actors, namespace, scenario, method, seed, steps_per_actor=per_actor, bridge=bridge,
-                 learner=learner)  # fmt: skip
+    learner = {
+        "checkpoint_dir": str(Path(out).resolve()),
+        "checkpoint_every": checkpoint_every,
+        "agent_overrides": json.dumps(agent or {}),
+        **({"prior": prior} if prior else {}),
+    }
+    bridge = {
+        "scenario_config": json.dumps({"road_engine": "fast", **(env or {})}),
+        # the trainer and this process both count each actor's episodes; 300 s: 2 cores, N torch imports
+        "wait_for_subscribers": ["episode:2", "replay"],
+        "wait_for_decider_s": 300.0,
+    }
+    nodes = plan(actors, namespace, scenario, method, seed, steps_per_actor=per_actor, bridge=bridge, learner=learner)
     names = actor_namespaces(namespace, actors)
     events: dict[str, list[dict[str, Any]]] = {ns: [] for ns in names}
     policies: dict[str, list[dict[str, Any]]] = {ns: [] for ns in names}
@@ -91,8 +114,9 @@ def run_fleet(actors: int, scenario: str, method: str, steps: int, seed: int = 0
         def alive() -> bool:
             return all(p.poll() in (None, 0) for p in procs.procs.values())
 
-        bar = tqdm(total=per_actor * actors, unit="step", desc=f"fleet x{actors}", disable=not progress,
-                   file=sys.stderr)  # fmt: skip
+        bar = tqdm(
+            total=per_actor * actors, unit="step", desc=f"fleet x{actors}", disable=not progress, file=sys.stderr
+        )
 
         def done() -> bool:
             received = sum(a["received"] for a in trainer_counts().get("actors", {}).values())
@@ -107,8 +131,11 @@ def run_fleet(actors: int, scenario: str, method: str, steps: int, seed: int = 0
         def drained() -> bool:
             done()
             counts = trainer_counts().get("actors", {})
-            return all(counts.get(f"{ns}/replay", {}).get("received", 0) + counts.get(f"{ns}/replay", {}).get(
-                "lost", 0) >= published[ns] for ns in names)  # fmt: skip
+            return all(
+                counts.get(f"{ns}/replay", {}).get("received", 0) + counts.get(f"{ns}/replay", {}).get("lost", 0)
+                >= published[ns]
+                for ns in names
+            )
 
         client.spin_until(drained, DRAIN_S, alive=alive)
         bar.close()
@@ -136,38 +163,56 @@ def run_fleet(actors: int, scenario: str, method: str, steps: int, seed: int = 0
         ends = [e for e in events[ns] if e["event"] == "end"]
         run_wall = sum(float(e["wall_s"]) for e in ends)
         status = decode_json(statuses[ns][-1]) if statuses[ns] else {}
-        per[ns] = {"published": published[ns], "received": int(counts.get("received", 0)),
-                   "lost": published[ns] - int(counts.get("received", 0)), "gaps": int(counts.get("lost", 0)),
-                   "rejected": int(counts.get("rejected", 0)), "episodes": len(ends),
-                   "decisions_per_s": published[ns] / run_wall if run_wall else 0.0,
-                   "policy_reloads": int(policies[ns][-1]["reloads"]) if policies[ns] else 0,
-                   "policy": policies[ns][-1]["path"] if policies[ns] else None,
-                   "fallbacks": int(status.get("fallbacks", 0)), "decision_status": bool(status)}  # fmt: skip
+        per[ns] = {
+            "published": published[ns],
+            "received": int(counts.get("received", 0)),
+            "lost": published[ns] - int(counts.get("received", 0)),
+            "gaps": int(counts.get("lost", 0)),
+            "rejected": int(counts.get("rejected", 0)),
+            "episodes": len(ends),
+            "decisions_per_s": published[ns] / run_wall if run_wall else 0.0,
+            "policy_reloads": int(policies[ns][-1]["reloads"]) if policies[ns] else 0,
+            "policy": policies[ns][-1]["path"] if policies[ns] else None,
+            "fallbacks": int(status.get("fallbacks", 0)),
+            "decision_status": bool(status),
+        }
     # ingest while transitions flow: from the first status that counted any to the last change
     flowing = [(t, n) for t, n in received_at if n > 0]
     ingest_span = flowing[-1][0] - flowing[0][0] if len(flowing) > 1 else 0.0
     ingest = (flowing[-1][1] - flowing[0][1]) / ingest_span if ingest_span > 0 else 0.0
     total_received = sum(p["received"] for p in per.values())
     return {
-        "actors": actors, "scenario": scenario, "method": method, "steps_per_actor": per_actor, "per_actor": per,
-        "published": sum(p["published"] for p in per.values()), "received": total_received,
-        "lost": sum(p["lost"] for p in per.values()), "fallbacks": sum(p["fallbacks"] for p in per.values()),
+        "actors": actors,
+        "scenario": scenario,
+        "method": method,
+        "steps_per_actor": per_actor,
+        "per_actor": per,
+        "published": sum(p["published"] for p in per.values()),
+        "received": total_received,
+        "lost": sum(p["lost"] for p in per.values()),
+        "fallbacks": sum(p["fallbacks"] for p in per.values()),
         "trainer_ingest_per_s": ingest,
         "fleet_decisions_per_s": sum(p["decisions_per_s"] for p in per.values()),
-        "updates": int(final.get("updates", 0)), "trainer_transitions": int(final.get("transitions", 0)),
+        "updates": int(final.get("updates", 0)),
+        "trainer_transitions": int(final.get("transitions", 0)),
         "final_checkpoint": final_checkpoint,
-        "wall_s": wall, "failed": failed,
-    }  # fmt: skip
+        "wall_s": wall,
+        "failed": failed,
+    }
 
 
 def print_summary(result: dict[str, Any]) -> None:
     for ns, p in result["per_actor"].items():
-        print(f"{ns}: published {p['published']}, received {p['received']}, lost {p['lost']}, rejected "
-              f"{p['rejected']}, {p['decisions_per_s']:.1f} decisions/s, {p['policy_reloads']} policy reloads, "
-              f"{p['fallbacks']} fallbacks")  # fmt: skip
-    print(f"fleet of {result['actors']}: {result['fleet_decisions_per_s']:.1f} decisions/s, trainer ingest "
-          f"{result['trainer_ingest_per_s']:.1f} transitions/s, {result['updates']} updates, {result['lost']} lost "
-          f"of {result['published']}, {result['fallbacks']} fallbacks, {result['wall_s']:.0f} s")  # fmt: skip
+        print(
+            f"{ns}: published {p['published']}, received {p['received']}, lost {p['lost']}, rejected "
+            f"{p['rejected']}, {p['decisions_per_s']:.1f} decisions/s, {p['policy_reloads']} policy reloads, "
+            f"{p['fallbacks']} fallbacks"
+        )
+    print(
+        f"fleet of {result['actors']}: {result['fleet_decisions_per_s']:.1f} decisions/s, trainer ingest "
+        f"{result['trainer_ingest_per_s']:.1f} transitions/s, {result['updates']} updates, {result['lost']} lost "
+        f"of {result['published']}, {result['fallbacks']} fallbacks, {result['wall_s']:.0f} s"
+    )
 
 
 def problems(result: dict[str, Any]) -> list[str]:
@@ -175,20 +220,37 @@ def problems(result: dict[str, Any]) -> list[str]:
     out = [f"{label} exited with status {code}" for label, code in result["failed"].items()]
     out += [f"{ns}: {p['lost']} transitions lost" for ns, p in result["per_actor"].items() if p["lost"]]
     out += [f"{ns}: {p['fallbacks']} lane-keep fallbacks" for ns, p in result["per_actor"].items() if p["fallbacks"]]
-    out += [f"{ns}: no decision-node status (fallbacks unknown)" for ns, p in result["per_actor"].items()
-            if not p["decision_status"]]  # fmt: skip
+    out += [
+        f"{ns}: no decision-node status (fallbacks unknown)"
+        for ns, p in result["per_actor"].items()
+        if not p["decision_status"]
+    ]
     if result["updates"]:
-        out += [f"{ns}: runs {p['policy']}, not the final checkpoint {result['final_checkpoint']}"
-                for ns, p in result["per_actor"].items() if p["policy"] != result["final_checkpoint"]]  # fmt: skip
+        out += [
+            f"{ns}: runs {p['policy']}, not the final checkpoint {result['final_checkpoint']}"
+            for ns, p in result["per_actor"].items()
+            if p["policy"] != result["final_checkpoint"]
+        ]
     return out
 
 
 def main(args: argparse.Namespace) -> int:
     from agrl_ros.commands._args import parse_assignments
 
-    result = run_fleet(args.actors, args.scenario, args.method, args.steps, args.seed, args.namespace, args.out,
-                       args.checkpoint_every, args.prior, parse_assignments(args.agent), parse_assignments(args.env),
-                       args.timeout)  # fmt: skip
+    result = run_fleet(
+        args.actors,
+        args.scenario,
+        args.method,
+        args.steps,
+        args.seed,
+        args.namespace,
+        args.out,
+        args.checkpoint_every,
+        args.prior,
+        parse_assignments(args.agent),
+        parse_assignments(args.env),
+        args.timeout,
+    )
     print_summary(result)
     if args.json:
         print(json.dumps(result))

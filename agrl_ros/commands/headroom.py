@@ -55,8 +55,11 @@ def checks(scenario: str, results: dict[str, dict[str, Any]]) -> dict[str, bool]
 def table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
     from agrl_ros.hyperparams import CONVERGENCE
 
-    lines = ["| scenario | R_th | policy | return (mean ± std) | success | collision | crash or fail | avg speed [m/s] "
-             "| lane changes | steps |", "|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = [
+        "| scenario | R_th | policy | return (mean ± std) | success | collision | crash or fail | avg speed [m/s] "
+        "| lane changes | steps |",
+        "|---|---|---|---|---|---|---|---|---|---|",
+    ]
     for scenario, by_policy in results.items():
         for policy, result in by_policy.items():
             m = result["metrics"]
@@ -93,8 +96,11 @@ def main(args: argparse.Namespace) -> int:
         failed = [name for name, ok in passed.items() if not ok]
         print(f"{scenario}: {'headroom ok' if not failed else 'FAILED ' + ', '.join(failed)}")
     if args.json:
-        summary = {scenario: {policy: {k: v["mean"] for k, v in result["metrics"].items()}
-                              for policy, result in by_policy.items()}
-                   for scenario, by_policy in results.items()}  # fmt: skip
+        summary = {
+            scenario: {
+                policy: {k: v["mean"] for k, v in result["metrics"].items()} for policy, result in by_policy.items()
+            }
+            for scenario, by_policy in results.items()
+        }
         print(json.dumps({"episodes": args.episodes, "results": summary, "checks": verdict}))
     return 0 if all(all(p.values()) for p in verdict.values()) else 1

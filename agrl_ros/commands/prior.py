@@ -50,8 +50,15 @@ def collect_states(checkpoint, n_states: int, seed: int, env_config: dict) -> np
     return np.stack(states).astype(np.float32)
 
 
-def make_prior(checkpoint: str | Path, out: str | Path, n_states: int, seed: int, env_config: dict,
-               source: str = "rollout", loaded: Any = None) -> tuple[Any, torch.Tensor, int]:  # fmt: skip
+def make_prior(
+    checkpoint: str | Path,
+    out: str | Path,
+    n_states: int,
+    seed: int,
+    env_config: dict,
+    source: str = "rollout",
+    loaded: Any = None,
+) -> tuple[Any, torch.Tensor, int]:
     """Eq. 14–15 for a trained KAN checkpoint, saved as a prior file; (checkpoint, u, M). Also used by agrl sweep.
 
     ``loaded`` is ``load_checkpoint(checkpoint)`` where the caller has read it already."""
@@ -71,8 +78,13 @@ def make_prior(checkpoint: str | Path, out: str | Path, n_states: int, seed: int
     else:
         states = collect_states(ckpt, n_states, seed, env_config)
     importance = global_importance_of_policy(ckpt.model, torch.from_numpy(states))
-    extra = {"source_checkpoint": str(checkpoint), "source_method": ckpt.method, "n_states": int(len(states)),
-             "state_source": source, "seed": seed}  # fmt: skip
+    extra = {
+        "source_checkpoint": str(checkpoint),
+        "source_method": ckpt.method,
+        "n_states": int(len(states)),
+        "state_source": source,
+        "seed": seed,
+    }
     save_prior(out, importance, feature_names=ckpt.feature_names, scenario=ckpt.scenario, extra=extra)
     return ckpt, importance, len(states)
 
@@ -84,8 +96,9 @@ def main(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     loaded = load_checkpoint(args.checkpoint)
     env = env_overrides(loaded.scenario, args.env)
-    ckpt, importance, n_states = make_prior(args.checkpoint, args.out, args.states, args.seed, env, args.source,
-                                            loaded=loaded)  # fmt: skip
+    ckpt, importance, n_states = make_prior(
+        args.checkpoint, args.out, args.states, args.seed, env, args.source, loaded=loaded
+    )
     top = torch.argsort(importance, descending=True)[:8].tolist()
     print(
         json.dumps(

@@ -21,10 +21,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from msg_spec import TOPICS
 
     parser.add_argument("output", help="bag directory to create (must not exist)")
-    parser.add_argument("--topics", nargs="*", default=None, choices=sorted(TOPICS), metavar="KEY",
-                        help=f"topic keys (default: the loop's); one of {', '.join(sorted(TOPICS))}")  # fmt: skip
-    parser.add_argument("--namespace", type=ros_namespace, default="/agrl",
-                        help="namespace of the loop to record (default /agrl)")  # fmt: skip
+    parser.add_argument(
+        "--topics",
+        nargs="*",
+        default=None,
+        choices=sorted(TOPICS),
+        metavar="KEY",
+        help=f"topic keys (default: the loop's); one of {', '.join(sorted(TOPICS))}",
+    )
+    parser.add_argument(
+        "--namespace", type=ros_namespace, default="/agrl", help="namespace of the loop to record (default /agrl)"
+    )
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = never)")
     parser.add_argument("--until-done", action="store_true", help="stop when the sim bridge reports it is done")
 
@@ -35,6 +42,10 @@ def main(args: argparse.Namespace) -> int:
     from agrl_ros.nodes.recorder_node import main as recorder_main
 
     ensure_ros_env()
-    params = {"output": args.output, "topics": list(args.topics or DEFAULT_TOPICS),
-              "duration_s": float(args.duration), "until_done": bool(args.until_done)}  # fmt: skip
+    params = {
+        "output": args.output,
+        "topics": list(args.topics or DEFAULT_TOPICS),
+        "duration_s": float(args.duration),
+        "until_done": bool(args.until_done),
+    }
     return recorder_main(["agrl-record", *ros_args(params, args.namespace)])

@@ -47,12 +47,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("bag", help="rosbag2 directory recorded with the image and markers topics")
     parser.add_argument("--out", required=True, help="PNG to write")
-    parser.add_argument("--namespace", type=ros_namespace, default="/agrl",
-                        help="namespace of the recorded loop (default /agrl)")  # fmt: skip
+    parser.add_argument(
+        "--namespace", type=ros_namespace, default="/agrl", help="namespace of the recorded loop (default /agrl)"
+    )
     parser.add_argument("--frames", type=at_least(1), default=4, help="decisions to draw (default 4)")
-    parser.add_argument("--around", default="lane-change",
-                        help="'lane-change' (from one decision before the first lane change that happened) or the "
-                             "index of the first decision to draw")  # fmt: skip
+    parser.add_argument(
+        "--around",
+        default="lane-change",
+        help="'lane-change' (from one decision before the first lane change that happened) or the "
+        "index of the first decision to draw",
+    )
 
 
 def read_frames(bag: str | Path, namespace: str) -> list[Frame]:
@@ -78,8 +82,10 @@ def read_frames(bag: str | Path, namespace: str) -> list[Frame]:
     # best effort: a decision whose image or markers the recorder missed is left out
     frames = [Frame(stamp, images[stamp], markers) for stamp, markers in marker_sets if stamp in images]
     if not frames:
-        raise UsageError(f"{bag}: no decision with both {image_topic} and {markers_topic} (recorded with "
-                         "`agrl record ... --topics image markers`, with the decision node's namespace?)")  # fmt: skip
+        raise UsageError(
+            f"{bag}: no decision with both {image_topic} and {markers_topic} (recorded with "
+            "`agrl record ... --topics image markers`, with the decision node's namespace?)"
+        )
     return frames
 
 
@@ -134,8 +140,14 @@ def draw(frames: list[Frame], out: str | Path) -> None:
             x, y, length, width = m.pose.position.x, m.pose.position.y, m.scale.x, m.scale.y
             edge = m.ns.endswith("_edge")
             colour, outline = (m.color.r, m.color.g, m.color.b), "none" if edge else "black"
-            box = Rectangle((x - length / 2, y - width / 2), length, width, facecolor=colour, edgecolor=outline,
-                            lw=2.0 if m.ns == "ego" else 0.8)  # fmt: skip
+            box = Rectangle(
+                (x - length / 2, y - width / 2),
+                length,
+                width,
+                facecolor=colour,
+                edgecolor=outline,
+                lw=2.0 if m.ns == "ego" else 0.8,
+            )
             scene_ax.add_patch(box)
             if not edge:
                 scene_ax.text(x, y + width / 2 + 0.4, m.ns, ha="center", va="bottom", fontsize=7)
@@ -147,14 +159,26 @@ def draw(frames: list[Frame], out: str | Path) -> None:
         scene_ax.set_ylim(min(edges, default=-10) - 3, max(edges, default=10) + 5)
         scene_ax.set_ylabel("y [m] (left)")
         q_text = [m.text for m in frame.markers if m.ns.startswith("q/")]
-        scene_ax.text(0.01, 0.97, "\n".join(q_text), transform=scene_ax.transAxes, va="top", fontsize=8,
-                      family="monospace", bbox={"facecolor": "white", "alpha": 0.85, "lw": 0})  # fmt: skip
-        scene_ax.set_title(f"t = {frame.stamp[0] + frame.stamp[1] * 1e-9:.1f} s: {frame.maneuver}", fontsize=10,
-                           loc="left")  # fmt: skip
+        scene_ax.text(
+            0.01,
+            0.97,
+            "\n".join(q_text),
+            transform=scene_ax.transAxes,
+            va="top",
+            fontsize=8,
+            family="monospace",
+            bbox={"facecolor": "white", "alpha": 0.85, "lw": 0},
+        )
+        scene_ax.set_title(
+            f"t = {frame.stamp[0] + frame.stamp[1] * 1e-9:.1f} s: {frame.maneuver}", fontsize=10, loc="left"
+        )
         image_ax.imshow(frame.pixels, interpolation="nearest", aspect="auto")
         cell = frame.pixels.shape[0] // max(1, len(q_text))
-        image_ax.set_yticks([cell * (a + 0.5) for a in range(len(q_text))],
-                            [m.ns[2:] for m in frame.markers if m.ns.startswith("q/")], fontsize=8)  # fmt: skip
+        image_ax.set_yticks(
+            [cell * (a + 0.5) for a in range(len(q_text))],
+            [m.ns[2:] for m in frame.markers if m.ns.startswith("q/")],
+            fontsize=8,
+        )
         n_slots = max(1, round((frame.pixels.shape[1] - MARK_PX + GAP_PX) / (N_FEATURES * cell + GAP_PX)))
         starts = column_starts(N_FEATURES * n_slots, cell)[::N_FEATURES]
         image_ax.set_xticks(starts + N_FEATURES * cell / 2, SLOTS[:n_slots], fontsize=7, rotation=20)

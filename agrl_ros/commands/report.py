@@ -23,8 +23,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--state-seed", type=int, default=7, help="episode seed of the heatmap's state")
     parser.add_argument("--state-step", type=int, default=20, help="greedy decisions before the heatmap's state")
     parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
-    parser.add_argument("--reference", nargs="*", default=[],
-                        help="reference-policy eval files or folders (agrl headroom --out): rows and curve lines")
+    parser.add_argument(
+        "--reference",
+        nargs="*",
+        default=[],
+        help="reference-policy eval files or folders (agrl headroom --out): rows and curve lines",
+    )
 
 
 def main(args: argparse.Namespace) -> int:

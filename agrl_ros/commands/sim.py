@@ -18,17 +18,27 @@ from agrl_ros.commands._args import UsageError, at_least, env_overrides, positiv
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", choices=("lane-change", "yielding", "merging"), default="lane-change")
     parser.add_argument("--episodes", type=at_least(1), default=1)
-    parser.add_argument("--policy", choices=("keep", "random", "expert"), default="keep",
-                        help="keep: always lane keep (the safe action); random: uniform over the actions; "
-                             "expert: the scenario's rule-based driver (sim_bridge.reference)")
+    parser.add_argument(
+        "--policy",
+        choices=("keep", "random", "expert"),
+        default="keep",
+        help="keep: always lane keep (the safe action); random: uniform over the actions; "
+        "expert: the scenario's rule-based driver (sim_bridge.reference)",
+    )
     parser.add_argument("--seed", type=int, default=0)
-    parser.add_argument("--video", default=None,
-                        help="write the episodes here: .gif (always), .mp4 only if imageio can without ffmpeg")
+    parser.add_argument(
+        "--video", default=None, help="write the episodes here: .gif (always), .mp4 only if imageio can without ffmpeg"
+    )
     parser.add_argument("--fps", type=positive_number, default=10.0, help="frames per second of the video")
     parser.add_argument("--frame-skip", type=at_least(1), default=1, help="keep every n-th sub-step frame")
     parser.add_argument("--max-steps", type=at_least(1), default=None, help="cut each episode after this many steps")
-    parser.add_argument("--set", nargs="*", default=[], metavar="KEY=JSON",
-                        help='config overrides, e.g. --set simulation_frequency=10 reward=\'{"alpha1": 0.2}\'')
+    parser.add_argument(
+        "--set",
+        nargs="*",
+        default=[],
+        metavar="KEY=JSON",
+        help="config overrides, e.g. --set simulation_frequency=10 reward='{\"alpha1\": 0.2}'",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object per episode instead of a table")
 
 
@@ -40,8 +50,9 @@ class _FrameWriter:
 
         gif = path.lower().endswith(".gif")
         try:
-            self.writer = imageio.get_writer(path, duration=1000.0 / fps, loop=0) if gif else \
-                imageio.get_writer(path, fps=fps)  # fmt: skip
+            self.writer = (
+                imageio.get_writer(path, duration=1000.0 / fps, loop=0) if gif else imageio.get_writer(path, fps=fps)
+            )
         except Exception as error:  # no backend for the extension (mp4 without ffmpeg), or an unwritable path
             advice = "" if gif else "; .gif always works"
             raise UsageError(f"cannot write {path} ({error}){advice}") from None
@@ -82,9 +93,11 @@ def main(args: argparse.Namespace) -> int:
             if args.json:
                 print(json.dumps(row))
             else:
-                print(f"episode {episode}: return {row['return']:.2f}  success {row['success']}  collision "
-                      f"{row['collision']}  steps {row['steps']}  avg_speed {row['avg_speed']:.1f} m/s  safety "
-                      f"{row['safety_cost']:.2f}  comfort {row['comfort_cost']:.2f}  merge {row['merge_cost']:.2f}")
+                print(
+                    f"episode {episode}: return {row['return']:.2f}  success {row['success']}  collision "
+                    f"{row['collision']}  steps {row['steps']}  avg_speed {row['avg_speed']:.1f} m/s  safety "
+                    f"{row['safety_cost']:.2f}  comfort {row['comfort_cost']:.2f}  merge {row['merge_cost']:.2f}"
+                )
     finally:
         env.close()
         if writer is not None:

@@ -20,8 +20,12 @@ from typing import Any
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("grid", help="grid file (TOML)")
     parser.add_argument("--backend", choices=("local", "ray"), default="local")
-    parser.add_argument("--workers", type=int, default=os.cpu_count() or 1,
-                        help="local: worker processes; ray without --address: CPUs of the local instance")
+    parser.add_argument(
+        "--workers",
+        type=int,
+        default=os.cpu_count() or 1,
+        help="local: worker processes; ray without --address: CPUs of the local instance",
+    )
     parser.add_argument("--address", default=None, help="ray: cluster to join ('auto' = the running one)")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
     parser.add_argument("--no-report", action="store_true", help="skip the report at the end")
@@ -42,8 +46,9 @@ def _exit_with_parent(parent: int) -> None:
 
 def _local_backend(workers: int) -> tuple[Any, Any, int]:
     # spawn: each worker imports torch afresh (forking a process that already runs torch threads can deadlock)
-    pool = ProcessPoolExecutor(max_workers=workers, mp_context=get_context("spawn"), initializer=_exit_with_parent,
-                               initargs=(os.getpid(),))
+    pool = ProcessPoolExecutor(
+        max_workers=workers, mp_context=get_context("spawn"), initializer=_exit_with_parent, initargs=(os.getpid(),)
+    )
     return pool.submit, lambda: pool.shutdown(wait=False, cancel_futures=True), workers
 
 
@@ -100,8 +105,9 @@ def main(args: argparse.Namespace) -> int:
     failed: dict[str, str] = {}
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill` stops the grid like Ctrl-C does
     if todo:
-        submit, close, slots = (_ray_backend(args.workers, args.address) if args.backend == "ray"
-                                else _local_backend(args.workers))  # fmt: skip
+        submit, close, slots = (
+            _ray_backend(args.workers, args.address) if args.backend == "ray" else _local_backend(args.workers)
+        )
         bar = tqdm(total=len(grid.runs), initial=len(grid.runs) - len(todo), desc="grid", unit="run")
 
         def on_event(kind: str, what: Any) -> None:
@@ -112,9 +118,11 @@ def main(args: argparse.Namespace) -> int:
             elif kind == "done":
                 run, result = what
                 bar.update(1)
-                tqdm.write(f"done    {run.name}: {result['episodes']} episodes, {result['steps']} decisions, "
-                           f"{result['collisions']} collisions, {result['train_wall_s']} s training "
-                           f"({result['decisions_per_s']} decisions/s)")
+                tqdm.write(
+                    f"done    {run.name}: {result['episodes']} episodes, {result['steps']} decisions, "
+                    f"{result['collisions']} collisions, {result['train_wall_s']} s training "
+                    f"({result['decisions_per_s']} decisions/s)"
+                )
             elif kind == "failed":
                 tqdm.write(f"FAILED  {what[0]}: {what[1]}")
             elif kind == "tick":  # the episodes each running run has finished so far
@@ -125,8 +133,12 @@ def main(args: argparse.Namespace) -> int:
         except KeyboardInterrupt:
             close()
             bar.close()
-            print("agrl sweep: interrupted; finished episodes are in each run's episodes.csv, and the same command "
-                  "resumes", file=sys.stderr, flush=True)
+            print(
+                "agrl sweep: interrupted; finished episodes are in each run's episodes.csv, and the same command "
+                "resumes",
+                file=sys.stderr,
+                flush=True,
+            )
             sys.stdout.flush()
             # Not a normal exit: that would join the workers, which run on until their runs end. Without the driver
             # they stop within a second (_exit_with_parent); each run resumes from its last checkpoint.
@@ -143,9 +155,19 @@ def main(args: argparse.Namespace) -> int:
         if not finished:
             print("agrl sweep: no finished run to report yet", file=sys.stderr)
             return 1 if failed else 0
-        report.main(argparse.Namespace(dirs=finished, out=str(grid.report_out), window=None, threshold=None,
-                                       smooth=10, heatmap=str(grid.heatmap) if grid.heatmap else None,
-                                       state_seed=7, state_step=20, env=[],
-                                       reference=[str(grid.reference)] if grid.reference else []))  # fmt: skip
+        report.main(
+            argparse.Namespace(
+                dirs=finished,
+                out=str(grid.report_out),
+                window=None,
+                threshold=None,
+                smooth=10,
+                heatmap=str(grid.heatmap) if grid.heatmap else None,
+                state_seed=7,
+                state_step=20,
+                env=[],
+                reference=[str(grid.reference)] if grid.reference else [],
+            )
+        )
     print(f"agrl sweep: {sum(is_done(r) for r in grid.runs)}/{len(grid.runs)} runs finished, {len(failed)} failed")
     return 1 if failed else 0

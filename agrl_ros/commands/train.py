@@ -59,9 +59,18 @@ def main(args: argparse.Namespace) -> int:
             raise UsageError(f"--out {out} already holds a run: add --resume to continue it or --force to replace it")
         shutil.rmtree(out)
     summary = train(
-        args.scenario, args.method, args.seed, args.out, episodes=args.episodes, prior=args.prior,
-        resume=args.resume, env_config=env, checkpoint_every=args.checkpoint_every,
-        max_steps=args.max_steps, progress=not args.no_progress, **settings,
-    )  # fmt: skip
+        args.scenario,
+        args.method,
+        args.seed,
+        args.out,
+        episodes=args.episodes,
+        prior=args.prior,
+        resume=args.resume,
+        env_config=env,
+        checkpoint_every=args.checkpoint_every,
+        max_steps=args.max_steps,
+        progress=not args.no_progress,
+        **settings,
+    )
     print(json.dumps(summary))
     return 0

@@ -89,8 +89,9 @@ class AgrlClient:
         return [e for e in self.events if e["event"] == "end"]
 
     # ------------------------------------------------------------------------------------------------
-    def roundtrip(self, kind: str, states: Sequence[np.ndarray], warmup: int = 50, gap_s: float = 0.002,
-                  timeout: float = 2.0) -> np.ndarray:  # fmt: skip
+    def roundtrip(
+        self, kind: str, states: Sequence[np.ndarray], warmup: int = 50, gap_s: float = 0.002, timeout: float = 2.0
+    ) -> np.ndarray:
         """Round-trip times [s] publish → answer received, one message in flight at a time.
 
         ``kind="decision"``: observations to a decision node, answered by maneuvers with the same key.
@@ -107,8 +108,9 @@ class AgrlClient:
         else:
             qos = qos_profile(TOPICS["observation"].qos)
             pub = self.node.create_publisher(Float64MultiArray, ECHO_REQUEST, qos)
-            sub = self.node.create_subscription(Float64MultiArray, ECHO_REPLY,
-                                                lambda m: got.append(decode_header(m)), qos)  # fmt: skip
+            sub = self.node.create_subscription(
+                Float64MultiArray, ECHO_REPLY, lambda m: got.append(decode_header(m)), qos
+            )
         self.spin_until(lambda: pub.get_subscription_count() > 0 and sub.get_publisher_count() > 0, 30.0)
         self.spin_until(lambda: False, 0.5)  # both ends matched
         answer = LockstepWait(self.node, sub)  # waits as the bridge does

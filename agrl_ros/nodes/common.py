@@ -28,9 +28,17 @@ def limit_torch_threads() -> None:
     torch.set_num_threads(1)
 
 
-def declare(node: Node, name: str, default: Any, description: str, *, read_only: bool = True,
-            choices: tuple[str, ...] | None = None, minimum: float | None = None,
-            maximum: float | None = None) -> Any:  # fmt: skip
+def declare(
+    node: Node,
+    name: str,
+    default: Any,
+    description: str,
+    *,
+    read_only: bool = True,
+    choices: tuple[str, ...] | None = None,
+    minimum: float | None = None,
+    maximum: float | None = None,
+) -> Any:
     """Declare a parameter with a descriptor (shown by ``ros2 param describe``) and return its value."""
     text = description + (f" (one of: {', '.join(choices)})" if choices else "")
     descriptor = ParameterDescriptor(description=text, read_only=read_only)
@@ -45,9 +53,12 @@ def declare(node: Node, name: str, default: Any, description: str, *, read_only:
                 )
             ]
         elif isinstance(default, float):
-            descriptor.floating_point_range = [FloatingPointRange(
-                from_value=float(minimum if minimum is not None else -1e300),
-                to_value=float(maximum if maximum is not None else 1e300))]  # fmt: skip
+            descriptor.floating_point_range = [
+                FloatingPointRange(
+                    from_value=float(minimum if minimum is not None else -1e300),
+                    to_value=float(maximum if maximum is not None else 1e300),
+                )
+            ]
     try:
         value = node.declare_parameter(name, default, descriptor).value
     except InvalidParameterTypeException as err:  # "-p seed:=abc": rclpy's own message names value and types
@@ -71,8 +82,9 @@ def publisher(node: Node, key: str, under: str = "") -> Any:
 def subscription(node: Node, key: str, callback: Callable[[Any], None], raw: bool = False, under: str = "") -> Any:
     """A subscription to topic ``key``; names as in :func:`publisher`."""
     topic = TOPICS[key]
-    return node.create_subscription(message_class(topic.msg_type), topic_name(key, under), callback,
-                                    qos_profile(topic.qos), raw=raw)  # fmt: skip
+    return node.create_subscription(
+        message_class(topic.msg_type), topic_name(key, under), callback, qos_profile(topic.qos), raw=raw
+    )
 
 
 class LatchedStatus:
@@ -115,8 +127,9 @@ def publish_waiting(node: Node, pub: Any, msg: Any, why: str) -> float:
         except Exception as err:  # noqa: BLE001 - rclpy's RCLError ("cannot publish data") is private
             if not node.context.ok():
                 raise
-            node.get_logger().warning(f"backpressure on {pub.topic_name}: {why} ({err}); waiting",
-                                      throttle_duration_sec=5.0)  # fmt: skip
+            node.get_logger().warning(
+                f"backpressure on {pub.topic_name}: {why} ({err}); waiting", throttle_duration_sec=5.0
+            )
 
 
 def topic_name(key: str, under: str = "") -> str:
@@ -155,7 +168,7 @@ def one_subscription_wait_set(context: Any) -> Any:
     """rcl's wait set for one subscription and one guard condition: the only private rclpy API in agrl_ros.
 
     rclpy has no public wait set (``rclpy.wait_for_message`` builds this same one from the same internals), and
-    the executor's costs 0.26 ms per round trip (see ``LockstepWait``). tests/test_ros_namespaces.py fails if
+    the executor's costs 0.26 ms per round trip (see ``LockstepWait``). tests/ros/test_namespaces.py fails if
     rclpy changes it.
     """
     from rclpy.impl.implementation_singleton import rclpy_implementation
@@ -226,8 +239,11 @@ def spin_lockstep(node: Node, executor: SingleThreadedExecutor, subscription: An
         executor.spin_once(timeout_sec=0)
 
 
-def run_node(make: Callable[[], Node], args: list[str] | None = None,
-             body: Callable[[Node, SingleThreadedExecutor], int | None] | None = None) -> int:  # fmt: skip
+def run_node(
+    make: Callable[[], Node],
+    args: list[str] | None = None,
+    body: Callable[[Node, SingleThreadedExecutor], int | None] | None = None,
+) -> int:
     """Init rclpy, build the node, spin it (or run ``body``) on a SingleThreadedExecutor, shut down cleanly.
 
     rclpy's own handlers turn SIGINT and SIGTERM into a context shutdown, so a terminated node still runs

@@ -59,24 +59,36 @@ class DecisionNode(Node):
     def __init__(self) -> None:
         super().__init__("decision_node")
         path = declare(self, "checkpoint", "", "policy checkpoint to load; empty = the shipped policy of scenario")
-        self.scenario = declare(self, "scenario", "", "scenario the policy must fit (refused at start otherwise); "
-                                "empty = the checkpoint's, checked against the bridge's spec when it arrives")
-        self.exploration = declare(self, "exploration", False,
-                                   "attribution-guided exploration on (epsilon schedule) or greedy",
-                                   read_only=False)  # fmt: skip
+        self.scenario = declare(
+            self,
+            "scenario",
+            "",
+            "scenario the policy must fit (refused at start otherwise); "
+            "empty = the checkpoint's, checked against the bridge's spec when it arrives",
+        )
+        self.exploration = declare(
+            self,
+            "exploration",
+            False,
+            "attribution-guided exploration on (epsilon schedule) or greedy",
+            read_only=False,
+        )
         self.schedule = EpsilonSchedule(
             declare(self, "epsilon_start", 1.0, "epsilon at decision 0", minimum=0.0, maximum=1.0),
             declare(self, "epsilon_end", 0.05, "epsilon floor", minimum=0.0, maximum=1.0),
             declare(self, "epsilon_decay", 5e-4, "epsilon = end + (start - end) exp(-decay t)", minimum=0.0),
         )
-        self.metric = declare(self, "metric", "euclidean", "attribution-change metric for exploration",
-                              choices=METRICS)  # fmt: skip
+        self.metric = declare(self, "metric", "euclidean", "attribution-change metric for exploration", choices=METRICS)
         self.seed = declare(self, "seed", 0, "seed of exploration and of the perturbation s~", minimum=0)
         self.publish_attribution = declare(
             self, "publish_attribution", True, "publish relevance, sensitivity and Q-values after each maneuver"
         )
-        self.publish_viewers = declare(self, "publish_viewers", True, "publish attribution/image and scene/markers "
-                                       "(best effort) after the attribution arrays")  # fmt: skip
+        self.publish_viewers = declare(
+            self,
+            "publish_viewers",
+            True,
+            "publish attribution/image and scene/markers (best effort) after the attribution arrays",
+        )
         self.add_post_set_parameters_callback(self._on_parameters)  # `ros2 param set ... exploration` takes effect
         limit_torch_threads()
         self.decisions = 0
@@ -87,19 +99,23 @@ class DecisionNode(Node):
         self.reloads = 0
         self.spec_mismatch: str | None = None  # set while the bridge's latched spec disagrees with the policy
         if self.scenario and self.scenario not in SCENARIOS:
-            raise ParameterError(f"decision_node: parameter scenario={self.scenario!r}: choose from "
-                                 f"{', '.join(SCENARIOS)} (or leave it empty)")  # fmt: skip
+            raise ParameterError(
+                f"decision_node: parameter scenario={self.scenario!r}: choose from "
+                f"{', '.join(SCENARIOS)} (or leave it empty)"
+            )
         try:
             checkpoint = load_checkpoint(Path(path) if path else shipped_policy_path(self.scenario or "lane-change"))
         except CheckpointError as err:
             raise StartupError(f"decision_node: cannot load the initial policy: {err}") from None
         if self.scenario:
             scenario = self.scenario
-            problem = spec_mismatch(self._spec_of(checkpoint), scenario, feature_names(scenario),
-                                    action_names(scenario))  # fmt: skip
+            problem = spec_mismatch(
+                self._spec_of(checkpoint), scenario, feature_names(scenario), action_names(scenario)
+            )
             if problem:
-                raise StartupError(f"decision_node: {checkpoint.path} does not fit scenario {scenario} (policy vs "
-                                   f"scenario: {problem})")  # fmt: skip
+                raise StartupError(
+                    f"decision_node: {checkpoint.path} does not fit scenario {scenario} (policy vs scenario: {problem})"
+                )
         self._install(checkpoint)
         self.pub_maneuver = publisher(self, "maneuver")
         self.pub_relevance = publisher(self, "relevance")
@@ -120,8 +136,9 @@ class DecisionNode(Node):
     # ------------------------------------------------------------------------------------------------
     def _install(self, checkpoint: Any) -> None:
         """Swap in a policy; the codecs follow its sizes (built once here, not per message)."""
-        policy = AttributionGuidedPolicy(checkpoint.model, checkpoint.feature_names, self.metric,
-                                         self.seed + 1000 * self.reloads)  # fmt: skip
+        policy = AttributionGuidedPolicy(
+            checkpoint.model, checkpoint.feature_names, self.metric, self.seed + 1000 * self.reloads
+        )
         n_features, n_actions = len(checkpoint.feature_names), len(checkpoint.action_names)
         self.checkpoint, self.policy = checkpoint, policy
         self.obs_codec = ObservationCodec(n_features)
@@ -138,20 +155,36 @@ class DecisionNode(Node):
 
     def _announce_policy(self) -> None:
         ck = self.checkpoint
-        self.pub_policy.publish(encode_json({
-            "path": str(ck.path), "scenario": ck.scenario, "method": ck.method, "n_features": len(ck.feature_names),
-            "n_actions": len(ck.action_names), "reloads": self.reloads,
-        }))  # fmt: skip
+        self.pub_policy.publish(
+            encode_json(
+                {
+                    "path": str(ck.path),
+                    "scenario": ck.scenario,
+                    "method": ck.method,
+                    "n_features": len(ck.feature_names),
+                    "n_actions": len(ck.action_names),
+                    "reloads": self.reloads,
+                }
+            )
+        )
 
     @staticmethod
     def _spec_of(checkpoint: Any) -> dict[str, Any]:
-        return {"scenario": checkpoint.scenario, "feature_names": list(checkpoint.feature_names),
-                "action_names": list(checkpoint.action_names)}  # fmt: skip
+        return {
+            "scenario": checkpoint.scenario,
+            "feature_names": list(checkpoint.feature_names),
+            "action_names": list(checkpoint.action_names),
+        }
 
     def status(self) -> dict[str, Any]:
-        return {"observations": self.decisions + self.fallbacks, "decisions": self.decisions,
-                "fallbacks": self.fallbacks, "dropped": self.gaps.lost, "reasons": dict(self.reasons),
-                "last_fallback": self.last_fallback}  # fmt: skip
+        return {
+            "observations": self.decisions + self.fallbacks,
+            "decisions": self.decisions,
+            "fallbacks": self.fallbacks,
+            "dropped": self.gaps.lost,
+            "reasons": dict(self.reasons),
+            "last_fallback": self.last_fallback,
+        }
 
     def _answer_safe(self, key: Any, kind: str, reason: str) -> None:
         """The fallback: lane keep for the step ``key`` names, one error line, counted by ``kind``."""
@@ -220,7 +253,9 @@ class DecisionNode(Node):
             self.get_logger().warning(
                 f"{lost} observations before episode {key.episode} step {key.step} never reached this node "
                 f"({self.gaps.lost} in all): the depth-10 queue overflowed, observations came faster than "
-                "decisions", throttle_duration_sec=1.0)  # fmt: skip
+                "decisions",
+                throttle_duration_sec=1.0,
+            )
 
     def on_checkpoint(self, msg: Any) -> None:
         try:
@@ -239,8 +274,7 @@ class DecisionNode(Node):
         old = self.checkpoint
         problem = spec_mismatch(self._spec_of(checkpoint), old.scenario, old.feature_names, old.action_names)
         if problem:
-            self.get_logger().error(f"keeping the current policy: {path} does not fit it (new vs running: "
-                                    f"{problem})")  # fmt: skip
+            self.get_logger().error(f"keeping the current policy: {path} does not fit it (new vs running: {problem})")
             return
         self.reloads += 1
         self._install(checkpoint)
@@ -265,9 +299,11 @@ class DecisionNode(Node):
 
     def close(self) -> None:
         self.status_out.close()
-        self.get_logger().info(f"{self.decisions} decisions, {self.fallbacks} lane-keep fallbacks {self.reasons}, "
-                               f"{self.gaps.lost} observations lost to a full queue, {self.reloads} "
-                               "reloads")  # fmt: skip
+        self.get_logger().info(
+            f"{self.decisions} decisions, {self.fallbacks} lane-keep fallbacks {self.reasons}, "
+            f"{self.gaps.lost} observations lost to a full queue, {self.reloads} "
+            "reloads"
+        )
 
 
 def main(args: list[str] | None = None) -> int:

@@ -49,10 +49,20 @@ def actor_namespaces(namespace: str, actors: int) -> list[str]:
     return [f"{namespace.rstrip('/')}/actor{i}" for i in range(actors)]
 
 
-def plan(actors: int = 0, namespace: str = "/agrl", scenario: str = "lane-change", method: str = "agrl",
-         seed: int = 0, steps_per_actor: int = 0, episodes: int = 0, trainer: bool = True,
-         use_sim_time: bool = False, bridge: dict[str, Any] | None = None, decision: dict[str, Any] | None = None,
-         learner: dict[str, Any] | None = None) -> list[NodeSpec]:  # fmt: skip
+def plan(
+    actors: int = 0,
+    namespace: str = "/agrl",
+    scenario: str = "lane-change",
+    method: str = "agrl",
+    seed: int = 0,
+    steps_per_actor: int = 0,
+    episodes: int = 0,
+    trainer: bool = True,
+    use_sim_time: bool = False,
+    bridge: dict[str, Any] | None = None,
+    decision: dict[str, Any] | None = None,
+    learner: dict[str, Any] | None = None,
+) -> list[NodeSpec]:
     """The nodes of a single loop (``actors=0``) or of an N-actor fleet; ``bridge``, ``decision`` and
     ``learner`` add parameters to every node of that kind (e.g. ``scenario_config``, ``checkpoint``, ``prior``).
 
@@ -69,9 +79,15 @@ def plan(actors: int = 0, namespace: str = "/agrl", scenario: str = "lane-change
     # the trainer exits once every bridge is done and received and its final checkpoint is out: what ends a run
     trainer_params = {"scenario": scenario, "method": method, "seed": seed, "exit_when_done": True, **(learner or {})}
     if actors == 0:
-        nodes = [NodeSpec("decision_node", namespace, {"scenario": scenario, "seed": seed, **sim_time,
-                                                       **(decision or {})}, dict(clock)),
-                 NodeSpec("sim_bridge_node", namespace, {"seed": seed, **run})]  # fmt: skip
+        nodes = [
+            NodeSpec(
+                "decision_node",
+                namespace,
+                {"scenario": scenario, "seed": seed, **sim_time, **(decision or {})},
+                dict(clock),
+            ),
+            NodeSpec("sim_bridge_node", namespace, {"seed": seed, **run}),
+        ]
         if trainer:
             nodes.append(NodeSpec("trainer_node", namespace, {**trainer_params, **sim_time}, dict(clock)))
         return nodes
@@ -79,8 +95,13 @@ def plan(actors: int = 0, namespace: str = "/agrl", scenario: str = "lane-change
     for i, ns in enumerate(actor_namespaces(namespace, actors)):
         eps = actor_epsilon(i, actors)
         explore = {"exploration": True, "epsilon_start": eps, "epsilon_end": eps}
-        nodes.append(NodeSpec("decision_node", ns, {"scenario": scenario, "seed": seed + i, **explore, **sim_time,
-                                                    **(decision or {})},
-                              {**clock, "checkpoint": f"{namespace}/checkpoint"}))  # fmt: skip
+        nodes.append(
+            NodeSpec(
+                "decision_node",
+                ns,
+                {"scenario": scenario, "seed": seed + i, **explore, **sim_time, **(decision or {})},
+                {**clock, "checkpoint": f"{namespace}/checkpoint"},
+            )
+        )
         nodes.append(NodeSpec("sim_bridge_node", ns, {"seed": seed + ACTOR_SEED_STRIDE * i, **run}))
     return nodes

@@ -70,8 +70,14 @@ class NodeProcesses:
         self.log_dir.mkdir(parents=True, exist_ok=True)
         self.procs: dict[str, subprocess.Popen] = {}
 
-    def start(self, name: str, params: dict[str, Any] | None = None, label: str | None = None,
-              namespace: str = DEFAULT_NAMESPACE, remap: dict[str, str] | None = None) -> subprocess.Popen:  # fmt: skip
+    def start(
+        self,
+        name: str,
+        params: dict[str, Any] | None = None,
+        label: str | None = None,
+        namespace: str = DEFAULT_NAMESPACE,
+        remap: dict[str, str] | None = None,
+    ) -> subprocess.Popen:
         """Start node ``name`` in ``namespace`` (its topics are relative) with ``remap`` rules and parameters."""
         label = label or name
         log = (self.log_dir / f"{label}.log").open("wb")

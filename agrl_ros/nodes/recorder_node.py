@@ -32,8 +32,11 @@ class RecorderNode(Node):
         self.until_done = declare(self, "until_done", False, "stop when the bridge announces it is done")
         unknown = [k for k in keys if k not in TOPICS]
         if unknown or not self.output:
-            raise ParameterError(f"recorder_node: parameter topics: unknown {unknown}, known {sorted(TOPICS)}"
-                                 if unknown else "recorder_node: the output parameter is required")  # fmt: skip
+            raise ParameterError(
+                f"recorder_node: parameter topics: unknown {unknown}, known {sorted(TOPICS)}"
+                if unknown
+                else "recorder_node: the output parameter is required"
+            )
         # the topics of this node's namespace (`agrl record --namespace`, or `-r __ns:=`), by their full names
         topics = {self.resolve_topic_name(TOPICS[k].relative): TOPICS[k].msg_type for k in keys}
         try:
@@ -48,7 +51,8 @@ class RecorderNode(Node):
         others = [self._subscribe(k) for k in keys if TOPICS[k].publisher != "sim_bridge_node"]
         deadline = time.monotonic() + MATCH_WAIT_S
         while time.monotonic() < deadline and any(
-                sub.get_publisher_count() < self.count_publishers(sub.topic_name) for sub in others):  # fmt: skip
+            sub.get_publisher_count() < self.count_publishers(sub.topic_name) for sub in others
+        ):
             time.sleep(0.01)
         if any(TOPICS[k].publisher == "decision_node" for k in keys):
             self._confirm_decision_node_sees_us()
@@ -81,14 +85,17 @@ class RecorderNode(Node):
         self.destroy_subscription(probe)
 
         if not got:  # none running yet (a recorder started first), or discovery is slow: say so
-            self.get_logger().warning(f"no decision node has matched this recorder within {MATCH_WAIT_S} s: if one "
-                                      "is running, its first messages may be missing")  # fmt: skip
+            self.get_logger().warning(
+                f"no decision node has matched this recorder within {MATCH_WAIT_S} s: if one "
+                "is running, its first messages may be missing"
+            )
 
     def _subscribe(self, key: str) -> Any:
         topic = TOPICS[key]
         name = self.resolve_topic_name(topic.relative)
-        return self.create_subscription(message_class(topic.msg_type), name, self._writer_for(name),
-                                        qos_profile(topic.qos), raw=True)  # fmt: skip
+        return self.create_subscription(
+            message_class(topic.msg_type), name, self._writer_for(name), qos_profile(topic.qos), raw=True
+        )
 
     def _writer_for(self, name: str) -> Any:
         def write(data: bytes) -> None:

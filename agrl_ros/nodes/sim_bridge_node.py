@@ -61,20 +61,32 @@ class SimBridgeNode(Node):
         """``node_options`` go to ``rclpy.node.Node`` (e.g. ``parameter_overrides`` for an in-process bridge)."""
         super().__init__("sim_bridge_node", **node_options)
         self.scenario = declare(self, "scenario", "lane-change", "scenario to run", choices=SCENARIOS)
-        config = declare(self, "scenario_config", "{}", "JSON object of scenario config overrides "
-                         '(e.g. {"duration": 30, "road_engine": "fast"})')  # fmt: skip
+        config = declare(
+            self,
+            "scenario_config",
+            "{}",
+            'JSON object of scenario config overrides (e.g. {"duration": 30, "road_engine": "fast"})',
+        )
         self.seed = declare(self, "seed", 0, "seed of the first episode; episode i uses seed + i", minimum=0)
-        self.episodes = declare(self, "episodes", 0, "episodes to run, then exit (0 = run until stopped)",
-                                minimum=0)  # fmt: skip
-        self.mode = declare(self, "mode", "lockstep", "wait for each maneuver, or step at rate_hz",
-                            choices=("lockstep", "free"))  # fmt: skip
+        self.episodes = declare(self, "episodes", 0, "episodes to run, then exit (0 = run until stopped)", minimum=0)
+        self.mode = declare(
+            self, "mode", "lockstep", "wait for each maneuver, or step at rate_hz", choices=("lockstep", "free")
+        )
         self.rate_hz = declare(self, "rate_hz", 10.0, "free-running mode: steps per second", minimum=0.01)
-        self.timeout_s = declare(self, "decision_timeout_s", 1.0,
-                                 "lock-step mode: wait this long for the maneuver, then apply lane keep",
-                                 minimum=0.0)  # fmt: skip
-        self.wait_for_decider_s = declare(self, "wait_for_decider_s", 30.0,
-                                          "before the first step, wait this long for a decision node to connect",
-                                          minimum=0.0)  # fmt: skip
+        self.timeout_s = declare(
+            self,
+            "decision_timeout_s",
+            1.0,
+            "lock-step mode: wait this long for the maneuver, then apply lane keep",
+            minimum=0.0,
+        )
+        self.wait_for_decider_s = declare(
+            self,
+            "wait_for_decider_s",
+            30.0,
+            "before the first step, wait this long for a decision node to connect",
+            minimum=0.0,
+        )
         self.max_steps = declare(
             self,
             "max_steps",
@@ -83,23 +95,29 @@ class SimBridgeNode(Node):
             minimum=0,
         )
         self.wait_for = declare(
-            self, "wait_for_subscribers", [""],
+            self,
+            "wait_for_subscribers",
+            [""],
             'before the first step, also wait for matched subscribers: topic keys, "key" or "key:count" '
             '(e.g. ["episode", "replay:2"]); bounded by wait_for_decider_s',
-        )  # fmt: skip
+        )
         self._recorder_seen: tuple[Any, float] = (None, 0.0)  # (recorder, its subscriptions), since when
         self.wait_for_recorder = declare(
-            self, "wait_for_recorder", False,
+            self,
+            "wait_for_recorder",
+            False,
             f"before the first step, wait for a {RECORDER_NODE} (agrl record) to appear, bounded by "
             "wait_for_decider_s; one already running is always waited for until it subscribes to what it records",
-        )  # fmt: skip
+        )
         self.busy_wait_s = declare(
-            self, "busy_wait_s", 0.002,
+            self,
+            "busy_wait_s",
+            0.002,
             "lock-step mode: poll for the maneuver this long before blocking (0 = block at once). A core that "
             "idles for the round trip runs the next env.step slower (measured 25 % after a 1 ms sleep on this "
             "VM); polling keeps it busy for about the round trip, not longer",
             minimum=0.0,
-        )  # fmt: skip
+        )
         self.publish_replay = declare(self, "publish_replay", True, "publish transitions on the replay topic")
         try:
             overrides = json.loads(config)
@@ -113,24 +131,32 @@ class SimBridgeNode(Node):
 
         unknown = sorted(set(overrides) - set(default_config(self.scenario)))
         if unknown:  # a typo would otherwise be ignored silently
-            raise ParameterError(f"sim_bridge_node: parameter scenario_config: {', '.join(unknown)} are not "
-                                 f"{self.scenario} config keys (docs/scenarios.md lists them)")  # fmt: skip
+            raise ParameterError(
+                f"sim_bridge_node: parameter scenario_config: {', '.join(unknown)} are not "
+                f"{self.scenario} config keys (docs/scenarios.md lists them)"
+            )
         try:
             self.env = sim_bridge.make(self.scenario, **overrides)
         except Exception as err:  # noqa: BLE001 - a bad override is a start-up error, not a traceback
-            raise ParameterError(f"sim_bridge_node: parameter scenario_config: cannot build {self.scenario} with "
-                                 f"{overrides}: {err}") from None  # fmt: skip
+            raise ParameterError(
+                f"sim_bridge_node: parameter scenario_config: cannot build {self.scenario} with {overrides}: {err}"
+            ) from None
         from sim_bridge.metrics import EpisodeMetrics
 
         self.metrics_class = EpisodeMetrics
         env = self.env.unwrapped
         self.feature_names, self.action_names = tuple(env.feature_names), tuple(env.action_names)
         # msg_spec is the contract the other nodes read: an env that drifted from it must not start
-        drift = spec_mismatch(spec_payload(self.scenario, self.feature_names, self.action_names), self.scenario,
-                              feature_names(self.scenario), action_names(self.scenario))  # fmt: skip
+        drift = spec_mismatch(
+            spec_payload(self.scenario, self.feature_names, self.action_names),
+            self.scenario,
+            feature_names(self.scenario),
+            action_names(self.scenario),
+        )
         if drift:
-            raise StartupError(f"sim_bridge_node: {self.scenario} env does not follow msg_spec (env vs msg_spec: "
-                               f"{drift})")  # fmt: skip
+            raise StartupError(
+                f"sim_bridge_node: {self.scenario} env does not follow msg_spec (env vs msg_spec: {drift})"
+            )
         n_f, n_a = len(self.feature_names), len(self.action_names)
         self.obs_codec, self.maneuver_codec = ObservationCodec(n_f), ManeuverCodec(n_a)
         self.step_codec, self.transition_codec = StepCodec(), TransitionCodec(n_f, n_a)
@@ -180,15 +206,23 @@ class SimBridgeNode(Node):
     def publish_clock(self) -> None:
         sim_time = self.sim_time()
         sec = int(sim_time)
-        self.clock_msg.clock.sec, self.clock_msg.clock.nanosec = sec, min(int(round((sim_time - sec) * 1e9)),
-                                                                          999_999_999)  # fmt: skip
+        self.clock_msg.clock.sec, self.clock_msg.clock.nanosec = (
+            sec,
+            min(int(round((sim_time - sec) * 1e9)), 999_999_999),
+        )
         self.pub_clock.publish(self.clock_msg)
 
     def wait_for_decider(self, executor: SingleThreadedExecutor) -> None:
         """Wait until a decision node's subscription and publisher are matched: a reliable, volatile topic
         drops what is published before the match, which would cost the first step a timeout."""
-        publishers = {"observation": self.pub_obs, "step": self.pub_step, "replay": self.pub_replay,
-                      "episode": self.pub_episode, "spec": self.pub_spec, "clock": self.pub_clock}  # fmt: skip
+        publishers = {
+            "observation": self.pub_obs,
+            "step": self.pub_step,
+            "replay": self.pub_replay,
+            "episode": self.pub_episode,
+            "spec": self.pub_spec,
+            "clock": self.pub_clock,
+        }
         wanted = []
         for item in (w for w in self.wait_for if w):
             key, _, count = item.partition(":")
@@ -204,8 +238,10 @@ class SimBridgeNode(Node):
                 executor.spin_once(timeout_sec=0.2)  # let the other side see the match too
                 return
             executor.spin_once(timeout_sec=0.05)
-        self.get_logger().warning(f"no decision node{' or recorder' if self.wait_for_recorder else ''} (or "
-                                  f"wait_for_subscribers) after {self.wait_for_decider_s} s; starting anyway")
+        self.get_logger().warning(
+            f"no decision node{' or recorder' if self.wait_for_recorder else ''} (or "
+            f"wait_for_subscribers) after {self.wait_for_decider_s} s; starting anyway"
+        )
 
     def recorder_ready(self, publishers: Any) -> bool:
         """True unless a recorder is expected or running and not yet matched on every topic of ours it
@@ -281,8 +317,9 @@ class SimBridgeNode(Node):
         env_time = 0.0  # wall time inside env.step: the rest of wall_s is ROS and waiting
         backpressure_s = 0.0  # wall time publishing replay: ~0 unless a learner fell behind (publish_waiting)
         started = time.perf_counter()
-        self.pub_episode.publish(encode_json({"event": "start", "episode": episode, "scenario": self.scenario,
-                                              "seed": self.seed + episode}))  # fmt: skip
+        self.pub_episode.publish(
+            encode_json({"event": "start", "episode": episode, "scenario": self.scenario, "seed": self.seed + episode})
+        )
         step, done = 0, False
         next_tick = time.monotonic()
         key, sent = self.send_observation(episode, step, obs)
@@ -318,22 +355,35 @@ class SimBridgeNode(Node):
             metrics.add(reward, info)
             self.pub_step.publish(self.step_codec.encode_step(acted, reward, info, terminated, truncated, action))
             if self.publish_replay:
-                backpressure_s += publish_waiting(self, self.pub_replay, self.transition_codec.encode_transition(
-                    acted, obs, action, reward, next_obs, terminated, truncated), "the learner is behind")  # fmt: skip
+                backpressure_s += publish_waiting(
+                    self,
+                    self.pub_replay,
+                    self.transition_codec.encode_transition(
+                        acted, obs, action, reward, next_obs, terminated, truncated
+                    ),
+                    "the learner is behind",
+                )
             self.publish_clock()
             obs, step = next_obs, step + 1
         wall = time.perf_counter() - started
         lat = np.asarray(latencies) * 1e3
         summary = {
-            "event": "end", "episode": episode, "scenario": self.scenario, **metrics.summary(),
-            "terminated": bool(terminated), "truncated": bool(truncated), "wall_s": wall,
-            "steps_per_s": step / wall if wall > 0 else 0.0, "env_step_s": env_time,
-            "replay_backpressure_s": backpressure_s, "decision_timeouts": timeouts,
+            "event": "end",
+            "episode": episode,
+            "scenario": self.scenario,
+            **metrics.summary(),
+            "terminated": bool(terminated),
+            "truncated": bool(truncated),
+            "wall_s": wall,
+            "steps_per_s": step / wall if wall > 0 else 0.0,
+            "env_step_s": env_time,
+            "replay_backpressure_s": backpressure_s,
+            "decision_timeouts": timeouts,
             "rejected_maneuvers": self.rejected - rejected_before,
             "decision_latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
             "decision_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
             "decision_latency_ms": [round(float(x), 4) for x in lat],
-        }  # fmt: skip
+        }
         self.pub_episode.publish(encode_json(summary))
         log.info(
             f"episode {episode}: return {summary['return']:.2f}, success {summary['success']}, collision "

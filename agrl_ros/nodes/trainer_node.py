@@ -78,28 +78,52 @@ class ActorStream:
 class TrainerNode(Node):
     def __init__(self) -> None:
         super().__init__("trainer_node")
-        actors = declare(self, "actors", [""], "namespaces whose replay topics to learn from, relative ones "
-                         'resolved in this node\'s ("car1" under /agrl is /agrl/car1); "" = this node\'s own')
-        self.scenario = declare(self, "scenario", "lane-change", "scenario the transitions come from",
-                                choices=SCENARIOS)  # fmt: skip
+        actors = declare(
+            self,
+            "actors",
+            [""],
+            "namespaces whose replay topics to learn from, relative ones "
+            'resolved in this node\'s ("car1" under /agrl is /agrl/car1); "" = this node\'s own',
+        )
+        self.scenario = declare(
+            self, "scenario", "lane-change", "scenario the transitions come from", choices=SCENARIOS
+        )
         self.method = declare(self, "method", "agrl", "learning method (agrl_ros.hyperparams.METHODS)")
         self.seed = declare(self, "seed", 0, "seed of the agent", minimum=0)
-        self.mode = declare(self, "mode", "online", "learn from the replay topic, or from a recording",
-                            choices=("online", "offline"))  # fmt: skip
+        self.mode = declare(
+            self, "mode", "online", "learn from the replay topic, or from a recording", choices=("online", "offline")
+        )
         self.bag = declare(self, "bag", "", "offline mode: rosbag2 directory to train on")
-        self.offline_epochs = declare(self, "offline_epochs", 1, "offline mode: passes over the recording",
-                                      minimum=1)  # fmt: skip
-        self.checkpoint_dir = Path(declare(self, "checkpoint_dir", "agrl_checkpoints",
-                                           "directory the checkpoints are written to"))  # fmt: skip
-        self.checkpoint_every = declare(self, "checkpoint_every", 1000,
-                                        "online mode: write and announce a checkpoint every N transitions",
-                                        minimum=1)  # fmt: skip
-        self.exit_when_done = declare(self, "exit_when_done", False, "online mode: exit once every actor's "
-                                      "bridge is done and received and the final checkpoint is announced")
-        prior = declare(self, "prior", "", "global prior for the gate (eq. 15-17); empty = the shipped "
-                        "lane-change prior for the methods that need one")  # fmt: skip
-        overrides = declare(self, "agent_overrides", "{}", "JSON object of TrainConfig overrides "
-                            '(e.g. {"buffer_size": 100000, "learning_starts": 512})')  # fmt: skip
+        self.offline_epochs = declare(self, "offline_epochs", 1, "offline mode: passes over the recording", minimum=1)
+        self.checkpoint_dir = Path(
+            declare(self, "checkpoint_dir", "agrl_checkpoints", "directory the checkpoints are written to")
+        )
+        self.checkpoint_every = declare(
+            self,
+            "checkpoint_every",
+            1000,
+            "online mode: write and announce a checkpoint every N transitions",
+            minimum=1,
+        )
+        self.exit_when_done = declare(
+            self,
+            "exit_when_done",
+            False,
+            "online mode: exit once every actor's bridge is done and received and the final checkpoint is announced",
+        )
+        prior = declare(
+            self,
+            "prior",
+            "",
+            "global prior for the gate (eq. 15-17); empty = the shipped "
+            "lane-change prior for the methods that need one",
+        )
+        overrides = declare(
+            self,
+            "agent_overrides",
+            "{}",
+            'JSON object of TrainConfig overrides (e.g. {"buffer_size": 100000, "learning_starts": 512})',
+        )
         limit_torch_threads()
         try:
             self.overrides = json.loads(overrides)
@@ -114,11 +138,13 @@ class TrainerNode(Node):
         try:
             spec = method_spec(self.method)
             prior_arg = (prior or str(shipped_prior_path(self.scenario))) if spec.prior else None
-            self.agent = build_agent(self.method, self.features, self.actions, self.scenario, self.seed,
-                                     prior=prior_arg, **self.overrides)  # fmt: skip
+            self.agent = build_agent(
+                self.method, self.features, self.actions, self.scenario, self.seed, prior=prior_arg, **self.overrides
+            )
         except Exception as err:  # noqa: BLE001 - unknown method, bad prior or override: explain and stop
-            raise ParameterError(f"trainer_node: cannot build a {self.method} agent (method, prior, "
-                                 f"agent_overrides): {err}") from None  # fmt: skip
+            raise ParameterError(
+                f"trainer_node: cannot build a {self.method} agent (method, prior, agent_overrides): {err}"
+            ) from None
         self.codec = TransitionCodec(len(self.features), len(self.actions))
         self.pub_checkpoint = publisher(self, "checkpoint")
         self.actors = {name: ActorStream(name) for name in dict.fromkeys(actors)}
@@ -132,8 +158,9 @@ class TrainerNode(Node):
             try:
                 self.resolve_topic_name(topic_name("replay", name))
             except Exception as err:  # noqa: BLE001 - InvalidTopicNameException: its first line says why
-                raise ParameterError(f"trainer_node: parameter actors: {name!r} is not a namespace: "
-                                     f"{str(err).splitlines()[0]}") from None  # fmt: skip
+                raise ParameterError(
+                    f"trainer_node: parameter actors: {name!r} is not a namespace: {str(err).splitlines()[0]}"
+                ) from None
         if self.mode == "online":
             for actor in self.actors.values():
                 replay = subscription(self, "replay", lambda msg, a=actor: self.on_transition(a, msg), under=actor.name)
@@ -142,8 +169,9 @@ class TrainerNode(Node):
                 actor.topic = replay.topic_name
         elif not self.bag:
             raise ParameterError("trainer_node: mode offline needs the bag parameter")
-        self.get_logger().info(f"{self.mode} {self.method} trainer for {self.scenario}; checkpoints in "
-                               f"{self.checkpoint_dir}")  # fmt: skip
+        self.get_logger().info(
+            f"{self.mode} {self.method} trainer for {self.scenario}; checkpoints in {self.checkpoint_dir}"
+        )
 
     # ------------------------------------------------------------------------------------------------
     def reject(self, actor: ActorStream, reason: str) -> None:
@@ -168,9 +196,11 @@ class TrainerNode(Node):
         self.status_out.changed()
         lost = actor.gaps.see(t.key.episode, t.key.step)
         if lost:
-            self.get_logger().warning(f"{lost} transitions before episode {t.key.episode} step {t.key.step} of "
-                                      f"{actor.topic} are missing ({actor.gaps.lost} in all)",
-                                      throttle_duration_sec=1.0)  # fmt: skip
+            self.get_logger().warning(
+                f"{lost} transitions before episode {t.key.episode} step {t.key.step} of "
+                f"{actor.topic} are missing ({actor.gaps.lost} in all)",
+                throttle_duration_sec=1.0,
+            )
         self.agent.observe(t.obs, t.action, t.reward, t.next_obs, t.terminated, t.truncated)
         stats = self.agent.learn()
         if stats is not None:
@@ -182,8 +212,10 @@ class TrainerNode(Node):
         problem = spec_mismatch(spec, self.scenario, self.features, self.actions)
         if problem is None:
             return None
-        return f"its transitions come from another task (theirs vs this trainer's: {problem}); scenario:=" \
-               f"{spec.get('scenario')} would fit"  # fmt: skip
+        return (
+            f"its transitions come from another task (theirs vs this trainer's: {problem}); scenario:="
+            f"{spec.get('scenario')} would fit"
+        )
 
     def on_spec(self, actor: ActorStream, msg: Any) -> None:
         try:
@@ -196,8 +228,11 @@ class TrainerNode(Node):
 
     def on_transition(self, actor: ActorStream, msg: Any) -> None:
         # No checkpoint before the first update: the decision node would swap in an untrained policy.
-        if self.learn_from(actor, msg) and self.updates > 0 and \
-                self.agent.step_count - self.last_saved_step >= self.checkpoint_every:  # fmt: skip
+        if (
+            self.learn_from(actor, msg)
+            and self.updates > 0
+            and self.agent.step_count - self.last_saved_step >= self.checkpoint_every
+        ):
             self.save_and_announce()
         self.announce_final_if_done()
 
@@ -226,8 +261,9 @@ class TrainerNode(Node):
             self.get_logger().info("every actor is done and received: final checkpoint")
             self.save_and_announce()
         elif self.updates == 0:
-            self.get_logger().warning(f"every actor is done: {self.agent.step_count} transitions made no update, "
-                                      "so there is no checkpoint")  # fmt: skip
+            self.get_logger().warning(
+                f"every actor is done: {self.agent.step_count} transitions made no update, so there is no checkpoint"
+            )
 
     def save_and_announce(self) -> Path:
         """Atomic write (agent.save → save_checkpoint: temp file + rename), then the announcement."""
@@ -236,8 +272,9 @@ class TrainerNode(Node):
         self.agent.save(path, replay=False, extra={"trained_by": f"trainer_node ({self.mode})"})
         self.last_saved_step = step
         try:
-            self.pub_checkpoint.publish(encode_json(checkpoint_payload(str(path.resolve()), step, self.scenario,
-                                                                       self.method)))  # fmt: skip
+            self.pub_checkpoint.publish(
+                encode_json(checkpoint_payload(str(path.resolve()), step, self.scenario, self.method))
+            )
         except Exception as err:  # noqa: BLE001 - after shutdown the file is written but nobody can be told
             self.get_logger().warning(f"checkpoint {path} written but not announced: {err}")
         loss = f", loss {self.last_loss:.4f}" if self.last_loss is not None else ""
@@ -268,26 +305,38 @@ class TrainerNode(Node):
                         self.reject(actor, str(err))
                         continue
                     count += self.learn_from(actor, msg)
-                log.info(f"epoch {epoch + 1}/{self.offline_epochs}: {count} transitions from {self.bag}, "
-                         f"{self.rejected} rejected so far, {self.lost()} missing")  # fmt: skip
+                log.info(
+                    f"epoch {epoch + 1}/{self.offline_epochs}: {count} transitions from {self.bag}, "
+                    f"{self.rejected} rejected so far, {self.lost()} missing"
+                )
                 if count == 0:
                     others = sorted(bag_topics(self.bag))
                     hint = [t for t in others if t.endswith("/replay")]
-                    log.error(f"{self.bag} holds no usable {', '.join(by_topic)} transitions ({self.rejected} "
-                              f"rejected); its topics: {others}" + (
-                                  f" (start the trainer in the namespace of one of {hint} with -r __ns:=..., or "
-                                  "list them in actors:=[...])" if hint else ""))  # fmt: skip
+                    log.error(
+                        f"{self.bag} holds no usable {', '.join(by_topic)} transitions ({self.rejected} "
+                        f"rejected); its topics: {others}"
+                        + (
+                            f" (start the trainer in the namespace of one of {hint} with -r __ns:=..., or "
+                            "list them in actors:=[...])"
+                            if hint
+                            else ""
+                        )
+                    )
                     return 1
         except (RecordingError, OSError) as err:
             log.error(f"cannot read the recording: {err}")
             return 1
         if self.updates == 0:
-            log.error(f"{self.agent.step_count} transitions made no update (learning starts after "
-                      f"{max(self.agent.config.learning_starts, self.agent.config.batch_size)}): no checkpoint "
-                      "written")  # fmt: skip
+            log.error(
+                f"{self.agent.step_count} transitions made no update (learning starts after "
+                f"{max(self.agent.config.learning_starts, self.agent.config.batch_size)}): no checkpoint "
+                "written"
+            )
             return 1
-        log.info(f"trained offline in {time.perf_counter() - started:.1f} s: {self.updates} updates, "
-                 f"{self.rejected} transitions rejected, {self.lost()} missing from the recording")  # fmt: skip
+        log.info(
+            f"trained offline in {time.perf_counter() - started:.1f} s: {self.updates} updates, "
+            f"{self.rejected} transitions rejected, {self.lost()} missing from the recording"
+        )
         self.save_and_announce()
         end = time.monotonic() + 0.5  # let a listening decision node receive the announcement
         while time.monotonic() < end:
@@ -308,17 +357,23 @@ class TrainerNode(Node):
                 return problem
             seen += 1
         if not seen:
-            self.get_logger().warning(f"{self.bag} has no spec topic: its scenario cannot be checked, only the row "
-                                      "width")  # fmt: skip
+            self.get_logger().warning(
+                f"{self.bag} has no spec topic: its scenario cannot be checked, only the row width"
+            )
         return None
 
     def lost(self) -> int:
         return sum(actor.gaps.lost for actor in self.actors.values())
 
     def status(self) -> dict[str, Any]:
-        return {"actors": {a.topic: a.counts() for a in self.actors.values()}, "transitions": self.agent.step_count,
-                "updates": self.updates, "rejected": self.rejected, "lost": self.lost(),
-                "last_checkpoint_step": self.last_saved_step}  # fmt: skip
+        return {
+            "actors": {a.topic: a.counts() for a in self.actors.values()},
+            "transitions": self.agent.step_count,
+            "updates": self.updates,
+            "rejected": self.rejected,
+            "lost": self.lost(),
+            "last_checkpoint_step": self.last_saved_step,
+        }
 
     def close(self) -> None:
         # Checkpoints already written stay (each is a complete file under its own name); a final one keeps

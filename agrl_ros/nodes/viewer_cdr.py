@@ -3,7 +3,7 @@
 Why: rclpy builds a 13-marker MarkerArray as Python objects and then converts every nested field to C on
 publish; measured here, 216 µs + 148 µs per decision, 30× the decision itself (11 µs on the fused kernel).
 Writing the bytes takes a small fraction of that. Only what the viewers use is written (no points,
-colours, textures, UVs or meshes), and tests/test_viewers.py holds the bytes equal to
+colours, textures, UVs or meshes), and tests/ros/test_viewers.py holds the bytes equal to
 ``rclpy.serialization.serialize_message`` of the same messages built the ordinary way
 (``viewer_msgs.image_message`` / ``marker_array``).
 
@@ -28,9 +28,22 @@ _POSE_SCALE_COLOUR_LIFETIME = struct.Struct("<10d4fiI")  # position, orientation
 # After `lifetime` (which ends 8-aligned): frame_locked false, 3 pad, points [] and colors [], texture_resource
 # "", 3 pad, the texture (CompressedImage: stamp 0 0, frame_id "", 3 pad, format "", 3 pad, data []) and
 # uv_coordinates []; the text starts 4-aligned after it.
-_AFTER_LIFETIME = (b"\x00" + b"\x00" * 3 + struct.pack("<II", 0, 0) + struct.pack("<I", 1) + b"\x00" + b"\x00" * 3
-                   + struct.pack("<iI", 0, 0) + struct.pack("<I", 1) + b"\x00" + b"\x00" * 3 + struct.pack("<I", 1)
-                   + b"\x00" + b"\x00" * 3 + struct.pack("<II", 0, 0))  # fmt: skip
+_AFTER_LIFETIME = (
+    b"\x00"
+    + b"\x00" * 3
+    + struct.pack("<II", 0, 0)
+    + struct.pack("<I", 1)
+    + b"\x00"
+    + b"\x00" * 3
+    + struct.pack("<iI", 0, 0)
+    + struct.pack("<I", 1)
+    + b"\x00"
+    + b"\x00" * 3
+    + struct.pack("<I", 1)
+    + b"\x00"
+    + b"\x00" * 3
+    + struct.pack("<II", 0, 0)
+)
 
 _DEFAULT_VALUES = (0.0,) * 6 + (1.0,) + (0.0,) * 7  # a default Marker: identity orientation (w = 1), all else 0
 
@@ -52,8 +65,16 @@ class _Writer:
         self.buf += struct.pack("<iI", *stamp)
         self.string(frame)
 
-    def marker(self, stamp: tuple[int, int], frame: str, ns: str, kind: int, action: int,
-               values: Sequence[float] = _DEFAULT_VALUES, text: str = "") -> None:  # fmt: skip
+    def marker(
+        self,
+        stamp: tuple[int, int],
+        frame: str,
+        ns: str,
+        kind: int,
+        action: int,
+        values: Sequence[float] = _DEFAULT_VALUES,
+        text: str = "",
+    ) -> None:
         """``values``: position (3), orientation (4), scale (3), colour (4)."""
         self.header(stamp, frame)
         self.string(ns)

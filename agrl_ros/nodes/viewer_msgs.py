@@ -31,12 +31,26 @@ def frame_id(namespace: str) -> str:
 def image_message(pixels: np.ndarray, header: Header) -> Image:
     """``[H, W, 3]`` uint8 RGB → an rgb8 Image."""
     height, width, _ = pixels.shape
-    return Image(header=header, height=height, width=width, encoding="rgb8", is_bigendian=0, step=3 * width,
-                 data=np.ascontiguousarray(pixels, dtype=np.uint8).tobytes())  # fmt: skip
+    return Image(
+        header=header,
+        height=height,
+        width=width,
+        encoding="rgb8",
+        is_bigendian=0,
+        step=3 * width,
+        data=np.ascontiguousarray(pixels, dtype=np.uint8).tobytes(),
+    )
 
 
-def _marker(header: Header, ns: str, kind: int, xyz: Sequence[float], size: Sequence[float],
-            rgba: Sequence[float], text: str = "") -> Marker:  # fmt: skip
+def _marker(
+    header: Header,
+    ns: str,
+    kind: int,
+    xyz: Sequence[float],
+    size: Sequence[float],
+    rgba: Sequence[float],
+    text: str = "",
+) -> Marker:
     marker = Marker(header=header, ns=ns, id=0, type=kind, action=Marker.ADD, text=text)
     marker.pose.position.x, marker.pose.position.y, marker.pose.position.z = (float(v) for v in xyz)
     marker.pose.orientation.w = 1.0
@@ -50,8 +64,10 @@ def marker_array(boxes: Sequence[Box], labels: Sequence[Label], header: Header) 
     TEXT_VIEW_FACING per label; each has its own ``ns`` (the slot or label name) and id 0."""
     markers = [Marker(header=header, action=Marker.DELETEALL)]
     markers += [_marker(header, b.name, Marker.CUBE, (b.x, b.y, b.z), b.size, b.rgba) for b in boxes]
-    markers += [_marker(header, lb.name, Marker.TEXT_VIEW_FACING, (lb.x, lb.y, lb.z), (0.0, 0.0, TEXT_HEIGHT),
-                        lb.rgba, lb.text) for lb in labels]  # fmt: skip
+    markers += [
+        _marker(header, lb.name, Marker.TEXT_VIEW_FACING, (lb.x, lb.y, lb.z), (0.0, 0.0, TEXT_HEIGHT), lb.rgba, lb.text)
+        for lb in labels
+    ]
     return MarkerArray(markers=markers)
 
 
@@ -82,7 +98,8 @@ class ViewerPublisher:
             pixels = relevance_image(decision.relevance, decision.action)
             self.pub_image.publish(image_cdr(pixels, stamp, self.frame))
         if markers:
-            boxes, labels = scene(state, decision.relevance, decision.q, decision.action, action_names,
-                                  decision.explored)  # fmt: skip
+            boxes, labels = scene(
+                state, decision.relevance, decision.q, decision.action, action_names, decision.explored
+            )
             self.pub_markers.publish(marker_array_cdr(boxes, labels, stamp, self.frame))
         return image or markers

@@ -1,6 +1,6 @@
 """The fast engine stays bit-identical to stock under the calibrated (-v1) mechanisms, over long episodes.
 
-tests/test_fast_road.py compares short episodes of random actions. Here the rule-based expert drives long
+tests/sim/test_fast_road.py compares short episodes of random actions. Here the rule-based expert drives long
 enough for what the calibration added to happen: per-lane speed bands and the refill of the traffic window,
 MOBIL with politeness, overtaking lane changes, and the ramp vehicle's gap acceptance and lane-end wait.
 """
@@ -36,8 +36,10 @@ def test_expert_episodes_are_bit_identical_on_both_engines(scenario: str, decisi
     for seed in range(2):
         fast, stock = _trace("fast", scenario, seed, decisions), _trace("stock", scenario, seed, decisions)
         assert len(fast) == len(stock) >= min(decisions, 20)
-        assert fast == stock, f"{scenario} seed {seed}: first difference at decision " \
-            f"{next(i for i, (a, b) in enumerate(zip(fast, stock, strict=False)) if a != b)}"  # fmt: skip
+        assert fast == stock, (
+            f"{scenario} seed {seed}: first difference at decision "
+            f"{next(i for i, (a, b) in enumerate(zip(fast, stock, strict=False)) if a != b)}"
+        )
 
 
 def test_the_ramp_vehicle_merged_in_the_compared_episodes() -> None:

@@ -158,7 +158,12 @@ def test_cdr_bytes_are_what_rclpy_writes():
 
 def test_frame_ids():
     assert [frame_id(ns) for ns in ("/", "", "/agrl", "/car1/", "/fleet/car1")] == [
-        "ego", "ego", "agrl/ego", "car1/ego", "fleet/car1/ego"]  # fmt: skip
+        "ego",
+        "ego",
+        "agrl/ego",
+        "car1/ego",
+        "fleet/car1/ego",
+    ]
 
 
 def test_unwatched_streams_are_not_rendered():
@@ -176,14 +181,15 @@ def test_unwatched_streams_are_not_rendered():
         images = client.collect("image")
         assert client.spin_until(lambda: viewer.pub_image.get_subscription_count() == 1, 10.0)
         assert client.spin_until(lambda: viewer.publish(StepKey(0, 2, 2, 0), state, decision, ACTIONS) and images, 10.0)
-        np.testing.assert_array_equal(np.frombuffer(bytes(images[0].data), np.uint8).reshape(36, 446, 3),
-                                      relevance_image(decision.relevance, 2))  # fmt: skip
+        np.testing.assert_array_equal(
+            np.frombuffer(bytes(images[0].data), np.uint8).reshape(36, 446, 3), relevance_image(decision.relevance, 2)
+        )
 
 
 def test_shipped_layouts_name_the_topics_and_frame():
     import yaml
 
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     layout = json.loads((root / "config" / "agrl_foxglove.json").read_text())
     panels = layout["configById"]
     assert panels["Image!agrl_attribution"]["imageMode"]["imageTopic"] == TOPICS["image"].name()
@@ -215,17 +221,42 @@ def run(tmp_path_factory):
         procs.start("decision_node", namespace=NS)
         procs.start("decision_node", {"publish_viewers": False}, label="decision_off", namespace=NS_OFF)
         assert client.wait_for_publishers(("image", "markers", "relevance", "maneuver"), 60.0), procs.log(
-            "decision_node")[-3000:]  # fmt: skip
+            "decision_node"
+        )[-3000:]
         with open(root / "record.log", "wb") as log:
             cli = subprocess.Popen(
-                [sys.executable, "-m", "agrl_ros.cli", "record", str(root / "bag"), "--namespace", NS, "--until-done",
-                 "--topics", "image", "markers", "relevance", "maneuver", "episode"],
-                stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))  # fmt: skip
+                [
+                    sys.executable,
+                    "-m",
+                    "agrl_ros.cli",
+                    "record",
+                    str(root / "bag"),
+                    "--namespace",
+                    NS,
+                    "--until-done",
+                    "--topics",
+                    "image",
+                    "markers",
+                    "relevance",
+                    "maneuver",
+                    "episode",
+                ],
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=dict(os.environ),
+            )
         procs.procs["agrl_record"] = cli
-        bridge = procs.start("sim_bridge_node", {"episodes": 1, "scenario_config": json.dumps(FAST), "seed": 3,
-                                                 "wait_for_recorder": True,
-                                                 "wait_for_subscribers": ["episode:2", "observation:2"]},
-                             namespace=NS)  # fmt: skip
+        bridge = procs.start(
+            "sim_bridge_node",
+            {
+                "episodes": 1,
+                "scenario_config": json.dumps(FAST),
+                "seed": 3,
+                "wait_for_recorder": True,
+                "wait_for_subscribers": ["episode:2", "observation:2"],
+            },
+            namespace=NS,
+        )
         ends = client.wait_done(120.0, alive=lambda: bridge.poll() is None)
         assert cli.wait(30) == 0, (root / "record.log").read_text()[-2000:]
         client.spin_until(lambda: False, 0.3)  # the last viewer messages
@@ -311,8 +342,11 @@ def test_recorded_viewers_render_to_a_png(run, tmp_path):
     assert types[TOPICS["markers"].name(NS)] == "visualization_msgs/msg/MarkerArray"
     recorded = {}
     for m in read_bag(bag, [TOPICS["relevance"].name(NS), TOPICS["maneuver"].name(NS)]):
-        key, value = (make_relevance_codec(3, 36).decode(m.decode()) if m.msgtype.endswith("Float64MultiArray")
-                      else ManeuverCodec(3).decode(m.decode())[:2])  # fmt: skip
+        key, value = (
+            make_relevance_codec(3, 36).decode(m.decode())
+            if m.msgtype.endswith("Float64MultiArray")
+            else ManeuverCodec(3).decode(m.decode())[:2]
+        )
         recorded.setdefault((key.sec, key.nanosec), {})["relevance" if isinstance(value, np.ndarray) else "a"] = value
     frames = read_frames(bag, NS)
     assert len(frames) >= run["steps"] // 2
@@ -329,8 +363,25 @@ def test_recorded_viewers_render_to_a_png(run, tmp_path):
 def test_bench_viewers_json():
     """`agrl bench viewers`, shrunk: it ends with the JSON its docs/ros.md table is read from (figures are not
     asserted: speed is measured by the benchmark, not by timed tests)."""
-    out = subprocess.run([sys.executable, "-m", "agrl_ros.cli", "bench", "viewers", "--states", "60", "--passes", "1",
-                          "--gap-ms", "1", "--json"], capture_output=True, text=True, timeout=300)  # fmt: skip
+    out = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "agrl_ros.cli",
+            "bench",
+            "viewers",
+            "--states",
+            "60",
+            "--passes",
+            "1",
+            "--gap-ms",
+            "1",
+            "--json",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
     assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["watched"] and result["states"] == 60

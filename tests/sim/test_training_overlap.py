@@ -13,6 +13,8 @@ from agrl_ros.replay import ReplayBuffer
 from agrl_ros.training import loop_env, train
 from sim_bridge.vector import EnvProcess, EpisodeEnvs, make_env
 
+pytestmark = pytest.mark.processes  # real CLI / env-child processes: not in scripts/test --quick
+
 SMALL = {"buffer_size": 2_000, "batch_size": 16, "learning_starts": 16}
 ENV = {"road_engine": "fast"}
 
@@ -20,8 +22,18 @@ ENV = {"road_engine": "fast"}
 def _run(tmp_path, monkeypatch, method: str, env_process: str):
     monkeypatch.setenv("AGRL_ENV_PROCESS", env_process)
     out = tmp_path / f"{method}-{env_process}"
-    train("lane-change", method, 0, out, episodes=50, env_config=ENV, max_steps=120, progress=False,
-          tensorboard=False, **SMALL)  # fmt: skip
+    train(
+        "lane-change",
+        method,
+        0,
+        out,
+        episodes=50,
+        env_config=ENV,
+        max_steps=120,
+        progress=False,
+        tensorboard=False,
+        **SMALL,
+    )
     with open(out / "episodes.csv", newline="") as f:
         rows = [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)]
     return rows, load_checkpoint(out / "last.pt").model.state_dict()
@@ -39,8 +51,9 @@ def test_env_process_and_early_updates_change_nothing(tmp_path, monkeypatch, met
         assert all(torch.equal(weights[k], weights_inline[k]) for k in weights_inline), setting
 
 
-@pytest.mark.parametrize(("method", "buffer_size"), [("ddqn", 2_000), ("agrl-uniform-pa", 2_000), ("icm", 2_000),
-                                                    ("ddqn", 24)])  # fmt: skip  (24: the ring wraps)
+@pytest.mark.parametrize(
+    ("method", "buffer_size"), [("ddqn", 2_000), ("agrl-uniform-pa", 2_000), ("icm", 2_000), ("ddqn", 24)]
+)  # 24: the ring wraps
 def test_online_pass_before_the_transition_is_stored_changes_nothing(method, buffer_size):
     """``online_q`` on a batch that holds the coming transition, then observe and learn: the update's bits."""
     import sim_bridge
@@ -51,8 +64,9 @@ def test_online_pass_before_the_transition_is_stored_changes_nothing(method, buf
     config = {**SMALL, "buffer_size": buffer_size}
     agents = [build_agent(method, features, actions, "lane-change", 3, **config) for _ in range(2)]
     rng, n = np.random.default_rng(0), len(features)
-    transitions = [(rng.normal(size=n), int(rng.integers(3)), float(rng.normal()), rng.normal(size=n))
-                   for _ in range(40)]  # fmt: skip
+    transitions = [
+        (rng.normal(size=n), int(rng.integers(3)), float(rng.normal()), rng.normal(size=n)) for _ in range(40)
+    ]
     for obs, action, reward, next_obs in transitions:
         slots = [agent.plan_learn() for agent in agents]
         if slots[0] is None:
@@ -170,9 +184,11 @@ def test_env_process_ends_when_its_caller_is_killed(tmp_path):
     import sys
     import time
 
-    script = ("import os, signal\nfrom functools import partial\nfrom sim_bridge.vector import EnvProcess, make_env\n"
-              "env = EnvProcess(partial(make_env, 'lane-change', road_engine='fast'))\nenv.reset(seed=0)\n"
-              "print(env._process.pid, flush=True)\nos.kill(os.getpid(), signal.SIGKILL)\n")  # fmt: skip
+    script = (
+        "import os, signal\nfrom functools import partial\nfrom sim_bridge.vector import EnvProcess, make_env\n"
+        "env = EnvProcess(partial(make_env, 'lane-change', road_engine='fast'))\nenv.reset(seed=0)\n"
+        "print(env._process.pid, flush=True)\nos.kill(os.getpid(), signal.SIGKILL)\n"
+    )
     done = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True, timeout=120)
     child = int(done.stdout.split()[0])
     deadline = time.monotonic() + 30

@@ -34,14 +34,22 @@ EPISODES = 2
 @pytest.fixture(scope="module")
 def loop():
     with AgrlClient(NS, name="t_loop_client") as client, NodeProcesses() as procs:
-        store = {k: client.collect(k) for k in ("observation", "maneuver", "relevance", "sensitivity", "q_values",
-                                                 "step", "replay")}  # fmt: skip
+        store = {
+            k: client.collect(k)
+            for k in ("observation", "maneuver", "relevance", "sensitivity", "q_values", "step", "replay")
+        }
         decider = procs.start("decision_node", namespace=NS)
         outputs = ("maneuver", "relevance", "sensitivity", "q_values")
         assert client.wait_for_publishers(outputs, 60.0), procs.log("decision_node")[-3000:]
-        bridge = procs.start("sim_bridge_node", {"episodes": EPISODES,
-                                                 "wait_for_subscribers": ["episode", "step", "replay", "observation:2"],
-                                                 "scenario_config": json.dumps(FAST)}, namespace=NS)  # fmt: skip
+        bridge = procs.start(
+            "sim_bridge_node",
+            {
+                "episodes": EPISODES,
+                "wait_for_subscribers": ["episode", "step", "replay", "observation:2"],
+                "scenario_config": json.dumps(FAST),
+            },
+            namespace=NS,
+        )
         ends = client.wait_done(120.0, alive=lambda: bridge.poll() is None)
         client.spin_until(lambda: False, 0.5)  # the last attribution arrays
         assert bridge.wait(10) == 0, procs.log("sim_bridge_node")[-3000:]
@@ -52,8 +60,17 @@ def test_closed_loop_completes_episodes(loop):
     ends = loop["ends"]
     assert len(ends) == EPISODES, loop["procs"].log("sim_bridge_node")[-3000:]
     for e in ends:
-        for key in ("return", "success", "collision", "avg_speed", "safety_cost", "comfort_cost", "merge_cost",
-                    "steps", "decision_latency_p50_ms"):  # fmt: skip
+        for key in (
+            "return",
+            "success",
+            "collision",
+            "avg_speed",
+            "safety_cost",
+            "comfort_cost",
+            "merge_cost",
+            "steps",
+            "decision_latency_p50_ms",
+        ):
             assert key in e
         assert e["steps"] >= 1 and e["decision_timeouts"] == 0 and e["rejected_maneuvers"] == 0
         assert e["decision_latency_p50_ms"] < 1000
@@ -105,8 +122,11 @@ def test_malformed_observations_get_lane_keep(loop):
         before = len(maneuvers)
         pub.publish(msg)
         assert client.spin_until(lambda b=before: len(maneuvers) > b, 10.0), f"no answer to {name}"
-        answer_key, action, explored = ManeuverCodec(3).decode(maneuvers[-1]) if key != NO_KEY else (
-            StepKey(*[int(v) for v in maneuvers[-1].data[:4]]), int(maneuvers[-1].data[4]), False)  # fmt: skip
+        answer_key, action, explored = (
+            ManeuverCodec(3).decode(maneuvers[-1])
+            if key != NO_KEY
+            else (StepKey(*[int(v) for v in maneuvers[-1].data[:4]]), int(maneuvers[-1].data[4]), False)
+        )
         assert (answer_key, action, explored) == (key, SAFE_ACTION, False), name
     assert loop["decider"].poll() is None, "the decision node died"
     before = len(maneuvers)

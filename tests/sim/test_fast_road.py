@@ -44,8 +44,9 @@ def _trace(make_env, seed: int, decisions: int) -> list[tuple]:
     trace = [(obs, 0.0, False, False, _state(env), [v.lane_index for v in env.unwrapped.road.vehicles])]
     for _ in range(decisions):
         obs, reward, terminated, truncated, _ = env.step(int(rng.integers(env.action_space.n)))
-        trace.append((obs, reward, terminated, truncated, _state(env),
-                      [v.lane_index for v in env.unwrapped.road.vehicles]))
+        trace.append(
+            (obs, reward, terminated, truncated, _state(env), [v.lane_index for v in env.unwrapped.road.vehicles])
+        )
         if terminated or truncated:
             break
     env.close()
@@ -110,18 +111,25 @@ def test_bench_traffic_is_bit_identical(vehicles: int, seeds: int, decisions: in
     for seed in range(seeds):
         actions = [1] * decisions  # keep lane (random lane changes crash the ego in a few decisions), one change
         actions[decisions // 2] = 2 * seed
-        stock = _exact_trace(lambda: sim_bridge.make("lane-change", road_engine="stock", **config), seed, decisions,
-                             actions.__getitem__)
-        fast = _exact_trace(lambda: sim_bridge.make("lane-change", road_engine="fast", **config), seed, decisions,
-                            actions.__getitem__)
+        stock = _exact_trace(
+            lambda: sim_bridge.make("lane-change", road_engine="stock", **config), seed, decisions, actions.__getitem__
+        )
+        fast = _exact_trace(
+            lambda: sim_bridge.make("lane-change", road_engine="fast", **config), seed, decisions, actions.__getitem__
+        )
         assert len(stock) > decisions // 2
         assert fast == stock
 
 
 def test_dense_colliding_traffic_matches_stock() -> None:
     """Traffic that collides with traffic, packed tight: exercises crashes, impacts and many lane changes."""
-    config = {"vehicles_count": 60, "traffic_collisions": True, "spacing_mean": 14.0, "spacing_min": 9.0,
-              "traffic_speed": [15.0, 30.0]}
+    config = {
+        "vehicles_count": 60,
+        "traffic_collisions": True,
+        "spacing_mean": 14.0,
+        "spacing_min": 9.0,
+        "traffic_speed": [15.0, 30.0],
+    }
     crashes = 0
     for seed in range(3):
         stock = _trace(lambda: sim_bridge.make("lane-change", road_engine="stock", **config), seed, 8)
@@ -155,15 +163,20 @@ def test_highway_v0_with_fast_road_matches_stock() -> None:
 def _scene(connected: bool, seed: int) -> FastRoad:
     """Dense traffic on the merge network (segments, ramp, lane end), an obstacle and a landmark."""
     layout = roads.merge(2, 120.0, 60.0, 60.0, 80.0)
-    road = FastRoad(network=layout.network, np_random=np.random.default_rng(seed),
-                    neighbour_vehicles_connected_lanes=connected)
+    road = FastRoad(
+        network=layout.network, np_random=np.random.default_rng(seed), neighbour_vehicles_connected_lanes=connected
+    )
     rng = np.random.default_rng(seed)
     for _ in range(40):
         lane_index = list(road.network.lanes_dict())[rng.integers(len(road.network.lanes_dict()))]
         lane = road.network.get_lane(lane_index)
         s = float(rng.uniform(-7, lane.length + 7))  # also just past either end (on_lane: 5 m)
-        vehicle = IDMVehicle(road, lane.position(s, float(rng.uniform(-2.5, 2.5))),
-                             lane.heading_at(s) + float(rng.normal(0, 0.1)), speed=float(rng.uniform(0, 30)))
+        vehicle = IDMVehicle(
+            road,
+            lane.position(s, float(rng.uniform(-2.5, 2.5))),
+            lane.heading_at(s) + float(rng.normal(0, 0.1)),
+            speed=float(rng.uniform(0, 30)),
+        )
         road.vehicles.append(vehicle)
     # Exact ties of longitudinal position (same s, other lane / same spot): stock's loop order decides them.
     road.vehicles.append(IDMVehicle(road, road.vehicles[0].position.copy(), road.vehicles[0].heading, 10.0))

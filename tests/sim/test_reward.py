@@ -22,8 +22,9 @@ from sim_bridge.reward import (
 from sim_bridge.roads import WIDTH
 
 
-@pytest.mark.parametrize(("d", "expected"), [(3.0, 0.2), (7.0, 0.12), (12.0, 0.0), (5.0, 0.2), (10.0, 0.0),
-                                             (0.0, 0.2), (None, 0.0)])
+@pytest.mark.parametrize(
+    ("d", "expected"), [(3.0, 0.2), (7.0, 0.12), (12.0, 0.0), (5.0, 0.2), (10.0, 0.0), (0.0, 0.2), (None, 0.0)]
+)
 def test_safe_distance_cost(d: float | None, expected: float) -> None:
     assert safe_distance_cost(d, alpha5=0.2) == pytest.approx(expected)
 
@@ -51,8 +52,9 @@ def test_step_info_on_a_constructed_scene() -> None:
     base.traffic.vehicles, base.traffic.max_count = [], 0
     ego = base.vehicle
     lane = ego.lane_index[2]
-    leader = IDMVehicle(base.road, np.array([ego.position[0] + 5.0 + 14.0, lane * WIDTH]), speed=ego.speed,
-                        target_speed=ego.speed)
+    leader = IDMVehicle(
+        base.road, np.array([ego.position[0] + 5.0 + 14.0, lane * WIDTH]), speed=ego.speed, target_speed=ego.speed
+    )
     base.road.vehicles.append(leader)
     _, reward, _, _, info = env.step(sim_bridge.SAFE_ACTION)
     gap = base.perceived.leader_gap(ego)
@@ -74,10 +76,31 @@ def test_yielding_merge_cost_follows_the_ramp_vehicle() -> None:
 
 def test_episode_metrics() -> None:
     metrics = EpisodeMetrics()
-    metrics.add(1.0, {"speed": 20.0, "safety_cost": 0.1, "comfort_cost": 0.02, "merge_cost": 0.0,
-                      "collision": False, "lane_change": True, "time": 1.0})
-    metrics.add(-0.5, {"speed": 10.0, "safety_cost": 0.2, "comfort_cost": 0.0, "merge_cost": 0.0,
-                       "collision": True, "lane_change": False, "time": 2.0, "success": False})
+    metrics.add(
+        1.0,
+        {
+            "speed": 20.0,
+            "safety_cost": 0.1,
+            "comfort_cost": 0.02,
+            "merge_cost": 0.0,
+            "collision": False,
+            "lane_change": True,
+            "time": 1.0,
+        },
+    )
+    metrics.add(
+        -0.5,
+        {
+            "speed": 10.0,
+            "safety_cost": 0.2,
+            "comfort_cost": 0.0,
+            "merge_cost": 0.0,
+            "collision": True,
+            "lane_change": False,
+            "time": 2.0,
+            "success": False,
+        },
+    )
     row = metrics.summary()
     assert row["return"] == pytest.approx(0.5) and row["avg_speed"] == pytest.approx(15.0)
     assert row["steps"] == 2 and row["collision"] and not row["success"] and row["lane_changes"] == 1
@@ -89,8 +112,20 @@ def test_sim_command_writes_a_gif(tmp_path, capsys) -> None:
     parser = argparse.ArgumentParser()
     sim_command.add_arguments(parser)
     path = tmp_path / "ep.gif"
-    args = parser.parse_args(["--scenario", "merging", "--policy", "random", "--max-steps", "3", "--video",
-                              str(path), "--set", "simulation_frequency=5"])
+    args = parser.parse_args(
+        [
+            "--scenario",
+            "merging",
+            "--policy",
+            "random",
+            "--max-steps",
+            "3",
+            "--video",
+            str(path),
+            "--set",
+            "simulation_frequency=5",
+        ]
+    )
     assert sim_command.main(args) == 0
     assert path.stat().st_size > 1000
     assert "episode 0: return" in capsys.readouterr().out

@@ -28,9 +28,17 @@ def two_loops():
             for ns, client in clients.items():
                 assert client.wait_for_publishers(["status"], 60.0), procs.log(f"decision{ns[-1]}")[-2000:]
             bridges = {
-                ns: procs.start("sim_bridge_node", {"episodes": 2, "seed": seed, "scenario_config": json.dumps(FAST),
-                                                    "wait_for_subscribers": ["episode", "clock", "observation:2"]},
-                                label=f"bridge{ns[-1]}", namespace=ns)  # fmt: skip
+                ns: procs.start(
+                    "sim_bridge_node",
+                    {
+                        "episodes": 2,
+                        "seed": seed,
+                        "scenario_config": json.dumps(FAST),
+                        "wait_for_subscribers": ["episode", "clock", "observation:2"],
+                    },
+                    label=f"bridge{ns[-1]}",
+                    namespace=ns,
+                )
                 for ns, seed in CARS.items()
             }
             ends = {}

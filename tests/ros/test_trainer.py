@@ -32,8 +32,11 @@ def online(tmp_path_factory):
         policy = client.collect("policy")
         announced = client.collect("checkpoint")
         decider = procs.start("decision_node", namespace=NS)
-        trainer = procs.start("trainer_node", {"checkpoint_dir": str(ckdir), "checkpoint_every": 10,
-                                               "agent_overrides": json.dumps(SMALL)}, namespace=NS)  # fmt: skip
+        trainer = procs.start(
+            "trainer_node",
+            {"checkpoint_dir": str(ckdir), "checkpoint_every": 10, "agent_overrides": json.dumps(SMALL)},
+            namespace=NS,
+        )
         replay = TOPICS["replay"].name(NS)
         assert client.spin_until(lambda: client.node.count_subscribers(replay) > 0, 60.0), procs.log("trainer_node")
         client.spin_until(lambda: False, 0.5)
@@ -52,8 +55,16 @@ def online(tmp_path_factory):
         # the decision node to run it, so that no announcement of the tests below races it (depth 1: the latest wins)
         final = f"agrl_lane-change_{sum(e['steps'] for e in ends):08d}.pt"
         client.spin_until(lambda: any(p["path"].endswith(final) for p in _policies(policy)), 20.0)
-        yield {"client": client, "procs": procs, "decider": decider, "trainer": trainer, "ends": ends,
-               "policy": policy, "announced": announced, "dir": ckdir}  # fmt: skip
+        yield {
+            "client": client,
+            "procs": procs,
+            "decider": decider,
+            "trainer": trainer,
+            "ends": ends,
+            "policy": policy,
+            "announced": announced,
+            "dir": ckdir,
+        }
 
 
 def test_trainer_learns_and_decision_node_reloads(online):

@@ -7,8 +7,13 @@ import sys
 
 
 def run_json(*args: str) -> dict:
-    out = subprocess.run([sys.executable, "-m", "agrl_ros.cli", "bench", *args, "--json"], capture_output=True,
-                         text=True, timeout=300, check=True).stdout  # fmt: skip
+    out = subprocess.run(
+        [sys.executable, "-m", "agrl_ros.cli", "bench", *args, "--json"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+        check=True,
+    ).stdout
     return json.loads(out.strip().splitlines()[-1])
 
 
@@ -29,8 +34,15 @@ def test_bench_learner_json():
 def test_bench_ros_json():
     """Real processes (echo and decision nodes) and the in-process SimBridgeNode, shrunk to a few probes."""
     result = run_json("ros", "--probes", "60", "--blocks", "2", "--episodes", "2", "--duration", "5")
-    for key in ("roundtrip_p50_ms", "roundtrip_p99_ms", "echo_p50_ms", "decision_inprocess_p50_ms",
-                "ros_vs_inprocess", "ros_decisions_per_s", "inprocess_decisions_per_s"):  # fmt: skip
+    for key in (
+        "roundtrip_p50_ms",
+        "roundtrip_p99_ms",
+        "echo_p50_ms",
+        "decision_inprocess_p50_ms",
+        "ros_vs_inprocess",
+        "ros_decisions_per_s",
+        "inprocess_decisions_per_s",
+    ):
         assert result[key] > 0, key
     assert len(result["ros_vs_inprocess_pairs"]) == 2
     assert result["closed_loop_steps"] >= 2  # an episode ends early only on a collision
@@ -50,8 +62,15 @@ def test_bench_train_json():
 def test_bench_sim_json():
     """Every scenario, the engines at one traffic size, and the vector env against plain processes, shrunk."""
     result = run_json("sim", "--decisions", "2", "--repeats", "1", "--vehicles", "50", "--vector-decisions", "4")
-    for key in ("lane-change", "yielding", "merging", "stock_highway_v0", "fast_vs_stock_50", "vector_2_vs_1",
-                "parallel_2_vs_1"):  # fmt: skip
+    for key in (
+        "lane-change",
+        "yielding",
+        "merging",
+        "stock_highway_v0",
+        "fast_vs_stock_50",
+        "vector_2_vs_1",
+        "parallel_2_vs_1",
+    ):
         assert result[key] > 0, key
     assert set(result["vector"]) == set(result["parallel"]) == {"1", "2"}
     assert result["vector_decisions"] == 4

@@ -102,16 +102,22 @@ def test_attribution_layouts():
 
 
 def test_step_and_transition_roundtrip():
-    info = {"speed": 25.0, "comfort_cost": 0.1, "safety_cost": 0.0, "merge_cost": 0.0, "collision": False,
-            "lane_change": True}  # fmt: skip
-    key, row = StepCodec().decode_step(roundtrip(StepCodec().encode_step(KEY, 0.5, info, False, True, 2),
-                                                 Float64MultiArray))  # fmt: skip
+    info = {
+        "speed": 25.0,
+        "comfort_cost": 0.1,
+        "safety_cost": 0.0,
+        "merge_cost": 0.0,
+        "collision": False,
+        "lane_change": True,
+    }
+    key, row = StepCodec().decode_step(
+        roundtrip(StepCodec().encode_step(KEY, 0.5, info, False, True, 2), Float64MultiArray)
+    )
     assert key == KEY and set(row) == set(STEP_FIELDS)
     assert row["reward"] == 0.5 and row["lane_change"] == 1.0 and row["truncated"] == 1.0 and row["action"] == 2
     codec = TransitionCodec(36, 3)
     s, s2 = np.full(36, 0.25, np.float32), np.full(36, -0.5, np.float32)
-    t = codec.decode_transition(roundtrip(codec.encode_transition(KEY, s, 1, -1.0, s2, True, False),
-                                          Float64MultiArray))  # fmt: skip
+    t = codec.decode_transition(roundtrip(codec.encode_transition(KEY, s, 1, -1.0, s2, True, False), Float64MultiArray))
     assert (t.key, t.action, t.reward, t.terminated, t.truncated) == (KEY, 1, -1.0, True, False)
     np.testing.assert_array_equal(t.obs, s)
     np.testing.assert_array_equal(t.next_obs, s2)
@@ -146,7 +152,7 @@ def test_topic_names_follow_the_namespace():
 
 
 def test_docs_table_lists_every_topic():
-    text = (Path(__file__).resolve().parents[1] / "docs" / "ros.md").read_text()
+    text = (Path(__file__).resolve().parents[2] / "docs" / "ros.md").read_text()
     for topic in msg_spec.TOPICS.values():
         assert f"`{topic.name()}`" in text, topic.name()
         assert topic.msg_type.replace("/msg/", "/") in text or topic.msg_type in text

@@ -31,8 +31,15 @@ class Table(nn.Module):
 def _batch():
     # two transitions: s' = state 0 (not terminal), state 1 (terminal)
     next_obs = torch.tensor([[0.0], [1.0]])
-    return Batch(torch.zeros(2, 1), torch.tensor([0, 1]), torch.tensor([1.0, -1.0]), next_obs,
-                 torch.tensor([0.0, 1.0]), torch.tensor([0.0, 0.0]), np.arange(2))  # fmt: skip
+    return Batch(
+        torch.zeros(2, 1),
+        torch.tensor([0, 1]),
+        torch.tensor([1.0, -1.0]),
+        next_obs,
+        torch.tensor([0.0, 1.0]),
+        torch.tensor([0.0, 0.0]),
+        np.arange(2),
+    )
 
 
 def test_dqn_target_uses_the_target_networks_max():
@@ -60,16 +67,25 @@ def test_dueling_target_by_hand():
     a = s2 @ torch.tensor([[1.0, 0.0, -1.0], [0.0, 1.0, -1.0]]) + torch.tensor([0.0, 1.0, 2.0])
     q = v[:, None] + a - a.mean(-1, keepdim=True)
     assert torch.allclose(net(s2), q)
-    batch = Batch(torch.zeros(2, 2), torch.tensor([0, 2]), torch.tensor([0.3, 0.2]), s2, torch.tensor([0.0, 0.0]),
-                  torch.tensor([0.0, 1.0]), np.arange(2))  # fmt: skip
+    batch = Batch(
+        torch.zeros(2, 2),
+        torch.tensor([0, 2]),
+        torch.tensor([0.3, 0.2]),
+        s2,
+        torch.tensor([0.0, 0.0]),
+        torch.tensor([0.0, 1.0]),
+        np.arange(2),
+    )
     y = td_target(net, net, batch, gamma=0.8, double=False)
     assert torch.allclose(y, torch.tensor([0.3, 0.2]) + 0.8 * q.max(-1).values)
 
 
 def test_methods_are_wired_as_the_paper_describes():
     prior = torch.rand(36)
-    agents = {m: build_agent(m, FEATURES, ACTIONS, "lane-change", 0, prior=prior if METHODS[m].prior else None,
-                             **SMALL) for m in METHODS}  # fmt: skip
+    agents = {
+        m: build_agent(m, FEATURES, ACTIONS, "lane-change", 0, prior=prior if METHODS[m].prior else None, **SMALL)
+        for m in METHODS
+    }
     assert count_parameters(agents["dueling"].model) == 76_292
     assert not agents["dqn"].model.dueling and not agents["ddqn"].model.dueling and agents["ddqn"].spec.double
     assert count_parameters(agents["kan-idrl"].model) == 2_400 and agents["kan-idrl"].policy.metric == "random"
@@ -89,8 +105,13 @@ def test_methods_are_wired_as_the_paper_describes():
 def test_table2_settings_per_scenario():
     assert build_agent("dqn", FEATURES, ACTIONS, "lane-change").config.gamma == 0.8
     merging = build_agent("dqn", FEATURES, ACTIONS + ("accelerate", "decelerate"), "merging")
-    assert (merging.config.gamma, merging.config.eps_decay, merging.config.buffer_size, merging.config.batch_size,
-            merging.config.tau) == (0.95, 5e-5, 1_000_000, 256, 0.005)  # fmt: skip
+    assert (
+        merging.config.gamma,
+        merging.config.eps_decay,
+        merging.config.buffer_size,
+        merging.config.batch_size,
+        merging.config.tau,
+    ) == (0.95, 5e-5, 1_000_000, 256, 0.005)
 
 
 def _random_transitions(agent, n, seed=0):
@@ -102,8 +123,9 @@ def _random_transitions(agent, n, seed=0):
 
 @pytest.mark.parametrize("method", ["dqn", "ddqn", "dueling", "kan-idrl", "agrl", "rnd", "icm", "simhash"])
 def test_learn_step_updates_online_and_soft_updates_target(method):
-    agent = build_agent(method, FEATURES, ACTIONS, "lane-change", 0, prior=torch.rand(36) if method == "agrl"
-                        else None, **SMALL)  # fmt: skip
+    agent = build_agent(
+        method, FEATURES, ACTIONS, "lane-change", 0, prior=torch.rand(36) if method == "agrl" else None, **SMALL
+    )
     _random_transitions(agent, 7)
     assert agent.learn() is None  # fewer than a batch
     _random_transitions(agent, 5)
@@ -133,8 +155,9 @@ def test_each_exploration_method_changes_the_actions_taken():
     chosen = {}
     for method in ("kan-idrl", "agrl-wo-pa", "agrl-cosdir", "agrl-signflip", "agrl-topk"):
         prior = torch.rand(36, generator=torch.Generator().manual_seed(0)) if METHODS[method].prior else None
-        agent = build_agent(method, FEATURES, ACTIONS, "lane-change", 0, prior=prior, eps_start=1.0, eps_end=1.0,
-                            **SMALL)  # fmt: skip
+        agent = build_agent(
+            method, FEATURES, ACTIONS, "lane-change", 0, prior=prior, eps_start=1.0, eps_end=1.0, **SMALL
+        )
         torch.manual_seed(0)
         with torch.no_grad():  # a non-trivial network, the same for every method
             net = PAEKAN(36, 3, gate=False)

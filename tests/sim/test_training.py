@@ -24,8 +24,9 @@ def _rows(path):
 @pytest.fixture(scope="module")
 def smoke(tmp_path_factory):
     out = tmp_path_factory.mktemp("run")
-    summary = train("lane-change", "kan-idrl", 0, out, episodes=4, env_config=ENV, checkpoint_every=2,
-                    progress=False, **FAST)  # fmt: skip
+    summary = train(
+        "lane-change", "kan-idrl", 0, out, episodes=4, env_config=ENV, checkpoint_every=2, progress=False, **FAST
+    )
     return out, summary
 
 
@@ -33,8 +34,19 @@ def test_smoke_run_writes_csv_tensorboard_and_checkpoint(smoke):
     out, summary = smoke
     rows = _rows(out)
     assert len(rows) == 4 and [int(r["episode"]) for r in rows] == [0, 1, 2, 3]
-    required = {"episode", "return", "success", "collision", "avg_speed", "safety_cost", "comfort_cost",
-                "merge_cost", "steps", "epsilon", "wall_s"}  # fmt: skip
+    required = {
+        "episode",
+        "return",
+        "success",
+        "collision",
+        "avg_speed",
+        "safety_cost",
+        "comfort_cost",
+        "merge_cost",
+        "steps",
+        "epsilon",
+        "wall_s",
+    }
     assert required <= set(rows[0]) and tuple(rows[0]) == CSV_COLUMNS
     assert sum(int(r["steps"]) for r in rows) == summary["steps"] == int(rows[-1]["total_steps"])
     assert all(float(r["epsilon"]) <= 1.0 for r in rows) and float(rows[-1]["wall_s"]) > 0
@@ -48,12 +60,33 @@ def test_smoke_run_writes_csv_tensorboard_and_checkpoint(smoke):
 def test_resume_reproduces_an_uninterrupted_run(tmp_path, smoke):
     full, _ = smoke
     part = tmp_path / "part"
-    train("lane-change", "kan-idrl", 0, part, episodes=2, env_config=ENV, checkpoint_every=2, progress=False,
-          tensorboard=False, **FAST)  # fmt: skip
+    train(
+        "lane-change",
+        "kan-idrl",
+        0,
+        part,
+        episodes=2,
+        env_config=ENV,
+        checkpoint_every=2,
+        progress=False,
+        tensorboard=False,
+        **FAST,
+    )
     with open(part / "episodes.csv", "a") as f:  # an episode written after the checkpoint, then a crash
         f.write("2,999,0,0,0,0,0,0,1,1,0,0,0,0,,0\n")
-    train("lane-change", "kan-idrl", 0, part, episodes=4, env_config=ENV, resume=True, checkpoint_every=2,
-          progress=False, tensorboard=False, **FAST)  # fmt: skip
+    train(
+        "lane-change",
+        "kan-idrl",
+        0,
+        part,
+        episodes=4,
+        env_config=ENV,
+        resume=True,
+        checkpoint_every=2,
+        progress=False,
+        tensorboard=False,
+        **FAST,
+    )
     a, b = _rows(full), _rows(part)
     assert [r["episode"] for r in b] == ["0", "1", "2", "3"]
     for key in ("return", "steps", "total_steps", "updates", "explored"):
@@ -63,10 +96,22 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path, smoke):
 def test_agrl_uses_the_prior_and_max_steps_budget(tmp_path, smoke):
     out, _ = smoke
     ckpt = load_checkpoint(out / "last.pt")
-    prior = save_prior(tmp_path / "prior.pt", torch.linspace(0.0, 1.0, 36), feature_names=ckpt.feature_names,
-                       scenario="lane-change")  # fmt: skip
-    summary = train("lane-change", "agrl", 1, tmp_path / "agrl", episodes=50, prior=prior, env_config=ENV,
-                    max_steps=20, progress=False, tensorboard=False, **FAST)  # fmt: skip
+    prior = save_prior(
+        tmp_path / "prior.pt", torch.linspace(0.0, 1.0, 36), feature_names=ckpt.feature_names, scenario="lane-change"
+    )
+    summary = train(
+        "lane-change",
+        "agrl",
+        1,
+        tmp_path / "agrl",
+        episodes=50,
+        prior=prior,
+        env_config=ENV,
+        max_steps=20,
+        progress=False,
+        tensorboard=False,
+        **FAST,
+    )
     assert summary["steps"] >= 20 and summary["episodes"] < 50
     model = load_checkpoint(tmp_path / "agrl" / "last.pt").model
     assert model.gate.gate()[-1] > model.gate.gate()[0]  # the most important feature got the widest gate

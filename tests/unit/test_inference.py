@@ -48,7 +48,7 @@ def test_numpy_path_sees_optimiser_steps_and_loaded_weights():
 
 
 def test_float64_states_make_the_numpy_path_a_float64_reference():
-    """What tests/test_kernel.py compares the fused kernel with: the gate too in the states' precision."""
+    """What tests/unit/test_kernel.py compares the fused kernel with: the gate too in the states' precision."""
     torch.manual_seed(2)
     model = PAEKAN(36, 3)
     with torch.no_grad():

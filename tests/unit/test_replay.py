@@ -18,8 +18,12 @@ def test_arrays_are_preallocated_and_written_in_place():
     buf = ReplayBuffer(8, 3)
     arrays = [buf.obs, buf.next_obs, buf.action, buf.reward, buf.terminated, buf.truncated]
     _fill(buf, 20)
-    assert all(a is b for a, b in zip(arrays, [buf.obs, buf.next_obs, buf.action, buf.reward, buf.terminated,
-                                               buf.truncated], strict=True))  # fmt: skip
+    assert all(
+        a is b
+        for a, b in zip(
+            arrays, [buf.obs, buf.next_obs, buf.action, buf.reward, buf.terminated, buf.truncated], strict=True
+        )
+    )
     assert buf.obs.shape == (8, 3) and buf.obs.dtype == np.float32
 
 

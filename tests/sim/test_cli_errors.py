@@ -15,10 +15,13 @@ import pytest
 
 from agrl_ros.checkpoint import shipped_policy_path
 
+pytestmark = pytest.mark.processes  # real CLI / env-child processes: not in scripts/test --quick
+
 
 def agrl(*args: str, cwd: Path | None = None, timeout: float = 120) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "agrl_ros.cli", *args], capture_output=True, text=True,
-                          timeout=timeout, cwd=cwd)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "agrl_ros.cli", *args], capture_output=True, text=True, timeout=timeout, cwd=cwd
+    )
 
 
 def test_user_mistakes_are_one_line_and_exit_2(tmp_path: Path) -> None:
@@ -42,13 +45,25 @@ def test_user_mistakes_are_one_line_and_exit_2(tmp_path: Path) -> None:
         "--episodes: -1 is below the minimum 1": ["train", "--method", "dueling", "--out", out, "--episodes", "-1"],
         "eval: argument --episodes: 0 is below": ["eval", "--episodes", "0"],
         "--set lr='abc': expected a number": ["train", "--method", "dueling", "--out", out, "--set", "lr=abc"],
-        "--set durationn: not a training setting": ["train", "--method", "dueling", "--out", out, "--set",
-                                                    "durationn=5"],
+        "--set durationn: not a training setting": [
+            "train",
+            "--method",
+            "dueling",
+            "--out",
+            out,
+            "--set",
+            "durationn=5",
+        ],
         "--env foo: not lane-change config keys": ["train", "--method", "dueling", "--out", out, "--env", "foo=1"],
         "already holds a run": ["train", "--method", "dueling", "--out", str(run), "--episodes", "1"],
         "/nonexistent.pt": ["eval", "--checkpoint", "/nonexistent.pt"],
-        "is a lane-change policy, not a merging one": ["eval", "--checkpoint", str(shipped_policy_path()),
-                                                       "--scenario", "merging"],
+        "is a lane-change policy, not a merging one": [
+            "eval",
+            "--checkpoint",
+            str(shipped_policy_path()),
+            "--scenario",
+            "merging",
+        ],
         "--fps: 0 must be greater than 0": ["sim", "--fps", "0", "--video", str(tmp_path / "v.gif")],
         "cannot write /nonexistent/dir/v.gif": ["sim", "--video", "/nonexistent/dir/v.gif", "--max-steps", "2"],
         "expected KEY=VALUE": ["sim", "--set", "duration"],
@@ -79,11 +94,36 @@ def test_no_traceback_when_debug_is_off(bad: str, tmp_path: Path) -> None:
     """Options that are fine stay fine: --force replaces a run, and eval of the shipped policy still works."""
     if bad.startswith("train"):
         run = tmp_path / "r"
-        first = agrl("train", "--method", "dueling", "--episodes", "1", "--max-steps", "5", "--out", str(run),
-                     "--no-progress", "--env", "duration=5")  # fmt: skip
+        first = agrl(
+            "train",
+            "--method",
+            "dueling",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "5",
+            "--out",
+            str(run),
+            "--no-progress",
+            "--env",
+            "duration=5",
+        )
         assert first.returncode == 0, first.stderr
-        again = agrl("train", "--method", "dueling", "--episodes", "1", "--max-steps", "5", "--out", str(run),
-                     "--no-progress", "--env", "duration=5", "--force")  # fmt: skip
+        again = agrl(
+            "train",
+            "--method",
+            "dueling",
+            "--episodes",
+            "1",
+            "--max-steps",
+            "5",
+            "--out",
+            str(run),
+            "--no-progress",
+            "--env",
+            "duration=5",
+            "--force",
+        )
         assert again.returncode == 0, again.stderr
     else:
         result = agrl("eval", "--episodes", "1", "--env", "duration=5", "--json")

@@ -74,7 +74,10 @@ def recorded(tmp_path_factory):
         with open(root / "record.log", "wb") as log:
             cli = subprocess.Popen(
                 [sys.executable, "-m", "agrl_ros.cli", "record", str(root / "full"), "--namespace", NS, "--until-done"],
-                stdout=log, stderr=subprocess.STDOUT, env=dict(os.environ))  # fmt: skip
+                stdout=log,
+                stderr=subprocess.STDOUT,
+                env=dict(os.environ),
+            )
         procs.procs["agrl_record"] = cli
         killed = procs.start("recorder_node", {"output": str(root / "killed"), "topics": ["replay"]}, namespace=NS)
         assert client.spin_until(lambda: client.node.count_subscribers(REPLAY) >= 2, 60.0)
@@ -109,10 +112,19 @@ def test_record_a_run(recorded):
 def test_offline_training_on_the_killed_recording(recorded):
     root = recorded["root"]
     out = root / "offline"
-    params = {"mode": "offline", "bag": str(root / "killed"), "checkpoint_dir": str(out),
-              "agent_overrides": json.dumps(SMALL), "offline_epochs": 2}  # fmt: skip
-    proc = subprocess.run([sys.executable, "-m", "agrl_ros.nodes.trainer_node", *ros_args(params, NS)],
-                          capture_output=True, text=True, timeout=120)  # fmt: skip
+    params = {
+        "mode": "offline",
+        "bag": str(root / "killed"),
+        "checkpoint_dir": str(out),
+        "agent_overrides": json.dumps(SMALL),
+        "offline_epochs": 2,
+    }
+    proc = subprocess.run(
+        [sys.executable, "-m", "agrl_ros.nodes.trainer_node", *ros_args(params, NS)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-2000:]
     assert "cut short" in proc.stdout + proc.stderr
     (checkpoint,) = [p for p in out.glob("agrl_lane-change_*.pt") if not p.name.endswith(".state.pt")]
@@ -131,8 +143,24 @@ def test_attribute_every_recorded_state(recorded):
 
     root, steps = recorded["root"], sum(e["steps"] for e in recorded["ends"])
     out = root / "relevance.npz"
-    done = subprocess.run([sys.executable, "-m", "agrl_ros.cli", "attribute", str(root / "full"), "--out", str(out),
-                           "--namespace", NS, "--batch", "7"], capture_output=True, text=True, timeout=120)  # fmt: skip
+    done = subprocess.run(
+        [
+            sys.executable,
+            "-m",
+            "agrl_ros.cli",
+            "attribute",
+            str(root / "full"),
+            "--out",
+            str(out),
+            "--namespace",
+            NS,
+            "--batch",
+            "7",
+        ],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert done.returncode == 0, done.stderr[-2000:]
     summary = json.loads(done.stdout.strip().splitlines()[-1])
     assert summary["states"] == steps and summary["rejected"] == 0 and summary["states_per_s"] > 0
@@ -151,12 +179,22 @@ def test_attribute_says_what_is_missing_in_one_line(recorded):
     from agrl_ros.checkpoint import shipped_policy_path
 
     root = recorded["root"]
-    command = [sys.executable, "-m", "agrl_ros.cli", "attribute", str(root / "killed"), "--out", str(root / "x.npz"),
-               "--namespace", NS]  # fmt: skip
+    command = [
+        sys.executable,
+        "-m",
+        "agrl_ros.cli",
+        "attribute",
+        str(root / "killed"),
+        "--out",
+        str(root / "x.npz"),
+        "--namespace",
+        NS,
+    ]
     no_spec = subprocess.run(command, capture_output=True, text=True, timeout=120)
     assert no_spec.returncode == 2 and "pass --policy" in no_spec.stderr and "Traceback" not in no_spec.stderr
-    policy = subprocess.run([*command, "--policy", str(shipped_policy_path("lane-change"))], capture_output=True,
-                            text=True, timeout=120)  # fmt: skip
+    policy = subprocess.run(
+        [*command, "--policy", str(shipped_policy_path("lane-change"))], capture_output=True, text=True, timeout=120
+    )
     assert policy.returncode == 2 and "Traceback" not in policy.stderr and not (root / "x.npz").exists()
     last = policy.stderr.strip().splitlines()[-1]  # before it, only read_bag's warning that the bag was cut short
     assert last.startswith("agrl attribute:") and "no usable" in last and REPLAY in last

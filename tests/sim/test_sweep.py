@@ -16,6 +16,8 @@ import pytest
 from agrl_ros.report import bootstrap_ci, permutation_p
 from agrl_ros.sweep import GridError, load_grid
 
+pytestmark = pytest.mark.processes  # real CLI / env-child processes: not in scripts/test --quick
+
 TINY = """
 out = "grid"
 scenarios = ["lane-change"]
@@ -47,8 +49,13 @@ out = "report"
 
 
 def _sweep(grid: Path, *args: str, timeout: float = 300) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, "-m", "agrl_ros.cli", "sweep", str(grid), *args], capture_output=True,
-                          text=True, timeout=timeout, cwd=grid.parent)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "agrl_ros.cli", "sweep", str(grid), *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+        cwd=grid.parent,
+    )
 
 
 def test_local_grid_runs_both_stages_then_does_nothing(tmp_path: Path) -> None:

@@ -29,8 +29,18 @@ def test_plan_gives_each_actor_its_namespace_seed_and_exploration():
 
 
 def test_two_actors_feed_one_trainer_and_both_reload_its_policy(tmp_path: Path):
-    result = run_fleet(2, "lane-change", "agrl", 80, out=tmp_path, checkpoint_every=20, agent=SMALL,
-                       env={"duration": 10}, timeout=300.0, progress=False)  # fmt: skip
+    result = run_fleet(
+        2,
+        "lane-change",
+        "agrl",
+        80,
+        out=tmp_path,
+        checkpoint_every=20,
+        agent=SMALL,
+        env={"duration": 10},
+        timeout=300.0,
+        progress=False,
+    )
     assert not problems(result), (problems(result), result)
     for ns, actor in result["per_actor"].items():
         # every transition each actor published reached the learner: none lost, none rejected

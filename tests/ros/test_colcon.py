@@ -15,7 +15,7 @@ from pathlib import Path
 
 import pytest
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 EXECUTABLES = ("decision_node", "sim_bridge_node", "trainer_node")
 
 
@@ -28,10 +28,23 @@ def workspace(tmp_path_factory):
     (ws / "src").mkdir()
     (ws / "src" / "agrl_ros").symlink_to(REPO, target_is_directory=True)
     proc = subprocess.run(
-        [str(colcon), "--log-base", str(ws / "log"), "build", "--base-paths", str(ws / "src"),
-         "--build-base", str(ws / "build"), "--install-base", str(ws / "install")],
-        cwd=ws, capture_output=True, text=True, timeout=240,
-    )  # fmt: skip
+        [
+            str(colcon),
+            "--log-base",
+            str(ws / "log"),
+            "build",
+            "--base-paths",
+            str(ws / "src"),
+            "--build-base",
+            str(ws / "build"),
+            "--install-base",
+            str(ws / "install"),
+        ],
+        cwd=ws,
+        capture_output=True,
+        text=True,
+        timeout=240,
+    )
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     return ws / "install"
 
@@ -58,7 +71,8 @@ def test_executables_installed_where_ros2_run_finds_them(workspace):
 def test_installed_executable_starts(workspace):
     """The installed script runs (bad parameter → clean error exit, no traceback): its imports resolve."""
     exe = workspace / "agrl_ros" / "lib" / "agrl_ros" / "decision_node"
-    out = subprocess.run([str(exe), "--ros-args", "-p", "checkpoint:=/nonexistent/policy.pt"], capture_output=True,
-                         text=True, timeout=60)  # fmt: skip
+    out = subprocess.run(
+        [str(exe), "--ros-args", "-p", "checkpoint:=/nonexistent/policy.pt"], capture_output=True, text=True, timeout=60
+    )
     assert out.returncode == 1, out.stdout + out.stderr
     assert "cannot load the initial policy" in out.stderr and "Traceback" not in out.stderr

@@ -150,6 +150,7 @@ def test_one_decision_is_one_kernel_call(monkeypatch):
     calls: list[tuple[int, ...]] = []
     fused = policy.engine.decision
     monkeypatch.setattr(policy.engine, "decision", lambda s, *rest: calls.append(s.shape) or fused(s, *rest))
+
     def batch_of_two(self: object, states: np.ndarray) -> None:  # the NumPy-style path must not run
         raise AssertionError("forward + LRP of [s; s̃] called")
 
@@ -180,12 +181,16 @@ def test_kernel_sees_optimiser_steps_and_loaded_weights():
     np.testing.assert_allclose(policy.q_values(s[1]), expected[1], rtol=1e-5, atol=1e-5)
 
 
+@pytest.mark.processes
 def test_kernel_is_loaded_from_the_cache_in_a_new_process():
-    code = "import agrl_ros.kernel as k; print(sum(f.stats.cache_hits.total() for f in " \
-           "(k.q_kernel, k.attribute_kernel, k.decision_kernel)), sum(f.stats.cache_misses.total() for f in " \
-           "(k.q_kernel, k.attribute_kernel, k.decision_kernel)))"  # fmt: skip
-    hits, misses = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True,
-                                  timeout=120).stdout.split()  # fmt: skip
+    code = (
+        "import agrl_ros.kernel as k; print(sum(f.stats.cache_hits.total() for f in "
+        "(k.q_kernel, k.attribute_kernel, k.decision_kernel)), sum(f.stats.cache_misses.total() for f in "
+        "(k.q_kernel, k.attribute_kernel, k.decision_kernel)))"
+    )
+    hits, misses = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    ).stdout.split()
     assert (int(hits), int(misses)) == (3, 0), "this process compiled the kernels; a new one only loads them"
 
 

@@ -40,15 +40,27 @@ FLOAT_TYPE = "std_msgs/msg/Float64MultiArray"
 
 def _array(values, dims=(("feature", 36, 36),), offset=4, cls=Float64MultiArray):
     msg = cls()
-    msg.layout = MultiArrayLayout(dim=[MultiArrayDimension(label=lb, size=sz, stride=st_) for lb, sz, st_ in dims],
-                                  data_offset=offset)  # fmt: skip
+    msg.layout = MultiArrayLayout(
+        dim=[MultiArrayDimension(label=lb, size=sz, stride=st_) for lb, sz, st_ in dims], data_offset=offset
+    )
     msg.data = list(values)
     return msg
 
 
 # ---------------------------------------------------------------------------------------------------- items 1, 5, 8
-@pytest.mark.parametrize("head", [(1e19, 0, 0, 0), (0, 1e300, 0, 0), (0, 0, 1e19, 0), (2.0**63, 0, 0, 0),
-                                  (-1, 0, 0, 0), (0, -3, 0, 0), (0, 2.5, 0, 0), (0, 0, 0, 1e9)])  # fmt: skip
+@pytest.mark.parametrize(
+    "head",
+    [
+        (1e19, 0, 0, 0),
+        (0, 1e300, 0, 0),
+        (0, 0, 1e19, 0),
+        (2.0**63, 0, 0, 0),
+        (-1, 0, 0, 0),
+        (0, -3, 0, 0),
+        (0, 2.5, 0, 0),
+        (0, 0, 0, 1e9),
+    ],
+)
 def test_header_out_of_range_is_a_spec_error(head):
     # 1e19 used to pass as an integer, then the int64 maneuver answering it raised OverflowError (item 1)
     with pytest.raises(SpecError, match="header"):
@@ -191,14 +203,22 @@ def _check_key(key):
 
 
 @FAST
-@given(head=st.lists(HEADER_VALUES, min_size=0, max_size=6), body=st.lists(BODY_VALUES, max_size=80),
-       dims=st.one_of(st.just(None), DIMS), offset=st.one_of(st.just(4), st.integers(0, 2**32 - 1)))  # fmt: skip
+@given(
+    head=st.lists(HEADER_VALUES, min_size=0, max_size=6),
+    body=st.lists(BODY_VALUES, max_size=80),
+    dims=st.one_of(st.just(None), DIMS),
+    offset=st.one_of(st.just(4), st.integers(0, 2**32 - 1)),
+)
 def test_fuzz_array_decoders_raise_only_spec_error(head, body, dims, offset):
     layout_dims = [("feature", 36, 36)] if dims is None else dims
     msg = _array([*head, *body], dims=layout_dims, offset=offset)
-    decoders = {"observation": ObservationCodec(36).decode, "relevance": msg_spec.relevance_codec(3, 12).decode,
-                "header": decode_header, "transition": TransitionCodec(36, 3).decode_transition,
-                "step": msg_spec.StepCodec().decode_step}  # fmt: skip
+    decoders = {
+        "observation": ObservationCodec(36).decode,
+        "relevance": msg_spec.relevance_codec(3, 12).decode,
+        "header": decode_header,
+        "transition": TransitionCodec(36, 3).decode_transition,
+        "step": msg_spec.StepCodec().decode_step,
+    }
     for name, decode in decoders.items():
         try:
             out = decode(msg)
@@ -224,8 +244,13 @@ def test_fuzz_maneuver_decoder_raises_only_spec_error(values, stride):
     assert 0 <= action < 3 and explored in (False, True)
 
 
-ODD = st.one_of(st.none(), st.integers(), st.text(max_size=5), st.lists(st.text(max_size=2), max_size=5),
-                st.lists(st.floats(), max_size=6))  # fmt: skip
+ODD = st.one_of(
+    st.none(),
+    st.integers(),
+    st.text(max_size=5),
+    st.lists(st.text(max_size=2), max_size=5),
+    st.lists(st.floats(), max_size=6),
+)
 
 
 @FAST
@@ -258,8 +283,12 @@ def bag_bytes(tmp_path_factory):
 
 
 @settings(max_examples=150, deadline=None, suppress_health_check=[HealthCheck.function_scoped_fixture])
-@given(cut=st.floats(0.0, 1.0), flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(0, 255)), max_size=6),
-       metadata=st.booleans(), junk=st.binary(max_size=64))  # fmt: skip
+@given(
+    cut=st.floats(0.0, 1.0),
+    flips=st.lists(st.tuples(st.floats(0.0, 1.0), st.integers(0, 255)), max_size=6),
+    metadata=st.booleans(),
+    junk=st.binary(max_size=64),
+)
 def test_fuzz_damaged_bags_raise_only_recording_error(bag_bytes, cut, flips, metadata, junk):
     data, meta = bag_bytes
     raw = bytearray(data[: int(cut * len(data))] + junk)

@@ -43,7 +43,8 @@ def test_observation_layout_and_range(name: str, size: int, actions: int) -> Non
     base = env.unwrapped
     assert env.observation_space.shape == (size,) and env.action_space.n == actions
     assert len(base.feature_names) == size and base.feature_names[:6] == tuple(
-        f"ego.{f}" for f in sim_bridge.FEATURES_PER_VEHICLE)
+        f"ego.{f}" for f in sim_bridge.FEATURES_PER_VEHICLE
+    )
     assert base.feature_names[2 * 6 + 3] == "left_leader.vx"
     assert base.action_names == sim_bridge.ACTION_NAMES[:actions]
     rng = np.random.default_rng(1)
@@ -84,13 +85,15 @@ def test_slot_assignment_on_placed_traffic() -> None:
     assert slots["right_leader"] is None
     obs = perceived.obs.reshape(6, 6)
     cfg = base.config["observation"]
-    np.testing.assert_allclose(obs[0, :3], [1.0, 6.0 / cfg["boundary_range"], 10.0 / cfg["boundary_range"]],
-                               atol=1e-6)  # lane 1 centre: 6 m to the left edge, 10 m to the right edge
+    np.testing.assert_allclose(
+        obs[0, :3], [1.0, 6.0 / cfg["boundary_range"], 10.0 / cfg["boundary_range"]], atol=1e-6
+    )  # lane 1 centre: 6 m to the left edge, 10 m to the right edge
     np.testing.assert_allclose(obs[1, :4], [1.0, 20.0 / cfg["x_range"], 0.0, -2.0 / cfg["speed_range"]], atol=1e-6)
     np.testing.assert_allclose(obs[2, 1:3], [30.0 / cfg["x_range"], -WIDTH / cfg["y_range"]], atol=1e-6)
     np.testing.assert_allclose(obs[3, 1], -15.0 / cfg["x_range"], atol=1e-6)
-    np.testing.assert_allclose(obs[5, 1:4], [-10 / cfg["x_range"], WIDTH / cfg["y_range"], 5 / cfg["speed_range"]],
-                               atol=1e-6)
+    np.testing.assert_allclose(
+        obs[5, 1:4], [-10 / cfg["x_range"], WIDTH / cfg["y_range"], 5 / cfg["speed_range"]], atol=1e-6
+    )
     assert np.all(obs[4] == 0.0)
     assert perceived.leader_gap(ego) == pytest.approx(15.0)
 

@@ -71,6 +71,7 @@ def decider():
 
         def status(done=lambda s: True):
             """The latest status once it counts every observation answered so far (it lags by up to 0.25 s)."""
+
             def fresh(s):
                 return s["observations"] >= d.answered and done(s)
 
@@ -129,18 +130,28 @@ def test_a_spec_of_another_task_makes_every_answer_a_counted_fallback(decider):
 
 def test_a_checkpoint_for_another_scenario_is_not_swapped_in(decider, tmp_path):
     shipped = load_checkpoint(shipped_policy_path())
-    other = save_checkpoint(tmp_path / "merging.pt", shipped.model, scenario="merging",
-                            feature_names=shipped.feature_names, action_names=shipped.action_names)  # fmt: skip
+    other = save_checkpoint(
+        tmp_path / "merging.pt",
+        shipped.model,
+        scenario="merging",
+        feature_names=shipped.feature_names,
+        action_names=shipped.action_names,
+    )
     publisher(decider.client.node, "checkpoint").publish(
-        encode_json(checkpoint_payload(str(other), 1, "merging", "agrl")))
+        encode_json(checkpoint_payload(str(other), 1, "merging", "agrl"))
+    )
     assert decider.client.spin_until(lambda: "does not fit it" in decider.procs.log("decision_node"), 10.0)
     assert "reloaded policy" not in decider.procs.log("decision_node")
 
 
 def test_a_policy_that_does_not_fit_the_scenario_is_refused_at_start():
     params = {"scenario": "merging", "checkpoint": str(shipped_policy_path())}
-    proc = subprocess.run([sys.executable, "-m", "agrl_ros.nodes.decision_node", *ros_args(params, "/t_hard_start")],
-                          capture_output=True, text=True, timeout=60)  # fmt: skip
+    proc = subprocess.run(
+        [sys.executable, "-m", "agrl_ros.nodes.decision_node", *ros_args(params, "/t_hard_start")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert proc.returncode == 1, proc.stdout + proc.stderr
     assert "does not fit scenario merging" in proc.stderr and "3 vs 5 actions" in proc.stderr
     assert "Traceback" not in proc.stderr
@@ -182,8 +193,13 @@ def offline(tmp_path_factory):
     }
     procs = {}
     for name, (bag, extra) in bags.items():
-        params = {"mode": "offline", "bag": str(bag), "checkpoint_dir": str(root / f"out_{name}"),
-                  "agent_overrides": json.dumps(SMALL), **extra}  # fmt: skip
+        params = {
+            "mode": "offline",
+            "bag": str(bag),
+            "checkpoint_dir": str(root / f"out_{name}"),
+            "agent_overrides": json.dumps(SMALL),
+            **extra,
+        }
         if name == "merging":
             params["method"] = "dueling"  # no prior needed: the refusal must come from the bag's spec
         cmd = [sys.executable, "-m", "agrl_ros.nodes.trainer_node", *ros_args(params, "/agrl")]
@@ -235,8 +251,12 @@ def test_bag_of_another_scenario_is_refused(offline):
 
 # ---------------------------------------------------------------------------------------------------- demo
 def _demo(*args, timeout=90):
-    return subprocess.run([sys.executable, "-m", "agrl_ros.cli", "demo", "--episodes", "1", *args],
-                          capture_output=True, text=True, timeout=timeout)  # fmt: skip
+    return subprocess.run(
+        [sys.executable, "-m", "agrl_ros.cli", "demo", "--episodes", "1", *args],
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
 
 
 def test_demo_ends_with_the_dead_decision_nodes_error():
@@ -263,8 +283,12 @@ def test_demo_success_path_reports_its_counts():
 
 def test_demo_ctrl_c_is_one_line():
     """Item 10: Ctrl-C used to print an ExternalShutdownException traceback."""
-    with subprocess.Popen([sys.executable, "-m", "agrl_ros.cli", "demo", "--episodes", "1", "--env", "duration=60"],
-                          stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) as proc:  # fmt: skip
+    with subprocess.Popen(
+        [sys.executable, "-m", "agrl_ros.cli", "demo", "--episodes", "1", "--env", "duration=60"],
+        stdout=subprocess.PIPE,
+        stderr=subprocess.PIPE,
+        text=True,
+    ) as proc:
         assert "episodes over ROS 2" in proc.stderr.readline()  # both nodes started
         time.sleep(3.0)  # the loop is running
         proc.send_signal(signal.SIGINT)
@@ -281,8 +305,11 @@ def _record_after_the_bridge(tmp_path):
         procs.start("decision_node", namespace=ns)
         maneuver = TOPICS["maneuver"].name(ns)  # the recorder matches the publishers in the graph when it starts
         assert client.spin_until(lambda: client.node.count_publishers(maneuver) > 0, 60.0), procs.log("decision_node")
-        bridge = procs.start("sim_bridge_node", {"episodes": 1, "wait_for_recorder": True,
-                                                 "scenario_config": json.dumps(FAST)}, namespace=ns)  # fmt: skip
+        bridge = procs.start(
+            "sim_bridge_node",
+            {"episodes": 1, "wait_for_recorder": True, "scenario_config": json.dumps(FAST)},
+            namespace=ns,
+        )
         assert client.wait_for_publishers(["observation"], 60.0), procs.log("sim_bridge_node")[-2000:]
         client.spin_until(lambda: False, 1.0)  # without the wait the bridge would be stepping by now
         recorder = procs.start("recorder_node", {"output": str(tmp_path / "bag"), "until_done": True}, namespace=ns)
@@ -313,8 +340,9 @@ def test_online_trainer_rejects_another_task_and_announces_no_untrained_policy(t
     and no checkpoint is written before the first update."""
     ns = "/t_hard_train"
     with AgrlClient(ns, name="t_hard_train_client") as client, NodeProcesses() as procs:
-        trainer = procs.start("trainer_node", {"checkpoint_dir": str(tmp_path), "agent_overrides": json.dumps(SMALL)},
-                              namespace=ns)  # fmt: skip
+        trainer = procs.start(
+            "trainer_node", {"checkpoint_dir": str(tmp_path), "agent_overrides": json.dumps(SMALL)}, namespace=ns
+        )
         publisher(client.node, "spec").publish(encode_json(_spec("merging")))
         replay = publisher(client.node, "replay")
         assert client.spin_until(lambda: replay.get_subscription_count() > 0, 60.0), procs.log("trainer_node")
@@ -344,9 +372,15 @@ def test_bad_node_parameters_are_one_line_and_exit_2():
         ("sim_bridge_node", "scenario:=highway"): "scenario='highway': choose from lane-change",
         ("trainer_node", "actors:=['car 1']"): "parameter actors: 'car 1' is not a namespace",
     }
-    procs = {case: subprocess.Popen([sys.executable, "-m", f"agrl_ros.nodes.{case[0]}", "--ros-args", "-p", case[1]],
-                                    stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-             for case in cases}  # fmt: skip
+    procs = {
+        case: subprocess.Popen(
+            [sys.executable, "-m", f"agrl_ros.nodes.{case[0]}", "--ros-args", "-p", case[1]],
+            stdout=subprocess.PIPE,
+            stderr=subprocess.STDOUT,
+            text=True,
+        )
+        for case in cases
+    }
     for case, expected in cases.items():
         out = procs[case].communicate(timeout=60)[0]
         assert procs[case].returncode == 2 and expected in out, (case, out)

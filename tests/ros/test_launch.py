@@ -17,7 +17,7 @@ import pytest
 
 from agrl_ros.nodes.fleet import plan
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 LAUNCH = REPO / "launch" / "agrl.launch.py"
 BUILTIN = {"use_sim_time"}  # declared by rclpy itself
 
@@ -36,10 +36,19 @@ def test_every_planned_parameter_is_declared_by_its_node():
 
 def test_launch_arguments_all_reach_the_plan():
     tree = ast.parse(LAUNCH.read_text())
-    arguments = next(ast.literal_eval(n.value) for n in ast.walk(tree)
-                     if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "ARGUMENTS")  # fmt: skip
-    used = {n.args[0].value for n in ast.walk(tree) if isinstance(n, ast.Call)
-            and getattr(n.func, "id", "") == "value" and n.args and isinstance(n.args[0], ast.Constant)}  # fmt: skip
+    arguments = next(
+        ast.literal_eval(n.value)
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Assign) and getattr(n.targets[0], "id", "") == "ARGUMENTS"
+    )
+    used = {
+        n.args[0].value
+        for n in ast.walk(tree)
+        if isinstance(n, ast.Call)
+        and getattr(n.func, "id", "") == "value"
+        and n.args
+        and isinstance(n.args[0], ast.Constant)
+    }
     assert set(arguments) == used, set(arguments) ^ used
     assert {"namespace", "actors", "method", "seed", "prior", "use_sim_time"} <= set(arguments)
 
