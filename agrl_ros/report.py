@@ -16,7 +16,7 @@ from collections import defaultdict
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -48,6 +48,13 @@ class Run:
     rows: list[dict[str, float]]
     eval: dict[str, Any] | None = None
     meta: dict[str, Any] = field(default_factory=dict)
+    label: str = ""  # the source it was found under (``--label``): runs of different labels are never pooled
+
+    @property
+    def budget(self) -> tuple[int | None, int | None]:
+        """(episodes, max_steps) the run was started with (run.json)."""
+        episodes, max_steps = self.meta.get("episodes"), self.meta.get("max_steps")
+        return (None if episodes is None else int(episodes)), (None if max_steps is None else int(max_steps))
 
     def column(self, key: str) -> np.ndarray:
         return np.array([r[key] for r in self.rows], dtype=np.float64)
@@ -61,16 +68,56 @@ def load_run(path: Path) -> Run:
     return Run(path, meta["scenario"], meta["method"], int(meta["seed"]), rows, ev, meta)
 
 
-def find_runs(dirs: Sequence[str | Path]) -> list[Run]:
-    """Every run directory (one holding run.json and episodes.csv) at or below ``dirs``."""
+class ReportError(ValueError):
+    """Runs that cannot be reported together; the message names them and what to do."""
+
+
+def find_runs(dirs: Sequence[str | Path], labels: Sequence[str] | None = None) -> list[Run]:
+    """Every run directory (one holding run.json and episodes.csv) at or below ``dirs``.
+
+    ``labels`` (one per dir) keeps the runs found under each dir apart from the others': they are grouped,
+    tabled and plotted under their label. A run found under two dirs belongs to the first.
+    """
+    if labels is not None and len(labels) != len(dirs):
+        raise ReportError(f"{len(labels)} labels for {len(dirs)} directories: give one label per directory")
     found: dict[Path, Run] = {}
-    for d in map(Path, dirs):
+    for i, d in enumerate(map(Path, dirs)):
         for run_json in [d / "run.json", *sorted(d.rglob("run.json"))]:
             if run_json.exists() and (run_json.parent / "episodes.csv").exists():
                 run = load_run(run_json.parent)
+                run.label = labels[i] if labels is not None else ""
                 if run.rows:  # a run that has not finished an episode yet has nothing to report
                     found.setdefault(run_json.parent.resolve(), run)
     return list(found.values())
+
+
+def _budget_text(budget: tuple[int | None, int | None]) -> str:
+    episodes, max_steps = budget
+    return f"{episodes} episodes" + (f" / {max_steps} decisions" if max_steps is not None else "")
+
+
+def check_runs(runs: Sequence[Run]) -> None:
+    """Refuse what would pool unlike runs: one (method, seed) twice, or unequal budgets within a scenario.
+
+    Both are checked per label, so runs kept apart with ``--label`` may repeat seeds and differ in budget.
+    """
+    seen: dict[tuple[str, str, str, int], Run] = {}
+    for run in runs:
+        key = (run.label, run.scenario, run.method, run.seed)
+        if key in seen:
+            raise ReportError(
+                f"{seen[key].path} and {run.path} are both {run.method} seed {run.seed} on {run.scenario}: "
+                "report them apart (--label, one per directory) or leave one out"
+            )
+        seen[key] = run
+    first: dict[tuple[str, str], Run] = {}
+    for run in runs:
+        other = first.setdefault((run.label, run.scenario), run)
+        if other.budget != run.budget:
+            raise ReportError(
+                f"{run.scenario}: {other.path} ran {_budget_text(other.budget)}, {run.path} "
+                f"{_budget_text(run.budget)}: compare equal budgets, or report them apart (--label)"
+            )
 
 
 def load_references(dirs: Sequence[str | Path]) -> dict[str, dict[str, dict[str, Any]]]:
@@ -116,11 +163,32 @@ def _fmt(values: Sequence[float], scale: float = 1.0, digits: int = 2) -> str:
     return "—" if np.isnan(m) else f"{m:.{digits}f} ± {s:.{digits}f}"
 
 
-def group(runs: Sequence[Run]) -> dict[tuple[str, str], list[Run]]:
-    groups: dict[tuple[str, str], list[Run]] = defaultdict(list)
+class GroupKey(NamedTuple):
+    scenario: str
+    method: str
+    label: str = ""
+
+    @property
+    def title(self) -> str:
+        """The method's name in tables and legends, with its label when it has one."""
+        return f"{label(self.method)} ({self.label})" if self.label else label(self.method)
+
+
+def group(runs: Sequence[Run]) -> dict[GroupKey, list[Run]]:
+    """Runs of one scenario, method and label: the seeds that a table row or a curve averages over."""
+    groups: dict[GroupKey, list[Run]] = defaultdict(list)
     order = list(METHODS)
-    for run in sorted(runs, key=lambda r: (r.scenario, order.index(r.method) if r.method in order else 99, r.seed)):
-        groups[(run.scenario, run.method)].append(run)
+    labels = list(dict.fromkeys(r.label for r in runs))
+    for run in sorted(
+        runs,
+        key=lambda r: (
+            r.scenario,
+            order.index(r.method) if r.method in order else 99,
+            labels.index(r.label),
+            r.seed,
+        ),
+    ):
+        groups[GroupKey(run.scenario, run.method, run.label)].append(run)
     return groups
 
 
@@ -136,8 +204,7 @@ def training_table(runs: Sequence[Run], window: int | None = None, threshold: fl
         return window or conv.window, threshold if threshold is not None else conv.threshold
 
     per_scenario = "; ".join(
-        f"{s}: W {settings(s)[0]}, R_th {settings(s)[1]}"
-        for s in dict.fromkeys(scenario for scenario, _ in group(runs))
+        f"{s}: W {settings(s)[0]}, R_th {settings(s)[1]}" for s in dict.fromkeys(key.scenario for key in group(runs))
     )
     header = (
         "Scenario",
@@ -158,7 +225,8 @@ def training_table(runs: Sequence[Run], window: int | None = None, threshold: fl
         "| " + " | ".join(header) + " |",
         "|" + "---|" * len(header),
     ]
-    for (scenario, method), group_runs in group(runs).items():
+    for key, group_runs in group(runs).items():
+        scenario = key.scenario
         w, th = settings(scenario)
         collisions = [r.column("collision").sum() for r in group_runs]
         reached = [convergence_episode(r.column("return"), w, th) for r in group_runs]
@@ -170,7 +238,7 @@ def training_table(runs: Sequence[Run], window: int | None = None, threshold: fl
         hit_steps = [r.column("total_steps")[e - 1] for r, e in zip(group_runs, reached, strict=True) if e is not None]
         cells = (
             scenario,
-            label(method),
+            key.title,
             len(group_runs),
             n_eps,
             _fmt(decisions, digits=0),
@@ -239,12 +307,15 @@ def comparison_table(runs: Sequence[Run], focus: str = "agrl") -> str:
         "|---|---|---|---|---|---|---|",
     ]
     groups = group(runs)
-    for (scenario, method), mine in groups.items():
-        if method != focus:
+    for key, mine in groups.items():
+        if key.method != focus:
             continue
+        scenario = key.scenario
         ours = _seed_measures(mine)
-        for (other_scenario, other), theirs_runs in groups.items():
-            if other_scenario != scenario or other == focus or len(theirs_runs) < 2 or len(mine) < 2:
+        for other, theirs_runs in groups.items():
+            if (other.scenario, other.label) != (scenario, key.label) or other.method == focus:
+                continue
+            if len(theirs_runs) < 2 or len(mine) < 2:
                 continue
             theirs = _seed_measures(theirs_runs)
             for name, (a, censored_a) in ours.items():
@@ -252,7 +323,7 @@ def comparison_table(runs: Sequence[Run], focus: str = "agrl") -> str:
                 lo, hi = bootstrap_ci(a, b)
                 note = lambda c, n: f" ({c}/{n} never reached)" if c else ""  # noqa: E731
                 lines.append(
-                    f"| {scenario} | {name} | {np.mean(a):.1f}{note(censored_a, len(a))} | {label(other)} | "
+                    f"| {scenario} | {name} | {np.mean(a):.1f}{note(censored_a, len(a))} | {other.title} | "
                     f"{np.mean(b):.1f}{note(censored_b, len(b))} | {np.mean(a) - np.mean(b):+.1f} "
                     f"[{lo:+.1f}, {hi:+.1f}] | {permutation_p(a, b):.3f} |"
                 )
@@ -270,7 +341,7 @@ def test_table(runs: Sequence[Run], references: dict[str, dict[str, dict[str, An
         "|---|---|---|" + "---|" * len(TEST_COLUMNS),
     ]
     any_eval = False
-    for (scenario, method), group_runs in group(runs).items():
+    for key, group_runs in group(runs).items():
         evals = [r.eval for r in group_runs if r.eval is not None]
         if not evals:
             continue
@@ -280,7 +351,7 @@ def test_table(runs: Sequence[Run], references: dict[str, dict[str, dict[str, An
             for key, _, scale in TEST_COLUMNS
         ]
         episodes = evals[0]["episodes"]
-        lines.append(f"| {scenario} | {label(method)} | {len(evals)} × {episodes} ep | " + " | ".join(cells) + " |")
+        lines.append(f"| {key.scenario} | {key.title} | {len(evals)} × {episodes} ep | " + " | ".join(cells) + " |")
     for scenario, by_policy in sorted((references or {}).items()):
         for policy, ref in sorted(by_policy.items()):
             any_eval = True
@@ -322,13 +393,13 @@ def plot_learning_curves(
     import matplotlib.pyplot as plt
 
     written = []
-    by_scenario: dict[str, dict[str, list[Run]]] = defaultdict(dict)
-    for (scenario, method), group_runs in group(runs).items():
-        by_scenario[scenario][method] = group_runs
+    by_scenario: dict[str, dict[GroupKey, list[Run]]] = defaultdict(dict)
+    for key, group_runs in group(runs).items():
+        by_scenario[key.scenario][key] = group_runs
     for scenario, methods in by_scenario.items():
         fig, axes = plt.subplots(1, len(CURVES), figsize=(4 * len(CURVES), 3.4))
         for ax, (key, title) in zip(axes, CURVES, strict=True):
-            for method, group_runs in methods.items():
+            for group_key, group_runs in methods.items():
                 n = min(len(r.rows) for r in group_runs)
                 if n < smooth:
                     continue
@@ -339,7 +410,7 @@ def plot_learning_curves(
                 with warnings.catch_warnings():  # the first smooth-1 episodes have no moving average yet
                     warnings.simplefilter("ignore", RuntimeWarning)
                     m, s = np.nanmean(curves, 0), np.nanstd(curves, 0)
-                ax.plot(x, m, label=f"{label(method)} ({len(group_runs)} seeds)")
+                ax.plot(x, m, label=f"{group_key.title} ({len(group_runs)} seeds)")
                 ax.fill_between(x, m - s, m + s, alpha=0.2)
             for k, (policy, ref) in enumerate(sorted((references or {}).get(scenario, {}).items())):
                 ax.axhline(ref["metrics"][key]["mean"], color=f"C{7 + k}", ls="--", lw=1, label=f"reference: {policy}")

@@ -155,19 +155,12 @@ def main(args: argparse.Namespace) -> int:
         if not finished:
             print("agrl sweep: no finished run to report yet", file=sys.stderr)
             return 1 if failed else 0
-        report.main(
-            argparse.Namespace(
-                dirs=finished,
-                out=str(grid.report_out),
-                window=None,
-                threshold=None,
-                smooth=10,
-                heatmap=str(grid.heatmap) if grid.heatmap else None,
-                state_seed=7,
-                state_step=20,
-                env=[],
-                reference=[str(grid.reference)] if grid.reference else [],
-            )
-        )
+        # the grid file names its report folder, so writing there (docs/results for grids/paper.toml) is asked for
+        argv = [*finished, "--out", str(grid.report_out), "--update-docs", "--env"]  # the heatmap state: stock engine
+        argv += ["--heatmap", str(grid.heatmap)] if grid.heatmap else []
+        argv += ["--reference", str(grid.reference)] if grid.reference else []
+        parser = argparse.ArgumentParser(prog="agrl report")
+        report.add_arguments(parser)
+        report.main(parser.parse_args(argv))
     print(f"agrl sweep: {sum(is_done(r) for r in grid.runs)}/{len(grid.runs)} runs finished, {len(failed)} failed")
     return 1 if failed else 0
