@@ -33,6 +33,7 @@ from agrl_ros.checkpoint import (
     save_checkpoint,
 )
 from agrl_ros.exploration import AttributionGuidedPolicy, Decision, EpsilonSchedule
+from agrl_ros.files import rng_from_text, rng_to_text
 from agrl_ros.hyperparams import MethodSpec, TrainConfig, method_spec, scenario_config
 from agrl_ros.intrinsic import IntrinsicModule, build_intrinsic
 from agrl_ros.models import PAEKAN, MLPQNetwork
@@ -62,16 +63,6 @@ def soft_update(target: nn.Module, online: nn.Module, tau: float) -> None:
         raise ValueError("target and online networks differ in their parameters")
     with torch.no_grad():  # one multi-tensor lerp: the same bits as a lerp_ per tensor, one dispatch
         torch._foreach_lerp_(targets, onlines, tau)
-
-
-def _rng_state(rng: np.random.Generator) -> str:
-    return repr(rng.bit_generator.state)
-
-
-def _set_rng_state(rng: np.random.Generator, text: str) -> None:
-    import ast
-
-    rng.bit_generator.state = ast.literal_eval(text)
 
 
 class Agent:
@@ -132,46 +123,11 @@ class Agent:
             self.intrinsic.observe(next_obs)
         self.step_count += 1
 
-    def plan_learn(self) -> np.ndarray | None:
-        """The replay slots of the ``learn()`` that follows the next ``observe``, drawn now; None if none then.
-
-        Same draw, same RNG as ``learn()`` itself would make (nothing else draws from the replay's RNG), so a
-        loop that plans and then calls ``learn(slots)`` computes exactly what ``observe``; ``learn()`` does.
-        """
-        cfg = self.config
-        if not self.can_overlap_learning() or (self.step_count + 1) % cfg.train_every:
-            return None
-        return self.replay.draw(cfg.batch_size, self._size_after_observe())
-
-    def can_overlap_learning(self) -> bool:
-        """Whether updates are about to come (the buffer will hold a batch after the next ``observe``), so that
-        a loop has work (``learn`` or at least ``online_q``) to do while the env steps."""
-        cfg = self.config
-        return self._size_after_observe() >= max(cfg.batch_size, cfg.learning_starts)
-
-    def _size_after_observe(self) -> int:
-        return min(len(self.replay) + 1, self.replay.capacity)
-
-    def learns_without_next(self, slots: np.ndarray) -> bool:
-        """Whether ``learn(slots)`` may run before the next ``observe``: it reads neither the slot that the next
-        transition will fill (or overwrite) nor, with an intrinsic bonus, state that ``observe`` updates."""
-        return self.intrinsic is None and not bool((slots == self.replay.pos).any())
-
-    def online_q(self, slots: np.ndarray, obs: np.ndarray, action: int) -> Tensor:
-        """Q(s, a) of ``learn(slots)``'s batch before the next transition (from ``obs``, taking ``action``) is
-        stored: its s and a are known already, only r, s' and done wait for the env. A loop computes this while
-        the env steps and passes it to ``learn(slots, online_q=...)``: the same tensors, the same graph."""
-        rows, actions = self.replay.obs[slots], self.replay.action[slots]
-        pending = slots == self.replay.pos
-        rows[pending], actions[pending] = obs, action  # the casts of ReplayBuffer.add
-        q_all = self.model(torch.from_numpy(rows))
-        return q_all.gather(-1, torch.from_numpy(actions).unsqueeze(-1)).squeeze(-1)
-
     def learn(self, slots: np.ndarray | None = None, online_q: Tensor | None = None) -> dict[str, float] | None:
         """One gradient step on a replay batch, or None before the buffer holds enough (or off-cycle).
 
-        ``slots`` (from ``plan_learn``) are the batch's slots, drawn in advance; the update is then due.
-        ``online_q`` is ``online_q(slots, ...)`` when the loop computed it while the env stepped.
+        ``slots`` are the batch's slots when drawn in advance (``overlap.plan_learn``); the update is then due.
+        ``online_q`` is Q(s, a) of that batch when computed while the env stepped (``overlap.online_q``).
         """
         cfg = self.config
         if slots is None:
@@ -239,7 +195,7 @@ class Agent:
             "intrinsic_extra": self.intrinsic.extra_state() if self.intrinsic is not None else {},
             "step_count": self.step_count,
             "update_count": self.update_count,
-            "policy_rng": _rng_state(self.policy.rng),
+            "policy_rng": rng_to_text(self.policy.rng),
             "torch_rng": torch.get_rng_state(),
         }
         atomic_torch_save(state, self.state_path(path))
@@ -280,7 +236,7 @@ class Agent:
                 intrinsic.load_state_dict(state["intrinsic"])
                 intrinsic.load_extra_state(state["intrinsic_extra"])
             agent.step_count, agent.update_count = int(state["step_count"]), int(state["update_count"])
-            _set_rng_state(agent.policy.rng, state["policy_rng"])
+            rng_from_text(agent.policy.rng, state["policy_rng"])
             torch.set_rng_state(state["torch_rng"])
         if replay and agent.replay_path(path).exists():
             agent.replay = ReplayBuffer.load(agent.replay_path(path))

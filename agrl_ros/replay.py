@@ -12,12 +12,13 @@ Saved with ``np.savez`` and loaded with ``allow_pickle=False``: plain arrays onl
 from __future__ import annotations
 
 import os
-import tempfile
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
+
+from agrl_ros.files import atomic_write, rng_from_text, rng_to_text
 
 
 @dataclass
@@ -27,7 +28,6 @@ class Batch:
     reward: torch.Tensor  # [B] float32
     next_obs: torch.Tensor  # [B, F] float32
     terminated: torch.Tensor  # [B] float32 (1 = no bootstrap)
-    truncated: torch.Tensor  # [B] float32 (kept for diagnostics; truncation still bootstraps)
     index: np.ndarray  # [B] buffer slots
 
 
@@ -73,7 +73,7 @@ class ReplayBuffer:
         """The slots ``sample`` takes: uniform over the first ``size`` (default: the stored) transitions.
 
         ``sample`` is ``gather(draw(...))``; drawing apart lets a caller learn which slots the next update
-        reads before the newest transition is stored (``Agent.plan_learn``): the same draw from the same RNG.
+        reads before the newest transition is stored (``overlap.plan_learn``): the same draw from the same RNG.
         """
         size = self.size if size is None else size
         if size == 0:
@@ -87,26 +87,17 @@ class ReplayBuffer:
             torch.from_numpy(self.reward[idx]),
             torch.from_numpy(self.next_obs[idx]),
             torch.from_numpy(self.terminated[idx].astype(np.float32)),
-            torch.from_numpy(self.truncated[idx].astype(np.float32)),
             idx,
         )
 
     def save(self, path: str | os.PathLike) -> Path:
         """Write the filled part (in slot order) with the cursor and sampler state, atomically."""
         path = Path(path)
-        path.parent.mkdir(parents=True, exist_ok=True)
         n = self.size
         arrays = {name: getattr(self, name)[:n] for name in self.FIELDS}
         meta = np.array([self.capacity, self.n_features, self.pos, self.size], dtype=np.int64)
-        rng_state = np.frombuffer(repr(self.rng.bit_generator.state).encode(), dtype=np.uint8)
-        fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-        try:
-            with os.fdopen(fd, "wb") as f:
-                np.savez(f, meta=meta, rng_state=rng_state, **arrays)
-            os.replace(tmp, path)
-        except BaseException:
-            Path(tmp).unlink(missing_ok=True)
-            raise
+        rng_state = np.frombuffer(rng_to_text(self.rng).encode(), dtype=np.uint8)
+        atomic_write(path, lambda f: np.savez(f, meta=meta, rng_state=rng_state, **arrays))
         return path
 
     @classmethod
@@ -120,16 +111,8 @@ class ReplayBuffer:
             for name in cls.FIELDS:
                 getattr(buffer, name)[:size] = data[name]
             buffer.pos, buffer.size = pos, size
-            state = _literal_state(bytes(data["rng_state"]).decode())
-            buffer.rng.bit_generator.state = state
+            try:
+                rng_from_text(buffer.rng, bytes(data["rng_state"]).decode())
+            except (ValueError, SyntaxError) as exc:
+                raise ValueError(f"{path}: bad replay sampler state") from exc
         return buffer
-
-
-def _literal_state(text: str) -> dict:
-    """Parse a bit-generator state written with repr() (nested dicts of str and int): no eval."""
-    import ast
-
-    value = ast.literal_eval(text)
-    if not isinstance(value, dict):
-        raise ValueError("bad replay sampler state")
-    return value

@@ -6,14 +6,13 @@ policy, the learner state and the replay buffer), rewritten every ``checkpoint_e
 end. ``resume=True`` picks the run up at its last checkpoint: CSV rows written after it are dropped and
 those episodes are replayed, so a resumed run reproduces an uninterrupted one episode for episode.
 
-Episode e is reset with seed ``seed·1_000_003 + e``, so episodes are reproducible and resumable.
+Episode e of run seed s is reset with ``seeds.episode_seed(s, e)``, so episodes are reproducible and resumable.
 """
 
 from __future__ import annotations
 
-import csv
-import json
 import os
+import sys
 import time
 from pathlib import Path
 from typing import Any
@@ -23,30 +22,11 @@ import torch
 
 from agrl_ros.agents import Agent, build_agent
 from agrl_ros.hyperparams import scenario_config
+from agrl_ros.run_log import CSV_COLUMNS, RunLog
+from agrl_ros.seeds import episode_seed
 
-CSV_COLUMNS = (
-    "episode",
-    "return",
-    "success",
-    "collision",
-    "avg_speed",
-    "safety_cost",
-    "comfort_cost",
-    "merge_cost",
-    "steps",
-    "epsilon",
-    "wall_s",
-    "total_steps",
-    "updates",
-    "explored",
-    "loss",
-    "lane_changes",
-)
 LAST = "last.pt"
-
-
-def episode_seed(seed: int, episode: int) -> int:
-    return seed * 1_000_003 + episode
+__all__ = ["CSV_COLUMNS", "LAST", "env_names", "make_env", "train"]
 
 
 def make_env(scenario: str, env_config: dict[str, Any] | None = None):  # -> gym.Env
@@ -55,44 +35,19 @@ def make_env(scenario: str, env_config: dict[str, Any] | None = None):  # -> gym
     return sim_bridge.make(scenario, **(env_config or {}))
 
 
-def loop_env(scenario: str, env_config: dict[str, Any] | None = None):  # -> sim_bridge.vector.EpisodeEnvs
-    """The loop's env: in-process and, with a second core, a copy in a child process (``EpisodeEnvs``).
-
-    On the child's episodes the update runs while the env steps; results are the same on either copy.
-    ``AGRL_ENV_PROCESS=0`` keeps only the in-process env, ``=1`` only the child (where fork exists), ``auto``
-    (default) both, each episode on whichever has been faster lately. No child inside a daemonic process
-    (it may not have children) or where fork is missing.
-    """
-    import multiprocessing as mp
-    import sys
-
-    from sim_bridge.vector import EpisodeEnvs
-
-    setting = os.environ.get("AGRL_ENV_PROCESS", "auto")
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    can_fork = sys.platform.startswith("linux") and not mp.current_process().daemon
-    apart = can_fork and (setting == "1" or (setting == "auto" and cores >= 2))
-    try:
-        return EpisodeEnvs(scenario, env_config or {}, local=not (apart and setting == "1"), apart=apart)
-    except (OSError, RuntimeError) as exc:  # e.g. no process left to fork: the in-process env does the same
-        print(f"training: env process unavailable ({exc}); stepping the env in-process", file=sys.stderr)
-        return EpisodeEnvs(scenario, env_config or {}, apart=False)
-
-
-def _read_rows(path: Path) -> list[dict[str, str]]:
-    if not path.exists():
-        return []
-    with path.open(newline="") as f:
-        return list(csv.DictReader(f))
-
-
-def _write_rows(path: Path, rows: list[dict[str, Any]]) -> None:
-    tmp = path.with_suffix(".csv.tmp")
-    with tmp.open("w", newline="") as f:
-        writer = csv.DictWriter(f, CSV_COLUMNS)
-        writer.writeheader()
-        writer.writerows(rows)
-    os.replace(tmp, path)
+def episode_row(episode: int, summary: dict[str, Any], agent: Agent, epsilon: float, explored: int) -> dict:
+    """One ``episodes.csv`` row from an episode's metrics and the agent's counters after it."""
+    row = {key: summary[key] for key in CSV_COLUMNS if key in summary}
+    row.update(
+        episode=episode,
+        epsilon=round(epsilon, 5),
+        total_steps=agent.step_count,
+        updates=agent.update_count,
+        explored=explored,
+        success=int(summary["success"]),
+        collision=int(summary["collision"]),
+    )
+    return row
 
 
 def train(
@@ -115,11 +70,14 @@ def train(
     ``max_steps`` also ends the run after the episode in which the agent's decision count reaches it: a
     budget equal in samples for every method when the machine cannot afford Table 2's episode count.
     """
+    from agrl_ros.overlap import LearnerEnv, loop_env
+    from sim_bridge.metrics import EpisodeMetrics
+
     torch.set_num_threads(1)  # two runs share two cores; batch-256 updates of these nets gain little from more
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     episodes = int(episodes if episodes is not None else scenario_config(scenario).episodes)
-    csv_path, last = out / "episodes.csv", out / LAST
+    last = out / LAST
     meta = {
         "scenario": scenario,
         "method": method,
@@ -130,129 +88,63 @@ def train(
         "env_config": env_config or {},
         "overrides": overrides,
     }
-
     envs = loop_env(scenario, env_config)
-    if resume and last.exists():
-        agent = Agent.load(last)
-        extra = agent_extra(last)
-        done, wall_offset = int(extra.get("episodes_done", 0)), float(extra.get("wall_s", 0.0))
-        rows: list[dict[str, Any]] = [r for r in _read_rows(csv_path) if int(r["episode"]) < done]
-        if (agent.scenario, agent.method) != (scenario, method):
-            raise ValueError(f"{last} is a {agent.method} run on {agent.scenario}, not {method} on {scenario}")
-    else:
-        features, actions = env_names(envs)
-        agent = build_agent(method, features, actions, scenario, seed, prior=prior, **overrides)
-        done, wall_offset, rows = 0, 0.0, []
-    (out / "run.json").write_text(json.dumps(meta, indent=2) + "\n")
-    _write_rows(csv_path, rows)
-
-    writer = None
-    if tensorboard:
-        from torch.utils.tensorboard import SummaryWriter
-
-        writer = SummaryWriter(str(out / "tb"), purge_step=done)
-    bar = None
-    if progress:
-        from tqdm import tqdm
-
-        bar = tqdm(total=episodes, initial=done, desc=f"{method} {scenario} s{seed}", unit="ep", dynamic_ncols=True)
+    agent, done, wall_offset = _start(last if resume else None, scenario, method, seed, prior, envs, overrides)
+    env = LearnerEnv(envs, agent)
+    log = RunLog(out, meta, done, episodes, progress, tensorboard, desc=f"{method} {scenario} s{seed}")
     start = time.perf_counter()
-    from sim_bridge.metrics import EpisodeMetrics
-
     try:
         for episode in range(done, episodes):
             if max_steps is not None and agent.step_count >= max_steps:
                 break
-            env, env_apart = envs.pick(overlap=agent.can_overlap_learning())
-            episode_start = time.perf_counter()
             obs, _ = env.reset(seed=episode_seed(seed, episode))
             metrics, losses, explored, epsilon = EpisodeMetrics(), [], 0, agent.epsilon
-            while True:
+            terminated = truncated = False
+            while not (terminated or truncated):
                 decision = agent.act(obs, explore=True)
-                # The update after this decision reads slots drawn now. If none is the one this transition will
-                # fill, it does not need the env's answer: it runs while the env process steps. Same order of
-                # random draws and the same arithmetic as step, observe, learn; only the wall clock differs.
-                # Otherwise its online pass (Q(s, a) of the batch) still can: only r, s' and done are missing.
-                slots = agent.plan_learn()
-                stats = None
-                if env_apart and slots is not None:
-                    env.step_async(decision.action)
-                    early_q = None
-                    if agent.learns_without_next(slots):
-                        stats = agent.learn(slots)
-                    else:
-                        early_q = agent.online_q(slots, obs, decision.action)
-                    next_obs, reward, terminated, truncated, info = env.step_wait()
-                    agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
-                    if early_q is not None:
-                        stats = agent.learn(slots, online_q=early_q)
-                else:
-                    next_obs, reward, terminated, truncated, info = env.step(decision.action)
-                    agent.observe(obs, decision.action, reward, next_obs, terminated, truncated)
-                    if slots is not None:
-                        stats = agent.learn(slots)
-                if stats is not None:
-                    losses.append(stats["loss"])
+                obs, reward, terminated, truncated, info, stats = env.step(obs, decision.action)
                 metrics.add(reward, info)
                 explored += decision.explored
-                obs = next_obs
-                if terminated or truncated:
-                    break
-            envs.record(env_apart, time.perf_counter() - episode_start, metrics.steps)
-            summary = metrics.summary()
-            row = {key: summary[key] for key in CSV_COLUMNS if key in summary}
-            wall = round(wall_offset + time.perf_counter() - start, 2)
-            row.update(
-                episode=episode,
-                epsilon=round(epsilon, 5),
-                wall_s=wall,
-                total_steps=agent.step_count,
-                updates=agent.update_count,
-                explored=explored,
-                loss=round(float(np.mean(losses)), 6) if losses else "",
-            )
-            row["success"], row["collision"] = int(row["success"]), int(row["collision"])
-            rows.append(row)
-            with csv_path.open("a", newline="") as f:
-                csv.DictWriter(f, CSV_COLUMNS).writerow(row)
-            if writer is not None:
-                for key in (
-                    "return",
-                    "success",
-                    "collision",
-                    "avg_speed",
-                    "safety_cost",
-                    "comfort_cost",
-                    "merge_cost",
-                    "steps",
-                    "epsilon",
-                    "explored",
-                ):
-                    writer.add_scalar(f"episode/{key}", float(row[key]), episode)
-                if losses:
-                    writer.add_scalar("learner/td_loss", float(np.mean(losses)), episode)
-            if bar is not None:
-                bar.update(1)
-                collided = sum(int(r["collision"]) for r in rows)
-                bar.set_postfix(ret=f"{row['return']:.1f}", eps=f"{epsilon:.2f}", col=collided)
+                if stats is not None:
+                    losses.append(stats["loss"])
+            row = episode_row(episode, metrics.summary(), agent, epsilon, explored)
+            row["wall_s"] = round(wall_offset + time.perf_counter() - start, 2)
+            row["loss"] = round(float(np.mean(losses)), 6) if losses else ""
+            log.episode(row, float(np.mean(losses)) if losses else None)
             budget_spent = max_steps is not None and agent.step_count >= max_steps
             if (episode + 1) % checkpoint_every == 0 or episode + 1 == episodes or budget_spent:
                 agent.save(last, extra={"episodes_done": episode + 1, "wall_s": row["wall_s"]})
     finally:
-        envs.close()
-        if bar is not None:
-            bar.close()
-        if writer is not None:
-            writer.close()
-    collisions = sum(int(r["collision"]) for r in rows)
+        env.close()
+        log.close()
+    if agent.update_count == 0:
+        print(
+            f"training: {method} on {scenario} ended with 0 updates ({agent.step_count} decisions; updates start "
+            f"once the buffer holds {max(agent.config.batch_size, agent.config.learning_starts)})",
+            file=sys.stderr,
+        )
     return {
         "out": str(out),
-        "episodes": len(rows),
-        "collisions": collisions,
+        "episodes": len(log.rows),
+        "collisions": log.collisions,
         "checkpoint": str(last),
         "steps": agent.step_count,
         "updates": agent.update_count,
     }
+
+
+def _start(
+    last: Path | None, scenario: str, method: str, seed: int, prior: Any, env: Any, overrides: dict[str, Any]
+) -> tuple[Agent, int, float]:
+    """(agent, episodes done, wall seconds spent): resumed from ``last`` if it exists, else a fresh agent."""
+    if last is not None and last.exists():
+        agent = Agent.load(last)
+        if (agent.scenario, agent.method) != (scenario, method):
+            raise ValueError(f"{last} is a {agent.method} run on {agent.scenario}, not {method} on {scenario}")
+        extra = agent_extra(last)
+        return agent, int(extra.get("episodes_done", 0)), float(extra.get("wall_s", 0.0))
+    features, actions = env_names(env)
+    return build_agent(method, features, actions, scenario, seed, prior=prior, **overrides), 0, 0.0
 
 
 def agent_extra(path: Path) -> dict[str, Any]:

@@ -9,9 +9,11 @@ import pytest
 import torch
 
 from agrl_ros.checkpoint import load_checkpoint
+from agrl_ros.overlap import EpisodeEnvs, loop_env, online_q, plan_learn
 from agrl_ros.replay import ReplayBuffer
-from agrl_ros.training import loop_env, train
-from sim_bridge.vector import EnvProcess, EpisodeEnvs, make_env
+from agrl_ros.training import train
+from sim_bridge.env_process import EnvProcess
+from sim_bridge.vector import make_env
 
 pytestmark = pytest.mark.processes  # real CLI / env-child processes: not in scripts/test --quick
 
@@ -68,13 +70,13 @@ def test_online_pass_before_the_transition_is_stored_changes_nothing(method, buf
         (rng.normal(size=n), int(rng.integers(3)), float(rng.normal()), rng.normal(size=n)) for _ in range(40)
     ]
     for obs, action, reward, next_obs in transitions:
-        slots = [agent.plan_learn() for agent in agents]
+        slots = [plan_learn(agent) for agent in agents]
         if slots[0] is None:
             for agent in agents:
                 agent.observe(obs, action, reward, next_obs, False, False)
             continue
         slots[0][0] = slots[1][0] = agents[0].replay.pos  # the batch reads the slot this transition fills
-        q = agents[1].online_q(slots[1], obs, action)
+        q = online_q(agents[1], slots[1], obs, action)
         for agent in agents:
             agent.observe(obs, action, reward, next_obs, False, False)
         plain, early = agents[0].learn(slots[0]), agents[1].learn(slots[1], online_q=q)
@@ -185,7 +187,8 @@ def test_env_process_ends_when_its_caller_is_killed(tmp_path):
     import time
 
     script = (
-        "import os, signal\nfrom functools import partial\nfrom sim_bridge.vector import EnvProcess, make_env\n"
+        "import os, signal\nfrom functools import partial\n"
+        "from sim_bridge.env_process import EnvProcess\nfrom sim_bridge.vector import make_env\n"
         "env = EnvProcess(partial(make_env, 'lane-change', road_engine='fast'))\nenv.reset(seed=0)\n"
         "print(env._process.pid, flush=True)\nos.kill(os.getpid(), signal.SIGKILL)\n"
     )

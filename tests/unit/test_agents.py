@@ -37,7 +37,6 @@ def _batch():
         torch.tensor([1.0, -1.0]),
         next_obs,
         torch.tensor([0.0, 1.0]),
-        torch.tensor([0.0, 0.0]),
         np.arange(2),
     )
 
@@ -73,7 +72,6 @@ def test_dueling_target_by_hand():
         torch.tensor([0.3, 0.2]),
         s2,
         torch.tensor([0.0, 0.0]),
-        torch.tensor([0.0, 1.0]),
         np.arange(2),
     )
     y = td_target(net, net, batch, gamma=0.8, double=False)
