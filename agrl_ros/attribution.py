@@ -13,11 +13,18 @@ Through the prior-attention gate. The gate only rescales each feature (ŝ_i = g_
 passes through unchanged: the relevance computed for ŝ_i belongs to the raw feature s_i.
 
 One propagation per action, all actions and the whole batch at once: ``[B, A, F]``.
+
+The residual. Σ_i R_i = Σ_k h_k / (h_k + ε·sign) · R_k, which is Q_a only where no |h_k| is near ε: the
+stabiliser absorbs the rest. Every path therefore also returns, per action, residual_a = Q_a − Σ_i R_ai
+(float64 sums of the returned float32 or float64 values), so that relevance + residual = Q holds to the
+rounding of the residual itself, whatever the state.
 """
 
 from __future__ import annotations
 
+import copy
 import math
+from typing import NamedTuple
 
 import torch
 from torch import Tensor
@@ -41,19 +48,40 @@ def lrp_from_trace(trace: KANTrace, eps: float = EPSILON) -> Tensor:
     return torch.bmm(weights, trace.shared_edges)  # Σ_k (R_k / a_k)·phi_ki
 
 
+class Attribution(NamedTuple):
+    """Q ``[B, A]``, relevance ``[B, A, F]`` and residual ``[B, A]``: relevance.sum(-1) + residual = q."""
+
+    q: Tensor
+    relevance: Tensor
+    residual: Tensor
+
+
+def residual(q: Tensor, relevance: Tensor) -> Tensor:
+    """Q_a − Σ_i R_ai summed in float64, in Q's dtype: the part of Q no feature carries (the ε stabiliser's)."""
+    return (q.double() - relevance.double().sum(-1)).to(q.dtype)
+
+
+def attribute(model: PAEKAN, states: Tensor, eps: float = EPSILON) -> Attribution:
+    """Q, LRP-KAN relevance and the residual of every state, for every action (torch: the training path)."""
+    with torch.no_grad():
+        trace = model.trace(states)
+        relevance = lrp_from_trace(trace, eps)
+        return Attribution(trace.q, relevance, residual(trace.q, relevance))
+
+
 def lrp(model: PAEKAN, states: Tensor, eps: float = EPSILON) -> Tensor:
     """Relevance of every input feature for every action's Q-value: ``[B, A, F]`` (eq. 12–13).
 
-    Conservation: ``lrp(model, s).sum(-1)`` equals ``model(s)`` wherever no hidden activation is near 0.
+    Conservation: ``lrp(model, s).sum(-1)`` equals ``model(s)`` wherever no hidden activation is near 0;
+    ``attribute`` also returns the residual that makes it exact everywhere.
     """
     with torch.no_grad():
         return lrp_from_trace(model.trace(states), eps)
 
 
-@torch.no_grad()
-def lrp_reference(model: PAEKAN, state: Tensor, eps: float = EPSILON) -> Tensor:
-    """Slow, explicit LRP-KAN for one state ``[F]`` → ``[A, F]``: a loop over every edge with a scalar
-    B-spline. It shares no arithmetic with the fast path and exists to check it."""
+def _explicit_pass(model: PAEKAN, state: Tensor) -> tuple[list, list, list, list]:
+    """The forward pass of one state ``[F]`` edge by edge with a scalar B-spline recursion, in Python floats:
+    phi of the shared layer [H][F], hidden [H], phi of V [H] and of A [A][H]."""
 
     def bspline(x: float, knots: list[float], c: int, order: int) -> float:
         if order == 0:
@@ -72,9 +100,6 @@ def lrp_reference(model: PAEKAN, state: Tensor, eps: float = EPSILON) -> Tensor:
         silu = x / (1.0 + math.exp(-x))
         return float(layer.base_weight[j, i]) * silu + float(layer.spline_scale[j, i]) * spline
 
-    def sign_stable(z: float) -> float:
-        return z + eps * (1.0 if z >= 0 else -1.0)
-
     s = state.tolist()
     gate = model.gate.gate().tolist() if model.gate is not None else [1.0] * len(s)
     x = [g * v for g, v in zip(gate, s, strict=True)]
@@ -83,14 +108,71 @@ def lrp_reference(model: PAEKAN, state: Tensor, eps: float = EPSILON) -> Tensor:
     hidden = [sum(row) for row in phi1]
     phi_v = [edge(model.heads, 0, k, hidden[k]) for k in range(n_hidden)]
     phi_a = [[edge(model.heads, 1 + a, k, hidden[k]) for k in range(n_hidden)] for a in range(n_actions)]
-    out = torch.zeros(n_actions, len(x), dtype=torch.float64)
-    for a in range(n_actions):
-        for k in range(n_hidden):
-            mean_a = sum(phi_a[j][k] for j in range(n_actions)) / n_actions
-            r_k = phi_v[k] + phi_a[a][k] - mean_a  # relevance of hidden node k for Q_a
-            for i in range(len(x)):
-                out[a, i] += phi1[k][i] / sign_stable(hidden[k]) * r_k
+    return phi1, hidden, phi_v, phi_a
+
+
+def _hidden_relevance(phi_v: list, phi_a: list, a: int, k: int) -> float:
+    """Relevance of hidden node k for Q_a: phi^V_k + phi^A_ak − mean_j phi^A_jk."""
+    return phi_v[k] + phi_a[a][k] - sum(row[k] for row in phi_a) / len(phi_a)
+
+
+def _sign_stable(z: float, eps: float) -> float:
+    return z + eps * (1.0 if z >= 0 else -1.0)
+
+
+@torch.no_grad()
+def lrp_reference(model: PAEKAN, state: Tensor, eps: float = EPSILON) -> Tensor:
+    """Slow, explicit LRP-KAN for one state ``[F]`` → ``[A, F]``: a loop over every edge with a scalar
+    B-spline. It shares no arithmetic with the fast paths and exists to check them."""
+    phi1, hidden, phi_v, phi_a = _explicit_pass(model, state)
+    out = torch.zeros(len(phi_a), len(phi1[0]), dtype=torch.float64)
+    for a in range(len(phi_a)):
+        for k in range(len(hidden)):
+            r_k = _hidden_relevance(phi_v, phi_a, a, k)
+            for i in range(len(phi1[0])):
+                out[a, i] += phi1[k][i] / _sign_stable(hidden[k], eps) * r_k
     return out
+
+
+@torch.no_grad()
+def absorbed_reference(model: PAEKAN, state: Tensor, eps: float = EPSILON) -> Tensor:
+    """What the stabiliser absorbs for one state, per action ``[A]``, explicitly:
+    Σ_k R_ak − Σ_i R_ai = Σ_k R_ak · ε·sign(h_k) / (h_k + ε·sign(h_k)) (the residual of every fast path)."""
+    phi1, hidden, phi_v, phi_a = _explicit_pass(model, state)
+    out = torch.zeros(len(phi_a), dtype=torch.float64)
+    for a in range(len(phi_a)):
+        for k, h in enumerate(hidden):
+            out[a] += _hidden_relevance(phi_v, phi_a, a, k) * (_sign_stable(h, eps) - h) / _sign_stable(h, eps)
+    return out
+
+
+@torch.no_grad()
+def vanishing_hidden_state(model: PAEKAN, state: Tensor, tol: float = 1e-9) -> Tensor:
+    """``state`` [F] with one feature moved (bisection, in float64) until some hidden activation is within
+    ``tol`` of 0: the stabiliser's worst case, constructed. ValueError if no single feature takes one through 0."""
+    double = copy.deepcopy(model).double()
+    base = state.detach().double()
+    n_features = base.numel()
+    grid = torch.linspace(-1.0, 1.0, 41, dtype=torch.float64)
+    scan = base.repeat(n_features, grid.numel(), 1)  # [feature moved, grid point, F]
+    scan[torch.arange(n_features), :, torch.arange(n_features)] = grid
+    h = double.trace(scan.reshape(-1, n_features)).hidden.reshape(n_features, grid.numel(), -1)
+    crossings = (h[:, :-1] * h[:, 1:] < 0).nonzero()  # (feature, grid interval, unit)
+    if not len(crossings):
+        raise ValueError("no single feature of this state takes a hidden activation through 0")
+    feature, j, unit = (int(v) for v in crossings[0])
+    lo, hi, h_lo = float(grid[j]), float(grid[j + 1]), float(h[feature, j, unit])
+    s = base.clone()
+    for _ in range(200):
+        s[feature] = (lo + hi) / 2
+        h_mid = float(double.trace(s[None]).hidden[0, unit])
+        if abs(h_mid) < tol:
+            break
+        if (h_mid < 0) == (h_lo < 0):
+            lo, h_lo = float(s[feature]), h_mid
+        else:
+            hi = float(s[feature])
+    return s.to(state.dtype)
 
 
 def global_importance(relevance: Tensor) -> Tensor:

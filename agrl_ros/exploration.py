@@ -15,7 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
-from agrl_ros.inference import make_engine
+from agrl_ros.inference import DecisionArrays, make_engine
 from agrl_ros.models import PAEKAN
 
 # Table 1: standard deviation of the Gaussian perturbation per feature type, in normalised units.
@@ -92,7 +92,9 @@ def argmax_random_ties(values: np.ndarray, rng: np.random.Generator) -> int:
 
 @dataclass
 class Decision:
-    """One decision and everything behind it (what the decision node publishes)."""
+    """One decision and everything behind it (what the decision node publishes).
+
+    Where computed, ``relevance.sum(-1) + residual == q`` (float64 sums; see ``agrl_ros.attribution``)."""
 
     action: int
     explored: bool
@@ -100,7 +102,13 @@ class Decision:
     q: np.ndarray  # [A]
     relevance: np.ndarray | None  # [A, F] at s (None when not computed)
     relevance_perturbed: np.ndarray | None  # [A, F] at s̃
-    sensitivity: np.ndarray | None  # D_a, [A]
+    attribution_change: np.ndarray | None  # D_a, [A]
+    residual: np.ndarray | None = None  # [A]: Q_a − Σ_i relevance_ai, what the ε stabiliser absorbed
+
+    @property
+    def sensitivity(self) -> np.ndarray | None:
+        """The old name of ``attribution_change`` (D_a), kept for readers written against it."""
+        return self.attribution_change
 
 
 class AttributionGuidedPolicy:
@@ -137,9 +145,9 @@ class AttributionGuidedPolicy:
         with torch.inference_mode():
             return self.model(torch.from_numpy(state))[0].numpy()
 
-    def sensitivity(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    def attributions(self, states: np.ndarray) -> DecisionArrays:
         """For states ``[B, F]``: Q ``[B, A]``, r(s) and r(s̃) ``[B, A, F]``, D ``[B, A]`` (euclidean unless
-        the policy's metric is one of the other attribution metrics)."""
+        the policy's metric is one of the other attribution metrics) and the residual at s ``[B, A]``."""
         if self.engine is None:
             raise TypeError(f"attribution needs a PAE-KAN / KAN-IDRL model, not {type(self.model).__name__}")
         metric = "euclidean" if self.metric == "random" else self.metric
@@ -151,7 +159,7 @@ class AttributionGuidedPolicy:
         both = np.concatenate([states, perturb_with(states, noise, self.sigma)]).astype(np.float32, copy=False)
         out = self.engine(both)
         r, r_tilde = out.relevance[:batch], out.relevance[batch:]
-        return out.q[:batch], r, r_tilde, attribution_change(r, r_tilde, metric)
+        return DecisionArrays(out.q[:batch], r, r_tilde, attribution_change(r, r_tilde, metric), out.residual[:batch])
 
     def decide(
         self,
@@ -177,14 +185,18 @@ class AttributionGuidedPolicy:
             q_early = self.q_values(state)
             on_action(int(q_early.argmax()), False)
         if not attribution and (not explore or self.metric == "random"):
-            q, r, r_tilde, change = self.q_values(state) if q_early is None else q_early, None, None, None
+            q = self.q_values(state) if q_early is None else q_early
+            r = r_tilde = change = residual = None
             # draw the perturbation anyway: the random stream, and so every later decision, must not depend on
             # whether relevances were wanted (training skips them, the decision node publishes them)
             self.rng.standard_normal(state.shape, dtype=np.float32)
         else:
-            q4, r4, rt4, d4 = self.sensitivity(state)
-            # on an early action, keep the Q-values it was taken on
-            q, r, r_tilde, change = q4[0] if q_early is None else q_early, r4[0], rt4[0], d4[0]
+            arrays = self.attributions(state)
+            r, r_tilde = arrays.relevance[0], arrays.relevance_perturbed[0]
+            change, residual = arrays.attribution_change[0], arrays.residual[0]
+            q = arrays.q[0]
+            if q_early is not None:  # keep the Q-values the early action was taken on, and the residual true to them
+                q, residual = q_early, residual + (q_early - q)
         if not explore:
             action = int(q.argmax())
         elif self.metric == "random":
@@ -193,4 +205,4 @@ class AttributionGuidedPolicy:
             action = argmax_random_ties(change, self.rng)
         if on_action is not None and explore:
             on_action(action, True)
-        return Decision(action, explore, float(epsilon), q, r, r_tilde, change)
+        return Decision(action, explore, float(epsilon), q, r, r_tilde, change, residual)

@@ -21,7 +21,7 @@ import functools
 import logging
 import os
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, NamedTuple
 
 import numpy as np
 
@@ -68,8 +68,26 @@ class _LayerView:
 
 @dataclass
 class NumpyTrace:
+    """What both engines return for a batch: float32, and relevance.sum(-1) + residual = q (float64 sums)."""
+
     q: np.ndarray  # [B, A]
     relevance: np.ndarray  # [B, A, F]
+    residual: np.ndarray  # [B, A]: Q_a − Σ_i R_ai, what the ε stabiliser absorbed
+
+
+class DecisionArrays(NamedTuple):
+    """The arrays behind a batch of decisions (``FusedPAEKAN.decision``, ``AttributionGuidedPolicy.attributions``)."""
+
+    q: np.ndarray  # [B, A]
+    relevance: np.ndarray  # [B, A, F], at s
+    relevance_perturbed: np.ndarray  # [B, A, F], at s̃
+    attribution_change: np.ndarray  # [B, A]: D_a, by the policy's metric
+    residual: np.ndarray  # [B, A]: Q_a − Σ_i relevance_ai
+
+
+def residual(q: np.ndarray, relevance: np.ndarray) -> np.ndarray:
+    """Q_a − Σ_i R_ai of the float32 values returned, summed in float64 (``attribution.residual``)."""
+    return (q.astype(np.float64) - relevance.astype(np.float64).sum(-1)).astype(np.float32)
 
 
 class NumpyPAEKAN:
@@ -104,8 +122,9 @@ class NumpyPAEKAN:
         value, advantage = heads[:, :1], heads[:, 1:]
         hidden_relevance = value + advantage - advantage.mean(1, keepdims=True)  # [B, A, H]
         denominator = hidden + self.eps * np.where(hidden >= 0, 1.0, -1.0)
-        relevance = (hidden_relevance / denominator[:, None, :]) @ shared
-        return NumpyTrace(q.astype(np.float32, copy=False), relevance.astype(np.float32, copy=False))
+        relevance = ((hidden_relevance / denominator[:, None, :]) @ shared).astype(np.float32, copy=False)
+        q = q.astype(np.float32, copy=False)
+        return NumpyTrace(q, relevance, residual(q, relevance))
 
 
 @functools.cache

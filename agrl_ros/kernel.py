@@ -33,7 +33,7 @@ import torch
 from numba import float32, float64, int64, void
 
 from agrl_ros.attribution import EPSILON
-from agrl_ros.inference import NumpyTrace
+from agrl_ros.inference import DecisionArrays, NumpyTrace
 from agrl_ros.models import PAEKAN, KANLayer
 
 METRIC_CODES = {"euclidean": 0, "cosine": 1, "signflip": 2, "topk": 3}
@@ -191,6 +191,20 @@ def _relevance(eps: float, work: tuple) -> None:
 
 
 @_inline
+def _store(work: tuple, q_row: np.ndarray, r_row: np.ndarray, residual_row: np.ndarray) -> None:
+    """Q and r as float32, and residual_a = Q_a − Σ_i R_ai of the stored values summed in float64, so that a
+    reader's Σ_i R_ai + residual_a equals its Q_a to the rounding of the residual itself."""
+    q, r = work[4], work[6]
+    for a in range(q.size):
+        q_row[a] = q[a]
+        total = 0.0
+        for i in range(r.shape[1]):
+            r_row[a, i] = r[a, i]
+            total += np.float64(r_row[a, i])
+        residual_row[a] = np.float64(q_row[a]) - total
+
+
+@_inline
 def _top(v: np.ndarray, k: int) -> np.ndarray:
     """Indices of the k largest |v|, ties to the lower index: ``np.argsort(-|v|, kind="stable")[:k]``."""
     top = np.full(k, -1, np.int64)
@@ -256,7 +270,7 @@ def q_kernel(
         q_out[b] = work[4]
 
 
-@_compiled(_M, *_MODEL, float64, _M, _T)
+@_compiled(_M, *_MODEL, float64, _M, _T, _M)
 def attribute_kernel(
     states: np.ndarray,
     logits: np.ndarray,
@@ -274,17 +288,17 @@ def attribute_kernel(
     eps: float,
     q_out: np.ndarray,
     r_out: np.ndarray,
+    residual_out: np.ndarray,
 ) -> None:
-    """Q ``[B, A]`` and LRP-KAN relevance ``[B, A, F]`` of every state (batch mode: a recorded run)."""
+    """Q ``[B, A]``, LRP-KAN relevance ``[B, A, F]`` and residual ``[B, A]`` of every state (batch mode)."""
     gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
     for b in range(states.shape[0]):
         _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
         _relevance(eps, work)
-        q_out[b] = work[4]
-        r_out[b] = work[6]
+        _store(work, q_out[b], r_out[b], residual_out[b])
 
 
-@_compiled(_M, _M, _V, int64, int64, *_MODEL, float64, _M, _T, _T, _M)
+@_compiled(_M, _M, _V, int64, int64, *_MODEL, float64, _M, _T, _T, _M, _M)
 def decision_kernel(
     states: np.ndarray,
     noise: np.ndarray,
@@ -308,15 +322,16 @@ def decision_kernel(
     r_out: np.ndarray,
     rt_out: np.ndarray,
     d_out: np.ndarray,
+    residual_out: np.ndarray,
 ) -> None:
-    """Everything of one decision per state: Q and r at s, s̃ = clip(s + noise·σ, −1, 1), r at s̃, D_a."""
+    """Everything of one decision per state: Q, r and the residual at s, s̃ = clip(s + noise·σ, −1, 1), r at
+    s̃, D_a."""
     gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
     s_tilde = np.empty(states.shape[1], np.float32)
     for b in range(states.shape[0]):
         _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
         _relevance(eps, work)
-        q_out[b] = work[4]
-        r_out[b] = work[6]
+        _store(work, q_out[b], r_out[b], residual_out[b])
         for i in range(s_tilde.size):  # float32 throughout, as exploration.perturb
             s_tilde[i] = min(max(states[b, i] + noise[b, i] * sigma[i], np.float32(-1.0)), np.float32(1.0))
         _forward(s_tilde, gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
@@ -372,15 +387,16 @@ class FusedPAEKAN:
         states = self._states(states)
         q = np.empty((states.shape[0], self.n_actions), np.float32)
         r = np.empty((states.shape[0], self.n_actions, self.n_features), np.float32)
-        attribute_kernel(states, *self.weights, self.eps, q, r)
-        return NumpyTrace(q, r)
+        residual = np.empty_like(q)
+        attribute_kernel(states, *self.weights, self.eps, q, r, residual)
+        return NumpyTrace(q, r, residual)
 
     def decision(
         self, states: np.ndarray, noise: np.ndarray, sigma: np.ndarray, metric: str = "euclidean", k: int = 5
-    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    ) -> DecisionArrays:
         """For states ``[B, F]`` and standard-normal noise ``[B, F]``: Q ``[B, A]``, r(s) and r(s̃)
-        ``[B, A, F]``, and D ``[B, A]`` by ``metric``, with s̃ = clip(s + noise·σ, −1, 1). Fresh arrays
-        each call (a Decision keeps them)."""
+        ``[B, A, F]``, D ``[B, A]`` by ``metric`` and the residual at s ``[B, A]``, with
+        s̃ = clip(s + noise·σ, −1, 1). Fresh arrays each call (a Decision keeps them)."""
         states = self._states(states)
         noise, sigma = np.ascontiguousarray(noise, np.float32), np.ascontiguousarray(sigma, np.float32)
         if noise.shape != states.shape or sigma.shape != (self.n_features,):
@@ -389,5 +405,8 @@ class FusedPAEKAN:
         q, change = np.empty((batch, n_actions), np.float32), np.empty((batch, n_actions), np.float32)
         r = np.empty((batch, n_actions, n_features), np.float32)
         r_tilde = np.empty((batch, n_actions, n_features), np.float32)
-        decision_kernel(states, noise, sigma, METRIC_CODES[metric], k, *self.weights, self.eps, q, r, r_tilde, change)
-        return q, r, r_tilde, change
+        residual = np.empty_like(q)
+        decision_kernel(
+            states, noise, sigma, METRIC_CODES[metric], k, *self.weights, self.eps, q, r, r_tilde, change, residual
+        )
+        return DecisionArrays(q, r, r_tilde, change, residual)

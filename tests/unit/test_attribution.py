@@ -6,12 +6,15 @@ import pytest
 import torch
 
 from agrl_ros.attribution import (
+    absorbed_reference,
+    attribute,
     global_importance,
     global_importance_of_policy,
     lrp,
     lrp_from_trace,
     lrp_reference,
     stabilise,
+    vanishing_hidden_state,
 )
 from agrl_ros.models import PAEKAN
 
@@ -49,6 +52,47 @@ def test_conservation_relevances_sum_to_q_values(dtype):
     assert clear.sum() > 300
     tol = 1e-4 if dtype == torch.float32 else 1e-9
     torch.testing.assert_close(relevance.sum(-1)[clear], trace.q.detach()[clear], atol=tol, rtol=tol)
+
+
+def vanishing_states(model: PAEKAN, n: int) -> torch.Tensor:
+    """States of ``model`` with one hidden activation moved (by one feature) to ~0: LRP's worst case."""
+    found = []
+    for s in random_states(4 * n, model.n_features):
+        try:
+            found.append(vanishing_hidden_state(model, s))
+        except ValueError:
+            continue
+        if len(found) == n:
+            return torch.stack(found)
+    raise AssertionError("too few states with a hidden zero crossing")
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_relevance_plus_residual_is_q_where_a_hidden_activation_vanishes(dtype):
+    model = trained_looking_model().to(dtype)
+    states = torch.cat([vanishing_states(model, 6), random_states(64)]).to(dtype)
+    out = attribute(model, states)
+    assert (model.trace(states[:6]).hidden.abs().min(-1).values < 1e-5).all()
+    # the relevances alone miss Q by a clear share there (the old contract): the residual is not a rounding
+    missed = (out.residual[:6].abs() / out.q[:6].abs()).amax(-1)
+    assert (missed > 1e-2).all(), missed
+    total = out.relevance.double().sum(-1) + out.residual.double()
+    assert ((total - out.q.double()).abs() <= 1e-6 * (out.q.double().abs() + out.residual.double().abs())).all()
+
+
+def test_residual_is_what_the_stabiliser_absorbed():
+    model = trained_looking_model(12, 4, seed=2).double()
+    states = torch.cat([vanishing_states(model, 3), random_states(3, 12).double()])
+    out = attribute(model, states)
+    trace = model.trace(states)
+    hidden_relevance = trace.value_edges + trace.advantage_edges - trace.advantage_edges.mean(1, keepdim=True)
+    shift = stabilise(trace.hidden)
+    absorbed = (hidden_relevance * ((shift - trace.hidden) / shift).unsqueeze(1)).sum(-1)  # Σ_k R_k·ε·sign/(h+ε·sign)
+    torch.testing.assert_close(out.residual, absorbed.detach(), rtol=1e-6, atol=1e-12)
+    assert out.residual[:3].abs().max() > 1e-2 and out.residual[3:].abs().max() < 1e-4
+    for state, q in zip(states, out.q, strict=True):  # the explicit loop's relevance and absorption make Q too
+        explicit = lrp_reference(model, state).sum(-1) + absorbed_reference(model, state)
+        torch.testing.assert_close(explicit, q, rtol=1e-6, atol=1e-6)
 
 
 def test_fast_lrp_equals_slow_explicit_loop():

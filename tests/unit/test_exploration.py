@@ -93,14 +93,16 @@ def test_greedy_and_exploratory_choices():
         greedy = policy.decide(s, epsilon=0.0)
         assert not greedy.explored and greedy.action == int(greedy.q.argmax())
         explored = policy.decide(s, epsilon=1.0)
-        assert explored.explored and explored.action == int(explored.sensitivity.argmax())
-        assert explored.relevance.shape == (3, 36) and explored.sensitivity.shape == (3,)
+        assert explored.explored and explored.action == int(explored.attribution_change.argmax())
+        assert explored.relevance.shape == (3, 36) and explored.attribution_change.shape == (3,)
+        assert explored.sensitivity is explored.attribution_change, "the old name still reads D_a"
 
 
-def test_batched_sensitivity_equals_a_loop_over_actions():
+def test_batched_attribution_change_equals_a_loop_over_actions():
     model, states = model_and_states(2)
     policy = AttributionGuidedPolicy(model, NAMES, seed=5)
-    q, r, r_tilde, d = policy.sensitivity(states[:8])
+    q, r, r_tilde, d, residual = policy.attributions(states[:8])
+    np.testing.assert_allclose(r.astype(np.float64).sum(-1) + residual, q, rtol=1e-6, atol=1e-6)
     replay = np.random.default_rng(5)  # the same noise the policy drew
     perturbed = perturb(states[:8], policy.sigma, replay)
     clear = model.trace(torch.from_numpy(states[:8])).hidden.abs().min(-1).values > 1e-2
@@ -145,8 +147,10 @@ def test_early_action_is_the_decision_and_changes_no_random_draw():
         assert handed == [(b.action, b.explored)], "called once, with the decision's action"
         assert (a.action, a.explored) == (b.action, b.explored)
         np.testing.assert_array_equal(a.relevance, b.relevance)
-        np.testing.assert_array_equal(a.sensitivity, b.sensitivity)
+        np.testing.assert_array_equal(a.attribution_change, b.attribution_change)
         np.testing.assert_allclose(a.q, b.q, rtol=1e-6, atol=1e-7)
+        total = b.relevance.astype(np.float64).sum(-1) + b.residual  # true to the early Q it keeps
+        np.testing.assert_allclose(total, b.q, rtol=1e-6, atol=1e-6)
         explored += b.explored
     assert 5 < explored < 40, "both kinds of step were exercised"
 
@@ -155,8 +159,8 @@ def test_greedy_action_is_handed_over_before_the_attribution_pass(monkeypatch):
     model, states = model_and_states()
     policy = AttributionGuidedPolicy(model, NAMES)
     events: list[str] = []
-    sensitivity = policy.sensitivity
-    monkeypatch.setattr(policy, "sensitivity", lambda s: events.append("lrp") or sensitivity(s))
+    attributions = policy.attributions
+    monkeypatch.setattr(policy, "attributions", lambda s: events.append("lrp") or attributions(s))
     policy.decide(states[0], epsilon=0.0, on_action=lambda *_: events.append("action"))
     assert events == ["action", "lrp"]
     events.clear()
@@ -170,7 +174,7 @@ def test_ablation_metrics_drive_exploration(metric):
     policy = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=0)
     for s in states[:8]:
         decision = policy.decide(s, epsilon=1.0)
-        assert decision.sensitivity[decision.action] == pytest.approx(decision.sensitivity.max())
+        assert decision.attribution_change[decision.action] == pytest.approx(decision.attribution_change.max())
 
 
 def test_random_metric_is_uniform_epsilon_greedy():

@@ -5,7 +5,7 @@ import copy
 import numpy as np
 import torch
 
-from agrl_ros.attribution import lrp
+from agrl_ros.attribution import attribute, lrp, vanishing_hidden_state
 from agrl_ros.inference import NumpyPAEKAN
 from agrl_ros.models import PAEKAN
 
@@ -63,3 +63,27 @@ def test_float64_states_make_the_numpy_path_a_float64_reference():
     reference = lrp(double, torch.from_numpy(states)).numpy()
     scale = np.abs(reference).max(-1, keepdims=True)
     np.testing.assert_array_less(np.abs(out.relevance - reference)[clear], (1e-5 * (np.abs(reference) + scale))[clear])
+
+
+def test_relevance_plus_residual_is_q_on_the_numpy_path_where_a_hidden_activation_vanishes():
+    torch.manual_seed(3)
+    model = PAEKAN(36, 3)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    candidates = torch.rand(16, 36) * 2 - 1
+    vanishing = []
+    for s in candidates:
+        try:
+            vanishing.append(vanishing_hidden_state(model, s).numpy())
+        except ValueError:
+            continue
+    states = np.concatenate([np.stack(vanishing[:4]), candidates.numpy()])
+    for dtype in (np.float32, np.float64):
+        out = NumpyPAEKAN(model)(states.astype(dtype))
+        assert out.residual.dtype == np.float32 and out.residual.shape == (20, 3)
+        total = out.relevance.astype(np.float64).sum(-1) + out.residual
+        np.testing.assert_array_less(np.abs(total - out.q), 1e-6 * (np.abs(out.q) + np.abs(out.residual)) + 1e-12)
+        assert (np.abs(out.residual[:4]) / np.abs(out.q[:4])).max() > 1e-2, "the stabiliser absorbed a clear share"
+        torch_residual = attribute(model, torch.from_numpy(states)).residual.numpy()
+        np.testing.assert_allclose(out.residual[4:], torch_residual[4:], atol=1e-4)

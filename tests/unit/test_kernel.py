@@ -17,6 +17,7 @@ import pytest
 import torch
 
 from agrl_ros import inference
+from agrl_ros.attribution import absorbed_reference, vanishing_hidden_state
 from agrl_ros.exploration import AttributionGuidedPolicy, argmax_random_ties, attribution_change, perturb
 from agrl_ros.inference import NumpyPAEKAN, make_engine
 from agrl_ros.models import PAEKAN
@@ -86,6 +87,28 @@ def test_kernel_equals_the_numpy_reference(model):
     assert_relevance_close(out.relevance[well_clear], f32.relevance[well_clear], 1e-4)
 
 
+def test_relevance_plus_residual_is_q_where_a_hidden_activation_vanishes():
+    model = trained_like(PAEKAN(36, 3), 7)
+    fused = kernel.FusedPAEKAN(model)
+    vanishing = []
+    for s in states_for(model, 16, seed=8):
+        try:
+            vanishing.append(vanishing_hidden_state(model, torch.from_numpy(s)).numpy())
+        except ValueError:
+            continue
+    states = np.concatenate([np.stack(vanishing[:4]), states_for(model, 32, seed=9)])
+    noise = np.random.default_rng(0).standard_normal(states.shape, dtype=np.float32)
+    batch, decided = fused(states), fused.decision(states, noise, np.full(36, 0.02, np.float32))
+    for out in (batch, decided):
+        total = out.relevance.astype(np.float64).sum(-1) + out.residual
+        np.testing.assert_array_less(np.abs(total - out.q), 1e-6 * (np.abs(out.q) + np.abs(out.residual)) + 1e-12)
+    assert (np.abs(batch.residual[:4]) / np.abs(batch.q[:4])).max() > 1e-2, "the stabiliser absorbed a clear share"
+    for b in range(6):  # the float64 explicit loop's absorption, to the float32 rounding of the stored relevances
+        expected = absorbed_reference(model, torch.from_numpy(states[b])).numpy()
+        bound = 1e-6 * np.abs(batch.relevance[b]).sum(-1) + 1e-5
+        np.testing.assert_array_less(np.abs(batch.residual[b] - expected), bound)
+
+
 def test_batch_mode_equals_one_state_at_a_time():
     model = trained_like(PAEKAN(36, 3), 1)
     fused = kernel.FusedPAEKAN(model)
@@ -95,6 +118,7 @@ def test_batch_mode_equals_one_state_at_a_time():
         one = fused(states[b : b + 1])
         np.testing.assert_array_equal(one.q[0], batch.q[b])
         np.testing.assert_array_equal(one.relevance[0], batch.relevance[b])
+        np.testing.assert_array_equal(one.residual[0], batch.residual[b])
 
 
 @pytest.mark.parametrize("metric", METRICS)
@@ -104,7 +128,7 @@ def test_fused_decision_equals_the_reference_at_s_and_s_tilde(metric):
     sigma = np.tile(np.array([0.0, 0.03, 0.03, 0.02, 0.02, 0.01], np.float32), 6)
     states = states_for(model, 128, seed=3)
     noise = np.random.default_rng(9).standard_normal(states.shape, dtype=np.float32)
-    q, r, r_tilde, change = fused.decision(states, noise, sigma, metric)
+    q, r, r_tilde, change, residual = fused.decision(states, noise, sigma, metric)
     perturbed = perturb(states, sigma, np.random.default_rng(9))  # the same draws, the policy's own s̃
     ref, ref_tilde = reference(states.astype(np.float64)), reference(perturbed.astype(np.float64))
     clear = clear_of_zero(model, states) & clear_of_zero(model, perturbed)
@@ -117,6 +141,7 @@ def test_fused_decision_equals_the_reference_at_s_and_s_tilde(metric):
     # D is the metric of the arrays it returns (exactly, for the counting metrics)
     own = attribution_change(r.astype(np.float64), r_tilde.astype(np.float64), metric)
     np.testing.assert_allclose(change, own, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(residual, fused(states).residual)  # the same pass as the batch mode
     rng_a, rng_b = np.random.default_rng(0), np.random.default_rng(0)
     chosen = [argmax_random_ties(d, rng_a) for d in change[clear]]
     assert chosen == [argmax_random_ties(d, rng_b) for d in expected[clear].astype(np.float32)]
@@ -157,7 +182,7 @@ def test_one_decision_is_one_kernel_call(monkeypatch):
     monkeypatch.setattr(kernel.FusedPAEKAN, "__call__", batch_of_two)
     decision = policy.decide(states_for(model, 1)[0], epsilon=1.0)
     assert calls == [(1, 36)], "s, s̃, every action's relevance and D_a in one call"
-    assert decision.explored and decision.sensitivity.shape == (3,)
+    assert decision.explored and decision.attribution_change.shape == (3,)
 
 
 def test_kernel_sees_optimiser_steps_and_loaded_weights():
@@ -202,7 +227,7 @@ def test_environment_variable_selects_the_numpy_path_and_says_so_once(monkeypatc
         policy = AttributionGuidedPolicy(model, NAMES, seed=0)
     assert all(type(e) is NumpyPAEKAN for e in engines) and type(policy.engine) is NumpyPAEKAN
     assert [r.getMessage() for r in caplog.records] == ["AGRL_KERNEL=numpy: decisions run on the NumPy path"]
-    assert policy.decide(np.zeros(36, np.float32), epsilon=1.0).sensitivity.shape == (3,)
+    assert policy.decide(np.zeros(36, np.float32), epsilon=1.0).attribution_change.shape == (3,)
 
 
 def test_missing_numba_falls_back_to_the_numpy_path(monkeypatch, caplog):
