@@ -123,6 +123,11 @@ class Agent:
             self.intrinsic.observe(next_obs)
         self.step_count += 1
 
+    def learn_due(self) -> bool:
+        """Whether ``learn()`` now makes an update: the buffer holds a batch and this decision is on the cycle."""
+        cfg = self.config
+        return len(self.replay) >= max(cfg.batch_size, cfg.learning_starts) and self.step_count % cfg.train_every == 0
+
     def learn(self, slots: np.ndarray | None = None, online_q: Tensor | None = None) -> dict[str, float] | None:
         """One gradient step on a replay batch, or None before the buffer holds enough (or off-cycle).
 
@@ -131,7 +136,7 @@ class Agent:
         """
         cfg = self.config
         if slots is None:
-            if len(self.replay) < max(cfg.batch_size, cfg.learning_starts) or self.step_count % cfg.train_every:
+            if not self.learn_due():
                 return None
             slots = self.replay.draw(cfg.batch_size)
         batch = self.replay.gather(slots)

@@ -1,0 +1,64 @@
+"""The seed-batched learner: S seeds in one process are the S runs ``train`` makes one seed at a time."""
+
+import csv
+
+import pytest
+import torch
+
+from agrl_ros.batched import train_seeds
+from agrl_ros.checkpoint import load_checkpoint
+from agrl_ros.training import train
+
+pytestmark = pytest.mark.processes  # the batch steps half its envs in a child process
+
+SMALL = {"buffer_size": 2_000, "batch_size": 16, "learning_starts": 16}
+ENV = {"road_engine": "fast"}
+SEEDS = [0, 1, 2]
+
+
+def _result(out):
+    with open(out / "episodes.csv", newline="") as f:
+        rows = [{k: v for k, v in row.items() if k != "wall_s"} for row in csv.DictReader(f)]
+    return rows, load_checkpoint(out / "last.pt").model.state_dict()
+
+
+def _same(a, b):
+    (rows_a, weights_a), (rows_b, weights_b) = a, b
+    assert rows_a == rows_b
+    assert weights_a.keys() == weights_b.keys()
+    assert all(torch.equal(weights_a[k], weights_b[k]) for k in weights_a)
+
+
+def _batched(tmp_path, method, update, seeds=SEEDS, tag="batch", **kwargs):
+    outs = [tmp_path / tag / f"{method}-s{s}" for s in seeds]
+    summaries = train_seeds(
+        "lane-change", method, seeds, outs, episodes=4, env_config=ENV, max_steps=90, progress=False,
+        tensorboard=False, update=update, **SMALL, **kwargs,
+    )  # fmt: skip
+    assert [s["out"] for s in summaries] == [str(o) for o in outs]
+    return [_result(o) for o in outs]
+
+
+@pytest.mark.parametrize("method", ["agrl-uniform-pa", "dueling", "icm"])
+def test_batched_seeds_equal_single_runs_on_the_torch_path(tmp_path, method):
+    """Same engine, same update path (torch): each seed's episodes and weights equal its own run, bit for bit."""
+    batched = _batched(tmp_path, method, "torch")
+    for seed, result in zip(SEEDS, batched, strict=True):
+        out = tmp_path / "single" / f"{method}-s{seed}"
+        train("lane-change", method, seed, out, episodes=4, env_config=ENV, max_steps=90, progress=False,
+              tensorboard=False, **SMALL)  # fmt: skip
+        single = _result(out)
+        assert int(single[0][-1]["updates"]) > 20
+        _same(result, single)
+    assert batched[0][0] != batched[1][0]  # the seeds are different runs
+
+
+def test_a_resumed_batch_continues_each_seed(tmp_path):
+    """Stopped after 2 episodes and resumed to 4: every seed's rows and weights are the uninterrupted batch's."""
+    whole = _batched(tmp_path, "dueling", "torch", tag="whole")
+    outs = [tmp_path / "parts" / f"dueling-s{s}" for s in SEEDS]
+    common = dict(env_config=ENV, max_steps=90, progress=False, tensorboard=False, update="torch", **SMALL)
+    train_seeds("lane-change", "dueling", SEEDS, outs, episodes=2, checkpoint_every=1, **common)
+    train_seeds("lane-change", "dueling", SEEDS, outs, episodes=4, resume=True, **common)
+    for out, result in zip(outs, whole, strict=True):
+        _same(_result(out), result)
