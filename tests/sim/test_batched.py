@@ -32,9 +32,19 @@ def _same(a, b):
 def _batched(tmp_path, method, update, seeds=SEEDS, tag="batch", **kwargs):
     outs = [tmp_path / tag / f"{method}-s{s}" for s in seeds]
     summaries = train_seeds(
-        "lane-change", method, seeds, outs, episodes=4, env_config=ENV, max_steps=90, progress=False,
-        tensorboard=False, update=update, **SMALL, **kwargs,
-    )  # fmt: skip
+        "lane-change",
+        method,
+        seeds,
+        outs,
+        episodes=4,
+        env_config=ENV,
+        max_steps=90,
+        progress=False,
+        tensorboard=False,
+        update=update,
+        **SMALL,
+        **kwargs,
+    )
     assert [s["out"] for s in summaries] == [str(o) for o in outs]
     return [_result(o) for o in outs]
 
@@ -45,8 +55,18 @@ def test_batched_seeds_equal_single_runs_on_the_torch_path(tmp_path, method):
     batched = _batched(tmp_path, method, "torch")
     for seed, result in zip(SEEDS, batched, strict=True):
         out = tmp_path / "single" / f"{method}-s{seed}"
-        train("lane-change", method, seed, out, episodes=4, env_config=ENV, max_steps=90, progress=False,
-              tensorboard=False, **SMALL)  # fmt: skip
+        train(
+            "lane-change",
+            method,
+            seed,
+            out,
+            episodes=4,
+            env_config=ENV,
+            max_steps=90,
+            progress=False,
+            tensorboard=False,
+            **SMALL,
+        )
         single = _result(out)
         assert int(single[0][-1]["updates"]) > 20
         _same(result, single)
