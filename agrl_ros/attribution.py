@@ -18,6 +18,18 @@ The residual. Σ_i R_i = Σ_k h_k / (h_k + ε·sign) · R_k, which is Q_a only w
 stabiliser absorbs the rest. Every path therefore also returns, per action, residual_a = Q_a − Σ_i R_ai
 (float64 sums of the returned float32 or float64 values), so that relevance + residual = Q holds to the
 rounding of the residual itself, whatever the state.
+
+One rule, four copies, held equal by tests (tests/unit/test_attribution, test_inference, test_kernel):
+
+| what | here (torch, training path) | also in |
+| --- | --- | --- |
+| LRP-KAN relevance | ``lrp_from_trace`` | ``inference.NumpyPAEKAN.__call__`` (NumPy), ``kernel._relevance`` |
+| residual | ``residual`` | ``inference.residual``, ``kernel._store`` |
+| D_a (eq. 21, ablations) | — | ``exploration.attribution_change`` (NumPy), ``kernel._attribution_change`` |
+| slow explicit references | ``lrp_reference``, ``absorbed_reference`` (a loop over every edge, scalar B-splines) | — |
+
+The slow references are kept together at the end of this module; ``models.KANLayer.cox_de_boor`` is the
+basis' own reference and ``inference.NumpyPAEKAN`` (run on float64 states) the compiled kernel's.
 """
 
 from __future__ import annotations
@@ -77,6 +89,10 @@ def lrp(model: PAEKAN, states: Tensor, eps: float = EPSILON) -> Tensor:
     """
     with torch.no_grad():
         return lrp_from_trace(model.trace(states), eps)
+
+
+# ----------------------------------------------------------------------------------------------------------
+# Slow explicit references: share no arithmetic with the fast paths above, exist to check them.
 
 
 def _explicit_pass(model: PAEKAN, state: Tensor) -> tuple[list, list, list, list]:

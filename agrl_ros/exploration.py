@@ -185,24 +185,24 @@ class AttributionGuidedPolicy:
             q_early = self.q_values(state)
             on_action(int(q_early.argmax()), False)
         if not attribution and (not explore or self.metric == "random"):
+            row = None
             q = self.q_values(state) if q_early is None else q_early
-            r = r_tilde = change = residual = None
             # draw the perturbation anyway: the random stream, and so every later decision, must not depend on
             # whether relevances were wanted (training skips them, the decision node publishes them)
             self.rng.standard_normal(state.shape, dtype=np.float32)
         else:
-            arrays = self.attributions(state)
-            r, r_tilde = arrays.relevance[0], arrays.relevance_perturbed[0]
-            change, residual = arrays.attribution_change[0], arrays.residual[0]
-            q = arrays.q[0]
+            row = DecisionArrays._make(array[0] for array in self.attributions(state))  # this state's rows
             if q_early is not None:  # keep the Q-values the early action was taken on, and the residual true to them
-                q, residual = q_early, residual + (q_early - q)
+                row = row._replace(q=q_early, residual=row.residual + (q_early - row.q))
+            q = row.q
         if not explore:
             action = int(q.argmax())
         elif self.metric == "random":
             action = int(self.rng.integers(len(q)))
         else:
-            action = argmax_random_ties(change, self.rng)
+            action = argmax_random_ties(row.attribution_change, self.rng)
         if on_action is not None and explore:
             on_action(action, True)
-        return Decision(action, explore, float(epsilon), q, r, r_tilde, change, residual)
+        if row is None:
+            return Decision(action, explore, float(epsilon), q, None, None, None, None)
+        return Decision(action, explore, float(epsilon), *row)

@@ -26,6 +26,7 @@ import os
 import tempfile
 from collections.abc import Callable
 from pathlib import Path
+from typing import NamedTuple
 
 import numba
 import numpy as np
@@ -61,10 +62,49 @@ def _cache_dir_fallback() -> None:
 _cache_dir_fallback()
 
 _V, _M, _T = float32[::1], float32[:, ::1], float32[:, :, ::1]  # C-contiguous float32 vector, matrix, tensor
-# The model: gate logits (empty without a gate) and λ, then per layer (shared, heads): base weight
-# [out, in], spline coefficients [out, in, n_basis], spline scale [out, in], cubic cell polynomials
-# [4, 4], grid (per_unit, offset, cells). ``FusedPAEKAN.weights`` is this tuple.
-_MODEL = (_V, float64, _M, _T, _M, _M, float64[::1], _M, _T, _M, _M, float64[::1])
+
+
+class ModelWeights(NamedTuple):
+    """The model as the kernels take it, flat (a namedtuple argument costs ~2 µs to unbox per call; flat arrays
+    ~0.4): the gate, then per layer its ``LayerWeights`` fields. Views of the live torch parameters."""
+
+    gate_logits: np.ndarray  # [F] float32, empty without a gate (KAN-IDRL)
+    gate_scale: float  # λ of g = λ·σ(z)
+    shared_base: np.ndarray  # shared layer [H, F]
+    shared_coef: np.ndarray  # [H, F, n_basis]
+    shared_scale: np.ndarray  # [H, F]
+    shared_poly: np.ndarray  # [4, 4]
+    shared_grid: np.ndarray  # (per_unit, offset, cells) float64
+    heads_base: np.ndarray  # heads layer [1 + A, H] (row 0: V, rows 1…A: A)
+    heads_coef: np.ndarray
+    heads_scale: np.ndarray
+    heads_poly: np.ndarray
+    heads_grid: np.ndarray
+
+
+_MODEL = (_V, float64, _M, _T, _M, _M, float64[::1], _M, _T, _M, _M, float64[::1])  # ModelWeights' types
+
+
+class LayerWeights(NamedTuple):
+    """One cubic KAN layer (``KANLayer``), built inside the kernels from ``ModelWeights``' fields."""
+
+    base: np.ndarray  # base weight [out, in]
+    coef: np.ndarray  # spline coefficients [out, in, n_basis]
+    scale: np.ndarray  # spline scale [out, in]
+    poly: np.ndarray  # cubic cell polynomials [4, 4]
+    grid: np.ndarray  # per_unit, offset, cells
+
+
+class Work(NamedTuple):
+    """Per-call scratch, float64: one state's forward pass and its LRP."""
+
+    x: np.ndarray  # gated input [F]
+    shared_edges: np.ndarray  # phi of the shared layer [H, F]
+    hidden: np.ndarray  # its node activations [H]
+    head_edges: np.ndarray  # phi of the heads [1 + A, H]
+    q: np.ndarray  # [A]
+    ratio: np.ndarray  # R_ak / (h_k + ε·sign) [A, H]
+    relevance: np.ndarray  # [A, F]
 
 
 def _compiled(*arg_types: object) -> Callable[[Callable], numba.core.registry.CPUDispatcher]:
@@ -76,19 +116,12 @@ _inline = numba.njit(cache=True, inline="always")
 
 
 @_inline
-def _layer(
-    x: np.ndarray,
-    base: np.ndarray,
-    coef: np.ndarray,
-    scale: np.ndarray,
-    poly: np.ndarray,
-    grid: np.ndarray,
-    phi: np.ndarray,
-) -> None:
+def _layer(x: np.ndarray, layer: LayerWeights, phi: np.ndarray) -> None:
     """phi [out, in] of a cubic KAN layer at x [in] (``KANLayer.edges``): the four non-zero B-splines of each
     input (polynomials in its offset inside its cell, held in registers), times their coefficients, plus
     the SiLU branch."""
-    per_unit, offset, cells = grid[0], grid[1], grid[2]
+    base, coef, scale, poly = layer.base, layer.coef, layer.scale, layer.poly
+    per_unit, offset, cells = layer.grid[0], layer.grid[1], layer.grid[2]
     n_out, n_in = base.shape
     for i in range(n_in):
         xi = x[i]
@@ -117,15 +150,14 @@ def _gate(logits: np.ndarray, gate_scale: float, n_features: int) -> np.ndarray:
 
 
 @_inline
-def _work(b1: np.ndarray, b2: np.ndarray) -> tuple:
-    """Per-call scratch: x [F], phi1 [H, F], hidden [H], phi2 [1+A, H], q [A], R_k/a_k [A, H], r [A, F]."""
-    n_hidden, n_features = b1.shape
-    n_actions = b2.shape[0] - 1
-    return (
+def _work(shared: LayerWeights, heads: LayerWeights) -> Work:
+    n_hidden, n_features = shared.base.shape
+    n_actions = heads.base.shape[0] - 1
+    return Work(
         np.empty(n_features),
         np.empty((n_hidden, n_features)),
         np.empty(n_hidden),
-        np.empty(b2.shape),
+        np.empty(heads.base.shape),
         np.empty(n_actions),
         np.empty((n_actions, n_hidden)),
         np.empty((n_actions, n_features)),
@@ -133,34 +165,20 @@ def _work(b1: np.ndarray, b2: np.ndarray) -> tuple:
 
 
 @_inline
-def _forward(
-    s: np.ndarray,
-    gate: np.ndarray,
-    b1: np.ndarray,
-    c1: np.ndarray,
-    s1: np.ndarray,
-    p1: np.ndarray,
-    g1: np.ndarray,
-    b2: np.ndarray,
-    c2: np.ndarray,
-    s2: np.ndarray,
-    p2: np.ndarray,
-    g2: np.ndarray,
-    work: tuple,
-) -> None:
+def _forward(s: np.ndarray, gate: np.ndarray, shared: LayerWeights, heads: LayerWeights, work: Work) -> None:
     """gate → shared KAN → heads (row 0 V, rows 1… A) → Q = V + A − mean(A), keeping phi for LRP."""
-    x, phi1, hidden, phi2, q = work[0], work[1], work[2], work[3], work[4]
-    n_hidden, n_features = phi1.shape
+    x, q = work.x, work.q
+    n_hidden, n_features = work.shared_edges.shape
     for i in range(n_features):
         x[i] = s[i] * gate[i]
-    _layer(x, b1, c1, s1, p1, g1, phi1)
+    _layer(x, shared, work.shared_edges)
     for k in range(n_hidden):
-        hidden[k] = phi1[k].sum()
-    _layer(hidden, b2, c2, s2, p2, g2, phi2)
-    value = phi2[0].sum()
+        work.hidden[k] = work.shared_edges[k].sum()
+    _layer(work.hidden, heads, work.head_edges)
+    value = work.head_edges[0].sum()
     mean = 0.0
     for a in range(q.size):
-        q[a] = phi2[1 + a].sum()
+        q[a] = work.head_edges[1 + a].sum()
         mean += q[a]
     mean /= q.size
     for a in range(q.size):
@@ -168,10 +186,10 @@ def _forward(
 
 
 @_inline
-def _relevance(eps: float, work: tuple) -> None:
-    """LRP-KAN (eq. 12–13, ``attribution.lrp_from_trace``) into work's r [A, F]: hidden node k's relevance
-    for Q_a is phi^V_k + phi^A_ak − mean_j phi^A_jk, handed back to input i as phi_ki / (h_k + ε·sign)."""
-    phi1, hidden, phi2, ratio, r = work[1], work[2], work[3], work[5], work[6]
+def _relevance(eps: float, work: Work) -> None:
+    """LRP-KAN (eq. 12–13, ``attribution.lrp_from_trace``) into ``work.relevance`` [A, F]: hidden node k's
+    relevance for Q_a is phi^V_k + phi^A_ak − mean_j phi^A_jk, handed back to input i as phi_ki / (h_k + ε·sign)."""
+    phi1, hidden, phi2, ratio, r = work.shared_edges, work.hidden, work.head_edges, work.ratio, work.relevance
     n_hidden, n_features = phi1.shape
     n_actions = r.shape[0]
     for k in range(n_hidden):
@@ -191,10 +209,10 @@ def _relevance(eps: float, work: tuple) -> None:
 
 
 @_inline
-def _store(work: tuple, q_row: np.ndarray, r_row: np.ndarray, residual_row: np.ndarray) -> None:
+def _store(work: Work, q_row: np.ndarray, r_row: np.ndarray, residual_row: np.ndarray) -> None:
     """Q and r as float32, and residual_a = Q_a − Σ_i R_ai of the stored values summed in float64, so that a
     reader's Σ_i R_ai + residual_a equals its Q_a to the rounding of the residual itself."""
-    q, r = work[4], work[6]
+    q, r = work.q, work.relevance
     for a in range(q.size):
         q_row[a] = q[a]
         total = 0.0
@@ -218,7 +236,7 @@ def _top(v: np.ndarray, k: int) -> np.ndarray:
 
 
 @_inline
-def _change(r: np.ndarray, rt: np.ndarray, metric: int, k: int) -> float:
+def _attribution_change(r: np.ndarray, rt: np.ndarray, metric: int, k: int) -> float:
     """One action's D_a from its stored (float32) relevances, as ``exploration.attribution_change``."""
     n = r.size
     if metric == 0:  # euclidean, eq. 21
@@ -246,56 +264,61 @@ def _change(r: np.ndarray, rt: np.ndarray, metric: int, k: int) -> float:
     return 1.0 - kept / k
 
 
+# The compiled entry points take ``ModelWeights``' fields flat (see there) and name the layers again.
 @_compiled(_M, *_MODEL, _M)
 def q_kernel(
     states: np.ndarray,
-    logits: np.ndarray,
+    gate_logits: np.ndarray,
     gate_scale: float,
-    b1: np.ndarray,
-    c1: np.ndarray,
-    s1: np.ndarray,
-    p1: np.ndarray,
-    g1: np.ndarray,
-    b2: np.ndarray,
-    c2: np.ndarray,
-    s2: np.ndarray,
-    p2: np.ndarray,
-    g2: np.ndarray,
+    shared_base: np.ndarray,
+    shared_coef: np.ndarray,
+    shared_scale: np.ndarray,
+    shared_poly: np.ndarray,
+    shared_grid: np.ndarray,
+    heads_base: np.ndarray,
+    heads_coef: np.ndarray,
+    heads_scale: np.ndarray,
+    heads_poly: np.ndarray,
+    heads_grid: np.ndarray,
     q_out: np.ndarray,
 ) -> None:
     """Q ``[B, A]`` alone (the early maneuver on a greedy step)."""
-    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
+    shared = LayerWeights(shared_base, shared_coef, shared_scale, shared_poly, shared_grid)
+    heads = LayerWeights(heads_base, heads_coef, heads_scale, heads_poly, heads_grid)
+    gate, work = _gate(gate_logits, gate_scale, shared_base.shape[1]), _work(shared, heads)
     for b in range(states.shape[0]):
-        _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
-        q_out[b] = work[4]
+        _forward(states[b], gate, shared, heads, work)
+        q_out[b] = work.q
 
 
 @_compiled(_M, *_MODEL, float64, _M, _T, _M)
 def attribute_kernel(
     states: np.ndarray,
-    logits: np.ndarray,
+    gate_logits: np.ndarray,
     gate_scale: float,
-    b1: np.ndarray,
-    c1: np.ndarray,
-    s1: np.ndarray,
-    p1: np.ndarray,
-    g1: np.ndarray,
-    b2: np.ndarray,
-    c2: np.ndarray,
-    s2: np.ndarray,
-    p2: np.ndarray,
-    g2: np.ndarray,
+    shared_base: np.ndarray,
+    shared_coef: np.ndarray,
+    shared_scale: np.ndarray,
+    shared_poly: np.ndarray,
+    shared_grid: np.ndarray,
+    heads_base: np.ndarray,
+    heads_coef: np.ndarray,
+    heads_scale: np.ndarray,
+    heads_poly: np.ndarray,
+    heads_grid: np.ndarray,
     eps: float,
     q_out: np.ndarray,
-    r_out: np.ndarray,
+    relevance_out: np.ndarray,
     residual_out: np.ndarray,
 ) -> None:
     """Q ``[B, A]``, LRP-KAN relevance ``[B, A, F]`` and residual ``[B, A]`` of every state (batch mode)."""
-    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
+    shared = LayerWeights(shared_base, shared_coef, shared_scale, shared_poly, shared_grid)
+    heads = LayerWeights(heads_base, heads_coef, heads_scale, heads_poly, heads_grid)
+    gate, work = _gate(gate_logits, gate_scale, shared_base.shape[1]), _work(shared, heads)
     for b in range(states.shape[0]):
-        _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
+        _forward(states[b], gate, shared, heads, work)
         _relevance(eps, work)
-        _store(work, q_out[b], r_out[b], residual_out[b])
+        _store(work, q_out[b], relevance_out[b], residual_out[b])
 
 
 @_compiled(_M, _M, _V, int64, int64, *_MODEL, float64, _M, _T, _T, _M, _M)
@@ -305,40 +328,44 @@ def decision_kernel(
     sigma: np.ndarray,
     metric: int,
     k: int,
-    logits: np.ndarray,
+    gate_logits: np.ndarray,
     gate_scale: float,
-    b1: np.ndarray,
-    c1: np.ndarray,
-    s1: np.ndarray,
-    p1: np.ndarray,
-    g1: np.ndarray,
-    b2: np.ndarray,
-    c2: np.ndarray,
-    s2: np.ndarray,
-    p2: np.ndarray,
-    g2: np.ndarray,
+    shared_base: np.ndarray,
+    shared_coef: np.ndarray,
+    shared_scale: np.ndarray,
+    shared_poly: np.ndarray,
+    shared_grid: np.ndarray,
+    heads_base: np.ndarray,
+    heads_coef: np.ndarray,
+    heads_scale: np.ndarray,
+    heads_poly: np.ndarray,
+    heads_grid: np.ndarray,
     eps: float,
     q_out: np.ndarray,
-    r_out: np.ndarray,
-    rt_out: np.ndarray,
-    d_out: np.ndarray,
+    relevance_out: np.ndarray,
+    relevance_perturbed_out: np.ndarray,
+    attribution_change_out: np.ndarray,
     residual_out: np.ndarray,
 ) -> None:
     """Everything of one decision per state: Q, r and the residual at s, s̃ = clip(s + noise·σ, −1, 1), r at
     s̃, D_a."""
-    gate, work = _gate(logits, gate_scale, b1.shape[1]), _work(b1, b2)
+    shared = LayerWeights(shared_base, shared_coef, shared_scale, shared_poly, shared_grid)
+    heads = LayerWeights(heads_base, heads_coef, heads_scale, heads_poly, heads_grid)
+    gate, work = _gate(gate_logits, gate_scale, shared_base.shape[1]), _work(shared, heads)
     s_tilde = np.empty(states.shape[1], np.float32)
     for b in range(states.shape[0]):
-        _forward(states[b], gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
+        _forward(states[b], gate, shared, heads, work)
         _relevance(eps, work)
-        _store(work, q_out[b], r_out[b], residual_out[b])
+        _store(work, q_out[b], relevance_out[b], residual_out[b])
         for i in range(s_tilde.size):  # float32 throughout, as exploration.perturb
             s_tilde[i] = min(max(states[b, i] + noise[b, i] * sigma[i], np.float32(-1.0)), np.float32(1.0))
-        _forward(s_tilde, gate, b1, c1, s1, p1, g1, b2, c2, s2, p2, g2, work)
+        _forward(s_tilde, gate, shared, heads, work)
         _relevance(eps, work)
-        rt_out[b] = work[6]
+        relevance_perturbed_out[b] = work.relevance
         for a in range(q_out.shape[1]):
-            d_out[b, a] = _change(r_out[b, a], rt_out[b, a], metric, k)
+            attribution_change_out[b, a] = _attribution_change(
+                relevance_out[b, a], relevance_perturbed_out[b, a], metric, k
+            )
 
 
 def _layer_args(layer: KANLayer) -> tuple[np.ndarray, ...]:
@@ -366,7 +393,7 @@ class FusedPAEKAN:
         self.model, self.eps = model, float(eps)
         logits = model.gate.logits.detach().numpy() if model.gate is not None else np.empty(0, np.float32)
         gate_scale = float(model.gate.scale) if model.gate is not None else 1.0
-        self.weights = (logits, gate_scale, *_layer_args(model.shared), *_layer_args(model.heads))
+        self.weights = ModelWeights(logits, gate_scale, *_layer_args(model.shared), *_layer_args(model.heads))
         self.n_features, self.n_actions = model.n_features, model.n_actions
 
     def _states(self, states: np.ndarray) -> np.ndarray:
@@ -383,13 +410,17 @@ class FusedPAEKAN:
         return q
 
     def __call__(self, states: np.ndarray) -> NumpyTrace:
-        """Q ``[B, A]`` and relevance ``[B, A, F]`` of every state: also the batch mode for recorded runs."""
+        """Q ``[B, A]``, relevance ``[B, A, F]`` and residual ``[B, A]`` of every state: also the batch mode for
+        recorded runs."""
         states = self._states(states)
-        q = np.empty((states.shape[0], self.n_actions), np.float32)
-        r = np.empty((states.shape[0], self.n_actions, self.n_features), np.float32)
-        residual = np.empty_like(q)
-        attribute_kernel(states, *self.weights, self.eps, q, r, residual)
-        return NumpyTrace(q, r, residual)
+        batch, n_actions, n_features = states.shape[0], self.n_actions, self.n_features
+        out = NumpyTrace(
+            q=np.empty((batch, n_actions), np.float32),
+            relevance=np.empty((batch, n_actions, n_features), np.float32),
+            residual=np.empty((batch, n_actions), np.float32),
+        )
+        attribute_kernel(states, *self.weights, self.eps, out.q, out.relevance, out.residual)
+        return out
 
     def decision(
         self, states: np.ndarray, noise: np.ndarray, sigma: np.ndarray, metric: str = "euclidean", k: int = 5
@@ -402,11 +433,12 @@ class FusedPAEKAN:
         if noise.shape != states.shape or sigma.shape != (self.n_features,):
             raise ValueError(f"noise {noise.shape} and sigma {sigma.shape} do not fit states {states.shape}")
         batch, n_actions, n_features = states.shape[0], self.n_actions, self.n_features
-        q, change = np.empty((batch, n_actions), np.float32), np.empty((batch, n_actions), np.float32)
-        r = np.empty((batch, n_actions, n_features), np.float32)
-        r_tilde = np.empty((batch, n_actions, n_features), np.float32)
-        residual = np.empty_like(q)
-        decision_kernel(
-            states, noise, sigma, METRIC_CODES[metric], k, *self.weights, self.eps, q, r, r_tilde, change, residual
+        out = DecisionArrays(
+            q=np.empty((batch, n_actions), np.float32),
+            relevance=np.empty((batch, n_actions, n_features), np.float32),
+            relevance_perturbed=np.empty((batch, n_actions, n_features), np.float32),
+            attribution_change=np.empty((batch, n_actions), np.float32),
+            residual=np.empty((batch, n_actions), np.float32),
         )
-        return DecisionArrays(q, r, r_tilde, change, residual)
+        decision_kernel(states, noise, sigma, METRIC_CODES[metric], k, *self.weights, self.eps, *out)
+        return out

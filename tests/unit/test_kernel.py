@@ -128,7 +128,8 @@ def test_fused_decision_equals_the_reference_at_s_and_s_tilde(metric):
     sigma = np.tile(np.array([0.0, 0.03, 0.03, 0.02, 0.02, 0.01], np.float32), 6)
     states = states_for(model, 128, seed=3)
     noise = np.random.default_rng(9).standard_normal(states.shape, dtype=np.float32)
-    q, r, r_tilde, change, residual = fused.decision(states, noise, sigma, metric)
+    out = fused.decision(states, noise, sigma, metric)
+    q, r, r_tilde = out.q, out.relevance, out.relevance_perturbed
     perturbed = perturb(states, sigma, np.random.default_rng(9))  # the same draws, the policy's own s̃
     ref, ref_tilde = reference(states.astype(np.float64)), reference(perturbed.astype(np.float64))
     clear = clear_of_zero(model, states) & clear_of_zero(model, perturbed)
@@ -137,13 +138,13 @@ def test_fused_decision_equals_the_reference_at_s_and_s_tilde(metric):
     assert_relevance_close(r[clear], ref.relevance[clear], 1e-5)
     assert_relevance_close(r_tilde[clear], ref_tilde.relevance[clear], 1e-5)
     expected = attribution_change(ref.relevance.astype(np.float64), ref_tilde.relevance.astype(np.float64), metric)
-    np.testing.assert_allclose(change[clear], expected[clear], rtol=1e-5, atol=1e-7)
+    np.testing.assert_allclose(out.attribution_change[clear], expected[clear], rtol=1e-5, atol=1e-7)
     # D is the metric of the arrays it returns (exactly, for the counting metrics)
     own = attribution_change(r.astype(np.float64), r_tilde.astype(np.float64), metric)
-    np.testing.assert_allclose(change, own, rtol=1e-6, atol=1e-7)
-    np.testing.assert_array_equal(residual, fused(states).residual)  # the same pass as the batch mode
+    np.testing.assert_allclose(out.attribution_change, own, rtol=1e-6, atol=1e-7)
+    np.testing.assert_array_equal(out.residual, fused(states).residual)  # the same pass as the batch mode
     rng_a, rng_b = np.random.default_rng(0), np.random.default_rng(0)
-    chosen = [argmax_random_ties(d, rng_a) for d in change[clear]]
+    chosen = [argmax_random_ties(d, rng_a) for d in out.attribution_change[clear]]
     assert chosen == [argmax_random_ties(d, rng_b) for d in expected[clear].astype(np.float32)]
 
 
