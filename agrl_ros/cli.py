@@ -15,6 +15,7 @@ import argparse
 import importlib
 import os
 import pkgutil
+import re
 import sys
 import typing
 from types import ModuleType
@@ -66,17 +67,48 @@ def main(argv: list[str] | None = None) -> int:
         print(f"agrl: unknown {'benchmark' if group else 'command'} {name!r}\n\n{_usage(group)}", file=sys.stderr)
         return 2
     module = _load(package, name)
-    prog = f"agrl {group} {name}".replace("  ", " ")
-    parser = _OneLineParser(prog=prog, description=module.__doc__)
-    module.add_arguments(parser)
+    parser = parser_for(module, group, name)
+    prog = parser.prog
     args = parser.parse_args(rest)
     try:
         return int(module.main(args) or 0)
     except _user_errors() as err:
         if os.environ.get("AGRL_DEBUG"):
             raise
-        print(f"{prog}: {err}", file=sys.stderr)
+        print(f"{prog}: {one_line(err)}", file=sys.stderr)
         return 2
+
+
+# torch's advice on a refused checkpoint is to load it with weights_only=False, which runs any code in the file:
+# never passed on (the checkpoint loader refuses everything but plain data on purpose)
+_UNSAFE_ADVICE = re.compile(r"Weights only load failed\..*", re.DOTALL)
+
+
+def one_line(err: BaseException) -> str:
+    """The error's message as one line, without advice that would be unsafe to follow."""
+    text = _UNSAFE_ADVICE.sub("refused by the weights-only loader", str(err).strip())
+    lines = [line.strip() for line in text.splitlines() if line.strip()]
+    return lines[0] if lines else type(err).__name__
+
+
+class _Help(argparse.RawDescriptionHelpFormatter):
+    """The module docstring and epilog as written; each option's default after its help (when it has one)."""
+
+    def _get_help_string(self, action: argparse.Action) -> str:
+        text = action.help or ""
+        default = action.default
+        if "%(default)" in text or action.option_strings == [] or default in (None, False, [], "", argparse.SUPPRESS):
+            return text
+        shown = " ".join(map(str, default)) if isinstance(default, list) else default
+        return f"{text} (default: {shown})".lstrip()
+
+
+def parser_for(module: ModuleType, group: str, name: str) -> argparse.ArgumentParser:
+    """The argument parser of command ``name`` (its module's ``add_arguments``), as ``agrl`` uses it."""
+    prog = f"agrl {group} {name}".replace("  ", " ")
+    parser = _OneLineParser(prog=prog, description=module.__doc__, formatter_class=_Help)
+    module.add_arguments(parser)
+    return parser
 
 
 class _OneLineParser(argparse.ArgumentParser):
@@ -90,12 +122,14 @@ def _user_errors() -> tuple[type[BaseException], ...]:
     """Errors that mean bad input, not a bug: shown as one line (imported late: the CLI starts fast)."""
     from agrl_ros.checkpoint import CheckpointError
     from agrl_ros.commands._args import UsageError
+    from agrl_ros.recording import RecordingError
     from agrl_ros.sweep import GridError
 
     return (
         UsageError,
         CheckpointError,
         GridError,
+        RecordingError,
         FileNotFoundError,
         IsADirectoryError,
         NotADirectoryError,

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import types
 import typing
 from dataclasses import fields
@@ -17,6 +18,36 @@ from typing import Any
 
 class UsageError(Exception):
     """A command-line mistake: the message names the bad value and what is allowed."""
+
+
+ENV_HELP = "scenario config overrides (sim_bridge.config keys, docs/scenarios.md), e.g. duration=20"
+SET_HELP = "training setting overrides (hyperparams.TrainConfig fields), e.g. lr=1e-3 batch_size=64"
+
+
+class _Deprecated(argparse.Action):
+    """An old spelling of ``--env`` / ``--set``: still taken for one release, with one line saying the new one."""
+
+    def __init__(self, option_strings: list[str], dest: str, new: str = "", **kwargs: Any) -> None:
+        super().__init__(option_strings, dest, **kwargs)
+        self.new = new
+
+    def __call__(self, parser: argparse.ArgumentParser, namespace: argparse.Namespace, values: Any, option=None):
+        print(f"{parser.prog}: {option} is deprecated, use {self.new} (the old spelling goes in 0.2)", file=sys.stderr)
+        setattr(namespace, self.dest, [*getattr(namespace, self.dest), *values])
+
+
+def add_env_argument(parser: argparse.ArgumentParser, default: list[str] | None = None, old: str = "") -> None:
+    """``--env KEY=VALUE ...``: the scenario config, the same option in every command (repeatable)."""
+    parser.add_argument("--env", nargs="*", action="extend", default=default or [], metavar="KEY=VALUE", help=ENV_HELP)
+    if old:
+        parser.add_argument(old, nargs="*", dest="env", action=_Deprecated, new="--env", help=argparse.SUPPRESS)
+
+
+def add_set_argument(parser: argparse.ArgumentParser, old: str = "") -> None:
+    """``--set KEY=VALUE ...``: training settings, the same option in every command that trains (repeatable)."""
+    parser.add_argument("--set", nargs="*", action="extend", default=[], metavar="KEY=VALUE", help=SET_HELP)
+    if old:
+        parser.add_argument(old, nargs="*", dest="set", action=_Deprecated, new="--set", help=argparse.SUPPRESS)
 
 
 def parse_assignments(items: list[str]) -> dict[str, Any]:
@@ -117,3 +148,33 @@ def ros_namespace(text: str) -> str:
         reason = str(err).splitlines()[0].removeprefix("Invalid namespace: ").rstrip(":")
         raise argparse.ArgumentTypeError(f"{text!r}: {reason}") from None
     return namespace
+
+
+SEED_HELP = "seed of the run: network initialisation, exploration and the training episodes' resets"
+
+
+def describe_method(name: str) -> str:
+    """One line on what a method is, read off its ``hyperparams.MethodSpec`` (so it cannot drift from it)."""
+    from agrl_ros.hyperparams import METHODS
+
+    spec = METHODS[name]
+    if spec.backbone == "mlp":
+        net = "MLP" + (", dueling" if spec.dueling else "") + (", double-DQN target" if spec.double else "")
+    else:
+        net = "KAN, dueling" + ((", gate from the prior" if spec.prior else ", gate at g = 1") if spec.gate else "")
+    explore = "epsilon-greedy" if spec.metric == "random" else f"ASE ({spec.metric})"
+    bonus = f" + {spec.intrinsic.upper()} intrinsic reward" if spec.intrinsic else ""
+    return f"{spec.label + ':':<16} {net}; {explore}{bonus}"
+
+
+def methods_epilog() -> str:
+    """The ``--method`` names, one line each (for a command's --help)."""
+    from agrl_ros.hyperparams import METHODS
+
+    lines = [f"  {name:<16} {describe_method(name)}" for name in METHODS]
+    return "\n".join(
+        [
+            "methods (--method; gate = PAE-KAN prior-attention gate, ASE = attribution-sensitivity exploration):",
+            *lines,
+        ]
+    )

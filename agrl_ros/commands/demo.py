@@ -27,15 +27,15 @@ DEFAULT_ENV = {"road_engine": "fast"}  # sim_bridge's fast road engine: the same
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--episodes", type=int, default=3)
+    from agrl_ros.commands._args import add_env_argument, at_least
+
+    parser.add_argument("--episodes", type=at_least(1), default=3, help="episodes the bridge runs")
     parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
     parser.add_argument("--scenario", default="lane-change", choices=SCENARIOS)
     parser.add_argument("--checkpoint", default="", help="policy checkpoint (default: the scenario's shipped policy)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help="seed of the bridge's episodes and of exploration")
     parser.add_argument("--explore", action="store_true", help="attribution-guided exploration instead of greedy")
-    parser.add_argument(
-        "--env", nargs="*", default=[], metavar="KEY=VALUE", help=f"scenario config overrides (defaults {DEFAULT_ENV})"
-    )
+    add_env_argument(parser, [f"{k}={v}" for k, v in DEFAULT_ENV.items()])
     parser.add_argument("--decision-timeout", type=float, default=1.0, help="bridge's wait per maneuver [s]")
     parser.add_argument("--timeout", type=float, default=900.0, help="give up after this long [s]")
 
@@ -73,13 +73,6 @@ def summarise(ends: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
-def _last_error(log: str) -> str:
-    """The node's own explanation: its last [ERROR] line, else its last line."""
-    lines = [line for line in log.splitlines() if line.strip()]
-    errors = [line for line in lines if "ERROR" in line or "Error" in line]
-    return (errors or lines or ["(no output)"])[-1].strip()
-
-
 def main(args: argparse.Namespace) -> int:
     from rclpy.executors import ExternalShutdownException
 
@@ -91,12 +84,12 @@ def main(args: argparse.Namespace) -> int:
 
 
 def _run(args: argparse.Namespace) -> int:
-    from agrl_ros.commands._args import parse_assignments
+    from agrl_ros.commands._args import env_overrides
+    from agrl_ros.commands._nodes import child_failure
     from agrl_ros.nodes.processes import NodeProcesses, ensure_ros_env
 
-    # the keys are checked by the bridge (its scenario_config), which ends the demo with that one line; checking
-    # here would import highway-env (pygame, pandas) into this process, which only talks ROS
-    env_config = {**DEFAULT_ENV, **parse_assignments(args.env)}
+    # checked here, before any node starts (a typo is exit 2, not a bridge that exits after its start-up)
+    env_config = env_overrides(args.scenario, args.env)
     ros_env = ensure_ros_env()
     from agrl_ros.nodes.client import AgrlClient
     from msg_spec import decode_json
@@ -131,10 +124,7 @@ def _run(args: argparse.Namespace) -> int:
         for label, proc in (("decision_node", decider), ("sim_bridge_node", bridge)):
             # the decision node never exits on its own; the bridge exits 0 after its episodes
             if proc.poll() is not None and (label == "decision_node" or proc.poll() != 0):
-                print(
-                    f"agrl demo: {label} exited with status {proc.poll()}: {_last_error(procs.log(label))}",
-                    file=sys.stderr,
-                )
+                print(f"agrl demo: {child_failure(procs, label, proc.poll())}", file=sys.stderr)
                 return 1
         if bridge.poll() is None:
             procs.wait("sim_bridge_node", 5.0)

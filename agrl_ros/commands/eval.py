@@ -10,7 +10,7 @@ from __future__ import annotations
 import argparse
 import json
 
-from agrl_ros.commands._args import at_least
+from agrl_ros.commands._args import add_env_argument, at_least
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -28,11 +28,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="scenario of a reference policy or of the shipped policy to run (default lane-change); "
         "a checkpoint knows its own",
     )
-    parser.add_argument("--episodes", type=at_least(1), default=20)
+    parser.add_argument("--episodes", type=at_least(1), default=20, help="greedy test episodes")
     parser.add_argument("--seed", type=int, default=0, help="picks the test episodes (never the training ones)")
-    parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
+    add_env_argument(parser, ["road_engine=fast"])
     parser.add_argument("--out", default=None, help="also write the result (with per-episode rows) to this JSON file")
-    parser.add_argument("--json", action="store_true")
+    parser.add_argument("--json", action="store_true", help="print the result as one JSON object (last line)")
 
 
 def main(args: argparse.Namespace) -> int:

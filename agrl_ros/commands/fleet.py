@@ -25,30 +25,39 @@ DRAIN_S = 30.0  # after the last bridge is done, wait at most this long for the 
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    from agrl_ros.commands._args import at_least, ros_namespace
+    from agrl_ros.commands._args import (
+        SEED_HELP,
+        add_env_argument,
+        add_set_argument,
+        at_least,
+        methods_epilog,
+        ros_namespace,
+    )
+    from agrl_ros.hyperparams import METHODS
 
     parser.add_argument("--actors", type=at_least(1), default=2, help="actor pairs (bridge + decision node)")
     parser.add_argument("--scenario", default="lane-change", choices=SCENARIOS)
-    parser.add_argument("--method", default="agrl", help="learning method of the trainer (agrl_ros.hyperparams)")
+    parser.add_argument(
+        "--method", default="agrl", choices=list(METHODS), metavar="METHOD", help="the trainer's method (listed below)"
+    )
     parser.add_argument(
         "--steps",
         type=at_least(1),
         default=2000,
         help="decisions of the whole fleet, split evenly over the actors (each finishes its episode)",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=int, default=0, help=SEED_HELP)
     parser.add_argument(
         "--namespace", type=ros_namespace, default="/agrl", help="the fleet's namespace; actors are <ns>/actor<i>"
     )
     parser.add_argument("--out", default="runs/fleet", help="the trainer's checkpoint directory")
     parser.add_argument("--checkpoint-every", type=at_least(1), default=500, help="transitions between checkpoints")
     parser.add_argument("--prior", default="", help="prior for the gated methods (default: the shipped one)")
-    parser.add_argument("--agent", nargs="*", default=[], metavar="KEY=VALUE", help="TrainConfig overrides")
-    parser.add_argument(
-        "--env", nargs="*", default=[], metavar="KEY=VALUE", help="scenario config overrides (default road_engine=fast)"
-    )
+    add_set_argument(parser, old="--agent")
+    add_env_argument(parser, ["road_engine=fast"])
     parser.add_argument("--timeout", type=float, default=3600.0, help="give up after this long [s]")
     parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
+    parser.epilog = methods_epilog()
 
 
 def run_fleet(
@@ -69,6 +78,7 @@ def run_fleet(
     """Start the fleet, run it to ``steps`` decisions, drain and stop it; the per-actor and total figures."""
     from tqdm import tqdm
 
+    from agrl_ros.commands._nodes import child_failure
     from agrl_ros.nodes.client import AgrlClient
     from agrl_ros.nodes.common import subscription
     from agrl_ros.nodes.fleet import actor_namespaces, plan
@@ -152,6 +162,7 @@ def run_fleet(
         if trainer_counts().get("updates", 0) > 0:
             client.spin_until(final_policy_everywhere, DRAIN_S, alive=alive)
         failed = {label: p.poll() for label, p in procs.procs.items() if p.poll() not in (None, 0)}
+        failures = {label: child_failure(procs, label, code) for label, code in failed.items()}
         procs.stop(next(n.label for n in nodes if n.executable == "trainer_node"))
         client.spin_until(lambda: False, 0.5)  # the decision nodes' last status
         final = trainer_counts()
@@ -198,6 +209,8 @@ def run_fleet(
         "final_checkpoint": final_checkpoint,
         "wall_s": wall,
         "failed": failed,
+        "failures": failures,
+        "logs": str(procs.log_dir),
     }
 
 
@@ -217,7 +230,8 @@ def print_summary(result: dict[str, Any]) -> None:
 
 def problems(result: dict[str, Any]) -> list[str]:
     """What makes a fleet run a failure: a node that died, a lost transition, a fallback, a missed reload."""
-    out = [f"{label} exited with status {code}" for label, code in result["failed"].items()]
+    failures = result.get("failures", {})
+    out = [failures.get(label, f"{label} exited with status {code}") for label, code in result["failed"].items()]
     out += [f"{ns}: {p['lost']} transitions lost" for ns, p in result["per_actor"].items() if p["lost"]]
     out += [f"{ns}: {p['fallbacks']} lane-keep fallbacks" for ns, p in result["per_actor"].items() if p["fallbacks"]]
     out += [
@@ -235,7 +249,7 @@ def problems(result: dict[str, Any]) -> list[str]:
 
 
 def main(args: argparse.Namespace) -> int:
-    from agrl_ros.commands._args import parse_assignments
+    from agrl_ros.commands._args import env_overrides, train_overrides
 
     result = run_fleet(
         args.actors,
@@ -247,13 +261,19 @@ def main(args: argparse.Namespace) -> int:
         args.out,
         args.checkpoint_every,
         args.prior,
-        parse_assignments(args.agent),
-        parse_assignments(args.env),
+        train_overrides(args.set),
+        env_overrides(args.scenario, args.env),
         args.timeout,
     )
     print_summary(result)
     if args.json:
         print(json.dumps(result))
+    if result["updates"] == 0 and not result["failed"]:
+        print(
+            f"agrl fleet: warning: no gradient update in {result['trainer_transitions']} transitions: the policy is "
+            "untrained; raise --steps or --set learning_starts=N",
+            file=sys.stderr,
+        )
     wrong = problems(result)
     for line in wrong:
         print(f"agrl fleet: {line}", file=sys.stderr)

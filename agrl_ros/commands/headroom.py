@@ -20,10 +20,12 @@ POLICIES = ("keep", "random", "expert")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from agrl_ros.commands._args import at_least
+
     parser.add_argument("--scenario", nargs="*", choices=SCENARIOS, default=list(SCENARIOS))
-    parser.add_argument("--episodes", type=int, default=50, help="held-out episodes per policy and scenario")
+    parser.add_argument("--episodes", type=at_least(1), default=50, help="held-out episodes per policy and scenario")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed: picks the held-out episodes")
-    parser.add_argument("--workers", type=int, default=2, help="processes (one scenario x policy each)")
+    parser.add_argument("--workers", type=at_least(1), default=2, help="processes (one scenario x policy each)")
     parser.add_argument("--out", default=None, help="write <policy>-<scenario>.json eval files here")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
 
@@ -74,9 +76,6 @@ def table(results: dict[str, dict[str, dict[str, Any]]]) -> str:
 
 
 def main(args: argparse.Namespace) -> int:
-    if args.episodes < 1:
-        print("agrl headroom: --episodes must be at least 1", flush=True)
-        return 2
     jobs = [(policy, scenario) for scenario in args.scenario for policy in POLICIES]
     with ProcessPoolExecutor(max_workers=max(args.workers, 1)) as pool:
         futures = {job: pool.submit(evaluate, *job, args.episodes, args.seed) for job in jobs}

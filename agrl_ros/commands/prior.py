@@ -16,16 +16,21 @@ from typing import Any
 import numpy as np
 import torch
 
-from agrl_ros.commands._args import at_least
+from agrl_ros.commands._args import add_env_argument, at_least
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", required=True, help="a trained KAN-IDRL (or PAE-KAN) checkpoint")
     parser.add_argument("--out", required=True, help="prior file to write")
     parser.add_argument("--states", type=at_least(1), default=2000, help="M, the number of states")
-    parser.add_argument("--source", choices=("rollout", "replay"), default="rollout")
-    parser.add_argument("--seed", type=int, default=12345)
-    parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
+    parser.add_argument(
+        "--source",
+        choices=("rollout", "replay"),
+        default="rollout",
+        help="rollout: states of greedy episodes; replay: states sampled from the run's replay buffer",
+    )
+    parser.add_argument("--seed", type=int, default=12345, help="seed of the rollout episodes (or the replay sample)")
+    add_env_argument(parser, ["road_engine=fast"])
 
 
 def collect_states(checkpoint, n_states: int, seed: int, env_config: dict) -> np.ndarray:

@@ -15,7 +15,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from agrl_ros.commands._args import at_least
+from agrl_ros.commands._args import add_env_argument, at_least
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -34,7 +34,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--heatmap", default=None, help="KAN checkpoint for the attribution heatmap")
     parser.add_argument("--state-seed", type=int, default=7, help="episode seed of the heatmap's state")
     parser.add_argument("--state-step", type=int, default=20, help="greedy decisions before the heatmap's state")
-    parser.add_argument("--env", nargs="*", default=["road_engine=fast"], metavar="KEY=VALUE")
+    add_env_argument(parser, ["road_engine=fast"])  # the heatmap state's episode
     parser.add_argument(
         "--reference",
         nargs="*",

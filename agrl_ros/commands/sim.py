@@ -12,12 +12,12 @@ import os
 import sys
 from typing import Any
 
-from agrl_ros.commands._args import UsageError, at_least, env_overrides, positive_number
+from agrl_ros.commands._args import UsageError, add_env_argument, at_least, env_overrides, positive_number
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", choices=("lane-change", "yielding", "merging"), default="lane-change")
-    parser.add_argument("--episodes", type=at_least(1), default=1)
+    parser.add_argument("--episodes", type=at_least(1), default=1, help="episodes to run")
     parser.add_argument(
         "--policy",
         choices=("keep", "random", "expert"),
@@ -25,20 +25,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="keep: always lane keep (the safe action); random: uniform over the actions; "
         "expert: the scenario's rule-based driver (sim_bridge.reference)",
     )
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument(
+        "--seed", type=int, default=0, help="episode i is reset with seed + i (and seeds --policy random)"
+    )
     parser.add_argument(
         "--video", default=None, help="write the episodes here: .gif (always), .mp4 only if imageio can without ffmpeg"
     )
     parser.add_argument("--fps", type=positive_number, default=10.0, help="frames per second of the video")
     parser.add_argument("--frame-skip", type=at_least(1), default=1, help="keep every n-th sub-step frame")
     parser.add_argument("--max-steps", type=at_least(1), default=None, help="cut each episode after this many steps")
-    parser.add_argument(
-        "--set",
-        nargs="*",
-        default=[],
-        metavar="KEY=JSON",
-        help="config overrides, e.g. --set simulation_frequency=10 reward='{\"alpha1\": 0.2}'",
-    )
+    add_env_argument(parser, old="--set")  # --set was this command's scenario option before 0.1
     parser.add_argument("--json", action="store_true", help="print one JSON object per episode instead of a table")
 
 
@@ -74,7 +70,7 @@ def main(args: argparse.Namespace) -> int:
     from sim_bridge.metrics import EpisodeMetrics
     from sim_bridge.reference import make_policy
 
-    config = env_overrides(args.scenario, args.set)
+    config = env_overrides(args.scenario, args.env)
     writer = _FrameWriter(args.video, args.fps, args.frame_skip) if args.video else None  # fails before simulating
     env = sim_bridge.make(args.scenario, render_mode="rgb_array" if args.video else None, **config)
     env.unwrapped.frame_sink = writer

@@ -16,19 +16,25 @@ from concurrent.futures import Future, ProcessPoolExecutor
 from multiprocessing import get_context
 from typing import Any
 
+from agrl_ros.commands._args import UsageError
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
+    from agrl_ros.commands._args import add_env_argument, add_set_argument, at_least
+
     parser.add_argument("grid", help="grid file (TOML)")
-    parser.add_argument("--backend", choices=("local", "ray"), default="local")
+    parser.add_argument("--backend", choices=("local", "ray"), default="local", help="where the runs run")
     parser.add_argument(
         "--workers",
-        type=int,
+        type=at_least(1),
         default=os.cpu_count() or 1,
         help="local: worker processes; ray without --address: CPUs of the local instance",
     )
     parser.add_argument("--address", default=None, help="ray: cluster to join ('auto' = the running one)")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
     parser.add_argument("--no-report", action="store_true", help="skip the report at the end")
+    add_env_argument(parser)  # on top of the grid's [env], for every run
+    add_set_argument(parser)  # on top of the grid's [train], for every run
 
 
 def _exit_with_parent(parent: int) -> None:
@@ -56,7 +62,7 @@ def _ray_backend(workers: int, address: str | None) -> tuple[Any, Any, int]:
     try:
         import ray
     except ImportError:
-        raise SystemExit("agrl sweep: --backend ray needs ray (pip install -r requirements-ray.txt)") from None
+        raise UsageError("--backend ray needs ray (pip install -r requirements-ray.txt)") from None
     if address:
         ray.init(address=address, log_to_driver=False)
     else:
@@ -75,6 +81,35 @@ def _ray_backend(workers: int, address: str | None) -> tuple[Any, Any, int]:
     return submit, ray.shutdown, slots
 
 
+def with_overrides(grid: Any, env: list[str], settings: list[str]) -> Any:
+    """The grid with ``--env`` / ``--set`` on top of its [env] / [train] for every run.
+
+    A run already started (its run.json is there) keeps what it was started with: different settings for it are
+    refused, since a resumed run must continue the run it was.
+    """
+    import json
+    from dataclasses import replace
+
+    from agrl_ros.commands._args import env_overrides, train_overrides
+
+    if not env and not settings:
+        return grid
+    pairs = train_overrides(settings)
+    runs = [replace(r, env={**r.env, **env_overrides(r.scenario, env)}, train={**r.train, **pairs}) for r in grid.runs]
+    for run in runs:
+        started = run.out / "run.json"
+        if started.exists():
+            meta = json.loads(started.read_text())
+            if (meta.get("env_config"), meta.get("overrides")) != (run.env, run.train):
+                raise UsageError(
+                    f"{run.name} was started with --env {meta.get('env_config')} --set {meta.get('overrides')}: "
+                    f"rerun it without these overrides, or give the grid another out"
+                )
+    grid.runs = runs
+    grid.priors = {s: (*p[:3], {**p[3], **env_overrides(s, env)}) for s, p in grid.priors.items()}
+    return grid
+
+
 def _episodes(run: Any) -> int:
     try:
         with (run.out / "episodes.csv").open() as f:
@@ -86,16 +121,9 @@ def _episodes(run: Any) -> int:
 def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from agrl_ros.sweep import GridError, is_done, load_grid, resumable, run_grid
+    from agrl_ros.sweep import is_done, load_grid, resumable, run_grid
 
-    if args.workers < 1:
-        print("agrl sweep: --workers must be at least 1", file=sys.stderr)
-        return 2
-    try:
-        grid = load_grid(args.grid)
-    except GridError as err:
-        print(f"agrl sweep: {err}", file=sys.stderr)
-        return 2
+    grid = with_overrides(load_grid(args.grid), args.env, args.set)  # a GridError is one line at the CLI boundary
     todo = [r for r in grid.runs if not is_done(r)]
     if args.dry_run:
         for run in grid.runs:

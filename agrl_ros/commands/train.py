@@ -9,17 +9,31 @@ from __future__ import annotations
 import argparse
 import json
 
-from agrl_ros.commands._args import at_least, env_overrides, train_overrides
+from agrl_ros.commands._args import (
+    SEED_HELP,
+    add_env_argument,
+    add_set_argument,
+    at_least,
+    env_overrides,
+    methods_epilog,
+    train_overrides,
+)
 from agrl_ros.hyperparams import METHODS, SCENARIOS
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", choices=sorted(SCENARIOS), default="lane-change")
-    parser.add_argument("--method", choices=list(METHODS), default="agrl")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--scenario", choices=sorted(SCENARIOS), default="lane-change", help="paper §4 scenario")
+    parser.add_argument(
+        "--method", choices=list(METHODS), default="agrl", metavar="METHOD", help="what to train (listed below)"
+    )
+    parser.add_argument("--seed", type=int, default=0, help=SEED_HELP)
     parser.add_argument("--episodes", type=at_least(1), default=None, help="default: Table 2's count for the scenario")
     parser.add_argument("--out", required=True, help="run directory")
-    parser.add_argument("--prior", default=None, help="global prior file (agrl prior) for the gated AGRL methods")
+    parser.add_argument(
+        "--prior",
+        default=None,
+        help="global prior file (agrl prior) for the gated AGRL methods; default: the one shipped for the scenario",
+    )
     parser.add_argument("--resume", action="store_true", help="continue from OUT/last.pt and its replay buffer")
     parser.add_argument("--force", action="store_true", help="start afresh in an OUT that holds a run (deletes it)")
     parser.add_argument("--checkpoint-every", type=at_least(1), default=10, help="episodes between checkpoints")
@@ -29,30 +43,33 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="also stop after the episode in which this many decisions are reached",
     )
-    parser.add_argument("--env", nargs="*", default=[], metavar="KEY=VALUE", help="scenario config overrides")
-    parser.add_argument(
-        "--set",
-        nargs="*",
-        default=[],
-        metavar="KEY=VALUE",
-        help="training setting overrides (hyperparams.TrainConfig fields, e.g. lr=1e-3)",
-    )
-    parser.add_argument("--no-progress", action="store_true")
+    add_env_argument(parser)
+    add_set_argument(parser)
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    parser.epilog = methods_epilog()
 
 
 def main(args: argparse.Namespace) -> int:
     import shutil
+    import sys
     from pathlib import Path
 
+    from agrl_ros.checkpoint import shipped_prior_path
     from agrl_ros.commands._args import UsageError
-    from agrl_ros.hyperparams import method_spec
+    from agrl_ros.hyperparams import method_spec, scenario_config
     from agrl_ros.training import train
 
     env, settings = env_overrides(args.scenario, args.env), train_overrides(args.set)
-    if method_spec(args.method).prior and not args.prior and not args.resume:
-        raise UsageError(f"--method {args.method} needs --prior PRIOR (make one with `agrl prior`)")
-    if args.prior and not Path(args.prior).is_file():
-        raise UsageError(f"--prior {args.prior}: no such file")
+    prior = args.prior
+    if method_spec(args.method).prior and not prior and not args.resume:
+        prior = str(shipped_prior_path(args.scenario))  # a CheckpointError (none shipped) names the scenario
+        print(
+            f"agrl train: --method {args.method} starts from the shipped prior {prior} (--prior for another; "
+            "`agrl prior` makes one from a KAN-IDRL run)",
+            file=sys.stderr,
+        )
+    if prior and not Path(prior).is_file():
+        raise UsageError(f"--prior {prior}: no such file")
     out = Path(args.out)
     if (out / "run.json").exists() and not args.resume:
         if not args.force:
@@ -64,7 +81,7 @@ def main(args: argparse.Namespace) -> int:
         args.seed,
         args.out,
         episodes=args.episodes,
-        prior=args.prior,
+        prior=prior,
         resume=args.resume,
         env_config=env,
         checkpoint_every=args.checkpoint_every,
@@ -73,4 +90,11 @@ def main(args: argparse.Namespace) -> int:
         **settings,
     )
     print(json.dumps(summary))
+    if summary["updates"] == 0:
+        starts = scenario_config(args.scenario, **settings).learning_starts
+        print(
+            f"agrl train: warning: no gradient update in {summary['steps']} decisions (learning starts after "
+            f"{starts}): the policy is untrained; raise --episodes / --max-steps or --set learning_starts=N",
+            file=sys.stderr,
+        )
     return 0

@@ -15,6 +15,8 @@ import pytest
 
 from agrl_ros.checkpoint import shipped_policy_path
 
+ROOT = Path(__file__).resolve().parents[2]
+
 pytestmark = pytest.mark.processes  # real CLI / env-child processes: not in scripts/test --quick
 
 
@@ -31,7 +33,6 @@ def test_user_mistakes_are_one_line_and_exit_2(tmp_path: Path) -> None:
     (run / "episodes.csv").write_text("episode,return\n")
     out = str(tmp_path / "new")
     cases = {
-        "needs --prior": ["train", "--out", out],
         "--prior /nonexistent: no such file": ["train", "--method", "agrl", "--prior", "/nonexistent", "--out", out],
         f"--prior {tmp_path}: no such file": ["train", "--method", "agrl", "--prior", str(tmp_path), "--out", out],
         "/nonexistent": ["prior", "--checkpoint", "/nonexistent", "--out", out],
@@ -66,7 +67,14 @@ def test_user_mistakes_are_one_line_and_exit_2(tmp_path: Path) -> None:
         ],
         "--fps: 0 must be greater than 0": ["sim", "--fps", "0", "--video", str(tmp_path / "v.gif")],
         "cannot write /nonexistent/dir/v.gif": ["sim", "--video", "/nonexistent/dir/v.gif", "--max-steps", "2"],
-        "expected KEY=VALUE": ["sim", "--set", "duration"],
+        "expected KEY=VALUE": ["sim", "--env", "duration"],
+        "/nonexistent: no metadata.yaml and no .mcap file": ["render", "/nonexistent", "--out", out + ".png"],
+        "README.md: not a readable checkpoint": ["eval", "--checkpoint", str(ROOT / "README.md")],
+        "argument --method: invalid choice: 'dqnn'": ["fleet", "--method", "dqnn", "--steps", "10"],
+        "--env durationn: not lane-change config keys": ["fleet", "--env", "durationn=5"],
+        "demo: --env durationn: not lane-change config keys": ["demo", "--episodes", "1", "--env", "durationn=5"],
+        "--workers: 0 is below the minimum 1": ["sweep", "grid.toml", "--workers", "0"],
+        "headroom: argument --episodes: 0 is below": ["headroom", "--episodes", "0"],
         "'bad ns': namespace must not contain": ["record", str(tmp_path / "bag"), "--namespace", "bad ns"],
         "--actors: 0 is below the minimum 1": ["fleet", "--actors", "0"],
         "'a-b': namespace must not contain": ["fleet", "--namespace", "a-b"],
@@ -78,6 +86,7 @@ def test_user_mistakes_are_one_line_and_exit_2(tmp_path: Path) -> None:
         assert result.returncode == 2, (expected, result.returncode, result.stderr)
         assert len(lines) == 1 and lines[0].startswith("agrl ") and expected in lines[0], (expected, result.stderr)
         assert "Traceback" not in result.stdout + result.stderr
+        assert "weights_only" not in result.stderr  # torch's advice to unpickle anything is never passed on
 
 
 def test_version_and_a_streamed_video(tmp_path: Path) -> None:
@@ -130,8 +139,15 @@ def test_no_traceback_when_debug_is_off(bad: str, tmp_path: Path) -> None:
         assert result.returncode == 0 and json.loads(result.stdout.strip().splitlines()[-1])["episodes"] == 1
 
 
-def test_demo_with_an_unknown_scenario_key_ends_with_the_bridges_line() -> None:
-    """The bridge checks scenario_config's keys (the demo process itself imports no simulator)."""
-    result = agrl("demo", "--episodes", "1", "--env", "durationn=5", timeout=120)
-    assert result.returncode == 1 and "durationn are not lane-change config keys" in result.stderr, result.stderr
-    assert "Traceback" not in result.stderr
+@pytest.mark.ros
+def test_a_node_that_fails_is_named_with_its_reason_and_log(tmp_path: Path) -> None:
+    """The fleet's trainer refuses a prior made for another scenario: one line with its reason and its log."""
+    prior = ROOT / "agrl_ros" / "policies" / "lane_change_prior.pt"
+    argv = ["--actors", "1", "--steps", "5", "--scenario", "yielding", "--prior", str(prior), "--out", str(tmp_path)]
+    result = agrl("fleet", *argv, timeout=240)
+    failed = [line for line in result.stderr.splitlines() if "trainer_node exited with status" in line]
+    assert result.returncode == 1 and len(failed) == 1, result.stderr[-3000:]
+    log = Path(failed[0].rsplit("(log: ", 1)[1].rstrip(")"))
+    assert log.name.endswith("trainer_node.log") and log.is_file(), failed
+    reason = failed[0].split("exited with status", 1)[1]
+    assert "prior" in reason.lower() and reason.split(": ", 1)[1].split(" (log: ")[0].strip() in log.read_text()

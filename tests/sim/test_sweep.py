@@ -127,3 +127,24 @@ def test_statistics_of_the_comparison() -> None:
     assert permutation_p(a, a) == 1.0
     lo, hi = bootstrap_ci(a, b)
     assert lo < -5.0 < hi < 0.0
+
+
+def test_env_and_set_apply_to_every_run_but_never_change_a_started_one(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from agrl_ros.cli import main as agrl
+    from agrl_ros.commands.sweep import with_overrides
+
+    grid_file = tmp_path / "tiny.toml"
+    grid_file.write_text(TINY)
+    grid = with_overrides(load_grid(grid_file), ["duration=9"], ["lr=0.001"])
+    assert all(r.env["duration"] == 9 and r.train["lr"] == 0.001 and r.train["batch_size"] == 8 for r in grid.runs)
+    assert all(p[3]["duration"] == 9 for p in grid.priors.values())  # the prior's rollouts too
+    assert agrl(["sweep", str(grid_file), "--dry-run", "--env", "durationn=9"]) == 2
+    assert "--env durationn: not lane-change config keys" in capsys.readouterr().err
+    started = load_grid(grid_file).runs[0]
+    started.out.mkdir(parents=True)
+    (started.out / "run.json").write_text(json.dumps({"env_config": started.env, "overrides": started.train}))
+    assert agrl(["sweep", str(grid_file), "--dry-run"]) == 0
+    assert agrl(["sweep", str(grid_file), "--dry-run", "--set", "lr=0.001"]) == 2
+    assert f"{started.name} was started with" in capsys.readouterr().err
