@@ -146,7 +146,7 @@ class SeedUpdates:
         else:
             fused = self._fused_for(due)
             batches = [a.replay.gather(a.replay.draw(a.config.batch_size)) for a in due]  # Agent.learn's draw
-            stats = dict(zip((id(a) for a in due), fused.update(_stack(batches)), strict=True))
+            stats = dict(zip((id(a) for a in due), fused.update(batches), strict=True))
         return [stats.get(id(a)) for a in agents]
 
     def _fused_for(self, due: list[Agent]) -> Any:
@@ -163,16 +163,6 @@ class SeedUpdates:
         """Hand the fused step's state (weights, Adam moments) back to the agents' torch objects."""
         if self._fused is not None:
             self._fused.sync_to_torch()
-
-
-def _stack(batches: list[Any]) -> dict[str, np.ndarray]:
-    return {
-        "obs": np.stack([b.obs.numpy() for b in batches]),
-        "action": np.stack([b.action.numpy() for b in batches]),
-        "reward": np.stack([b.reward.numpy() for b in batches]),
-        "next_obs": np.stack([b.next_obs.numpy() for b in batches]),
-        "terminated": np.stack([b.terminated.numpy() for b in batches]),
-    }
 
 
 # ---- one seed's run -------------------------------------------------------------------------------------------
@@ -220,13 +210,15 @@ def train_seeds(
     progress: bool = True,
     tensorboard: bool = True,
     update: str = "auto",
+    profile: dict[str, float] | None = None,
     **overrides: Any,
 ) -> list[dict[str, Any]]:
     """``training.train`` for every seed at once; ``outs[i]`` is seed ``seeds[i]``'s run directory.
 
     Returns one summary per seed, as ``train`` does. ``update``: ``torch`` (each seed's ``Agent.learn``, the
     reference), ``fused`` (the KAN methods' compiled step) or ``auto``. A CSV row's ``wall_s`` is the batch's
-    wall clock: the seeds share it.
+    wall clock: the seeds share it. ``profile``, if given, receives the seconds spent in ``act``, ``env`` and
+    ``update`` (what ``agrl bench train --seeds`` splits a decision into).
     """
     if len(seeds) != len(outs) or len(set(seeds)) != len(seeds):
         raise ValueError("train_seeds needs one run directory per seed and no seed twice")
@@ -262,7 +254,7 @@ def train_seeds(
 
             left = sum(max(0, r.episodes - r.episode) for r in runs if not r.finished)
             bar = tqdm(total=left, desc=f"{method} {scenario} {len(runs)} seeds", unit="ep", dynamic_ncols=True)
-        _loop(runs, envs, SeedUpdates([r.agent for r in runs], path), checkpoint_every, bar)
+        _loop(runs, envs, SeedUpdates([r.agent for r in runs], path), checkpoint_every, bar, profile)
     finally:
         if bar is not None:
             bar.total = bar.n  # runs that spent their decision budget end before their episode count
@@ -283,19 +275,31 @@ def train_seeds(
     ]
 
 
-def _loop(runs: list[SeedRun], envs: SeedEnvs, updates: SeedUpdates, checkpoint_every: int, bar: Any) -> None:
+def _loop(
+    runs: list[SeedRun],
+    envs: SeedEnvs,
+    updates: SeedUpdates,
+    checkpoint_every: int,
+    bar: Any,
+    profile: dict[str, float] | None,
+) -> None:
     start = time.perf_counter()
+    spent = {"act": 0.0, "env": 0.0, "update": 0.0}
+    clock = time.perf_counter
     active = [r for r in runs if not r.finished]
     first = envs.step([(r.index, None, episode_seed(r.seed, r.episode)) for r in active])
     for r in active:
         r.begin(first[r.index][0])
     while active:
+        t0 = clock()
         decisions = [r.agent.act(r.obs, explore=True) for r in active]
         commands = [
             (r.index, d.action, episode_seed(r.seed, r.episode + 1) if r.episode + 1 < r.episodes else None)
             for r, d in zip(active, decisions, strict=True)
         ]
+        t1 = clock()
         results = envs.step(commands)
+        t2 = clock()
         for r, d in zip(active, decisions, strict=True):
             next_obs, reward, terminated, truncated, info, _ = results[r.index]
             r.agent.observe(r.obs, d.action, reward, next_obs, terminated, truncated)
@@ -305,6 +309,12 @@ def _loop(runs: list[SeedRun], envs: SeedEnvs, updates: SeedUpdates, checkpoint_
         for r, stats in zip(active, updates.learn([r.agent for r in active]), strict=True):
             if stats is not None:
                 r.losses.append(stats["loss"])
+        t3 = clock()
+        spent["act"], spent["env"], spent["update"] = (
+            spent["act"] + t1 - t0,
+            spent["env"] + t2 - t1,
+            spent["update"] + t3 - t2,
+        )
         for r in list(active):
             _, _, terminated, truncated, _, first_obs = results[r.index]
             if terminated or truncated:
@@ -316,6 +326,8 @@ def _loop(runs: list[SeedRun], envs: SeedEnvs, updates: SeedUpdates, checkpoint_
                     active.remove(r)  # a budget ends a run at an episode's end, as in a single run
                 else:
                     r.begin(first_obs)
+    if profile is not None:
+        profile.update(spent)
 
 
 def _end_episode(run: SeedRun, updates: SeedUpdates, checkpoint_every: int, elapsed: float) -> None:

@@ -10,12 +10,20 @@ Besides the loops' decisions/s the benchmark times, in the same run, what each l
 ``env.step`` (random actions), one agrl update (``Agent.learn``) and one SB3 update (``DQN.train`` with one
 gradient step). Stable-Baselines3 is an optional benchmark dependency (``requirements-bench.txt``); without it
 the SB3 rows are skipped with a line that says so.
+
+``--seeds S`` measures the seed-batched learner instead (``agrl train --seeds``): S seeds of AGRL and of Dueling
+DQN in one process against one-seed ``agrl train`` of the same method and SB3 DQN, in the same run, each for
+``--decisions`` decisions per seed. The figure is seed-decisions per CPU-second (user + system time of the
+process and its env children): "per core", whatever number of cores a loop keeps busy. It prints the batch's
+per-decision split (act, env, update) and each update's arithmetic limit: its flop count at the rate this
+machine multiplies 256×256 float32 matrices on one thread.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import statistics
 import tempfile
 import time
@@ -35,6 +43,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=0)
     parser.add_argument("--parts", type=int, default=200, help="timed env steps and updates for the breakdown")
     parser.add_argument("--json", action="store_true", help="end with one JSON line")
+    parser.add_argument(
+        "--seeds", type=int, default=0, help="measure the seed-batched learner with this many seeds (0: the loops)"
+    )
 
 
 def _env_config() -> dict[str, Any]:
@@ -159,7 +170,127 @@ def _warm(with_sb3: bool) -> None:
         import stable_baselines3  # noqa: F401
 
 
+# ---- --seeds: the seed-batched learner ------------------------------------------------------------------------
+BATCHED_METHODS = ("agrl", "dueling")
+UPDATE_FLOPS = {"agrl": 10e6, "dueling": 150e6}  # one batch-256 update, forward + backward (issue 19's estimates)
+
+
+def _cpu_seconds() -> float:
+    """User + system CPU time of this process and its waited-for children (the env processes)."""
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system
+
+
+def _timed(fn) -> tuple[Any, float, float]:
+    wall, cpu = time.perf_counter(), _cpu_seconds()
+    out = fn()
+    return out, time.perf_counter() - wall, _cpu_seconds() - cpu
+
+
+def _prior(method: str, scenario: str) -> str | None:
+    from agrl_ros.checkpoint import shipped_prior_path
+    from agrl_ros.hyperparams import method_spec
+
+    return str(shipped_prior_path(scenario)) if method_spec(method).prior else None
+
+
+def run_single(method: str, scenario: str, decisions: int, seed: int) -> dict[str, float]:
+    from agrl_ros.training import train
+
+    with tempfile.TemporaryDirectory(prefix="agrl-bench-seeds-") as out:
+        summary, wall, cpu = _timed(
+            lambda: train(
+                scenario,
+                method,
+                seed,
+                out,
+                episodes=10**6,
+                prior=_prior(method, scenario),
+                env_config=_env_config(),
+                checkpoint_every=10**6,
+                max_steps=decisions,
+                progress=False,
+                tensorboard=False,
+            )
+        )
+    return {"per_cpu_s": summary["steps"] / cpu, "per_s": summary["steps"] / wall, "updates": summary["updates"]}
+
+
+def run_batched(method: str, scenario: str, decisions: int, seeds: int) -> dict[str, Any]:
+    from agrl_ros.batched import resolve_update, train_seeds
+
+    profile: dict[str, float] = {}
+    with tempfile.TemporaryDirectory(prefix="agrl-bench-seeds-") as out:
+        outs = [f"{out}/s{s}" for s in range(seeds)]
+        summaries, wall, cpu = _timed(
+            lambda: train_seeds(
+                scenario,
+                method,
+                list(range(seeds)),
+                outs,
+                episodes=10**6,
+                prior=_prior(method, scenario),
+                env_config=_env_config(),
+                checkpoint_every=10**6,
+                max_steps=decisions,
+                progress=False,
+                tensorboard=False,
+                profile=profile,
+            )
+        )
+    n = sum(s["steps"] for s in summaries)
+    split = {f"{k}_ms": 1e3 * v / n for k, v in profile.items()}  # per seed-decision, wall
+    return {"per_cpu_s": n / cpu, "per_s": n / wall, "update_path": resolve_update("auto", method), **split}
+
+
+def matmul_flops_per_s() -> float:
+    a, b = torch.randn(256, 256), torch.randn(256, 256)
+    ms = _median_ms(lambda: a @ b, 200)
+    return 2 * 256**3 / (ms / 1e3)
+
+
+def main_seeds(args: argparse.Namespace) -> int:
+    torch.set_num_threads(1)
+    with_sb3 = sb3_available()
+    _warm(with_sb3)
+    result: dict[str, Any] = {"scenario": args.scenario, "decisions_per_seed": args.decisions, "seeds": args.seeds}
+    rate = matmul_flops_per_s()
+    result["matmul_gflops"] = round(rate / 1e9, 2)
+    for method in BATCHED_METHODS:
+        single = run_single(method, args.scenario, args.decisions, args.seed)
+        batched = run_batched(method, args.scenario, args.decisions, args.seeds)
+        ratio = batched["per_cpu_s"] / single["per_cpu_s"]
+        result[method] = {
+            "single": single,
+            "batched": batched,
+            "update_flop_limit_ms": 1e3 * UPDATE_FLOPS[method] / rate,
+        }
+        result[f"batched_vs_single_{method}"] = round(ratio, 2)
+        print(
+            f"{method}: one seed {single['per_cpu_s']:7.1f}, {args.seeds} seeds batched {batched['per_cpu_s']:7.1f} "
+            f"seed-decisions per CPU-second: {ratio:.2f}x (update path {batched['update_path']})"
+        )
+        print(
+            f"  batch per seed-decision (wall ms): act {batched['act_ms']:.3f}, env {batched['env_ms']:.3f}, "
+            f"update {batched['update_ms']:.3f}; its flop limit {result[method]['update_flop_limit_ms']:.3f} ms"
+        )
+    if with_sb3:
+        sb3, wall, cpu = _timed(lambda: run_sb3(args.scenario, args.decisions, args.seed))
+        result["sb3_per_cpu_s"] = sb3["steps"] / cpu
+        result["batched_vs_sb3"] = round(result["dueling"]["batched"]["per_cpu_s"] / result["sb3_per_cpu_s"], 2)
+        result["batched_agrl_vs_sb3"] = round(result["agrl"]["batched"]["per_cpu_s"] / result["sb3_per_cpu_s"], 2)
+        print(
+            f"SB3 DQN {HIDDEN}: {result['sb3_per_cpu_s']:7.1f} decisions per CPU-second; batched Dueling / SB3 "
+            f"{result['batched_vs_sb3']:.2f}x, batched AGRL / SB3 {result['batched_agrl_vs_sb3']:.2f}x"
+        )
+    if args.json:
+        print(json.dumps(result))
+    return 0
+
+
 def main(args: argparse.Namespace) -> int:
+    if args.seeds:
+        return main_seeds(args)
     torch.set_num_threads(1)  # both loops: one torch thread (agrl train sets it too)
     with_sb3 = sb3_available()
     _warm(with_sb3)
