@@ -39,6 +39,7 @@ class AgrlEnv(AbstractEnv):
         self.perceived: Perceived | None = None
         self.frame_sink: Any = None  # set by a recorder: anything with append(), gets one rgb frame per sub-step
         self._failed = False
+        self.jit_binding: Any = None  # road_engine "jit": (sim_bridge.jit_env.JitEngine, row) that steps this env
         super().__init__(config, render_mode)
 
     # ---------------------------------------------------------------- config and spaces
@@ -149,8 +150,13 @@ class AgrlEnv(AbstractEnv):
         self.done = False
         self._failed = False
         self._reset()
-        perceived = self._observe()
         info = {"speed": float(self.vehicle.speed), "time": 0.0}
+        if self.config["road_engine"] == "jit":  # the scene is built as on stock; the compiled engine takes it over
+            from sim_bridge.jit_env import attach
+
+            return attach(self), info
+        self.jit_binding = None
+        perceived = self._observe()
         return perceived.obs, info
 
     def step(self, action: int) -> tuple[np.ndarray, float, bool, bool, dict[str, Any]]:
@@ -159,6 +165,10 @@ class AgrlEnv(AbstractEnv):
         action = int(action)
         if not self.action_space.contains(action):
             raise ValueError(f"action {action} outside {self.action_space}")
+        if self.jit_binding is not None:
+            from sim_bridge.jit_env import step_single
+
+            return step_single(self, action)
         ego: EgoVehicle = self.vehicle
         lane_changed = ego.command(action)
 
@@ -213,6 +223,9 @@ class AgrlEnv(AbstractEnv):
     def render(self) -> np.ndarray | None:
         if self.render_mode is None:
             return None
+        if self.jit_binding is not None:
+            engine, k = self.jit_binding
+            engine.sync_road(k)
         if self.viewer is None:
             self.viewer = EnvViewer(self)
             # highway-env skips all drawing under SDL_VIDEODRIVER=dummy; offscreen surfaces need no display.

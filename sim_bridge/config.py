@@ -43,7 +43,7 @@ REWARD: dict[str, float] = {
 _COMMON: dict[str, Any] = {
     "simulation_frequency": 5,  # [Hz] 5 sub-steps per decision; highway-env's own "fast" variants use 5
     "policy_frequency": 1,  # [Hz] one decision per second (paper §4.1)
-    "road_engine": "fast",  # "stock" highway-env Road, or "fast" sim_bridge.fast_road.FastRoad
+    "road_engine": "fast",  # "stock" highway-env Road, "fast" sim_bridge.fast_road.FastRoad, "jit" sim_bridge.jit_env
     "neighbour_vehicles_connected_lanes": True,  # see across segment joints, or IDM cars rear-end at joints
     "traffic_speed": [20.0, 25.0],  # [m/s] initial and desired speed of other vehicles when lane_speeds is None
     "lane_speeds": None,  # [[lo, hi] m/s per main lane, left to right]: each lane's band of desired speeds
@@ -117,6 +117,9 @@ SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
+ENGINES = ("fast", "stock", "jit")
+
+
 def default_config(scenario: str) -> dict[str, Any]:
     """Full default config of one scenario (a fresh deep copy)."""
     return merge_config(copy.deepcopy(_COMMON), copy.deepcopy(SCENARIO_DEFAULTS[scenario]))
@@ -139,15 +142,16 @@ def make_road(
     engine: str = "stock",
     neighbour_vehicles_connected_lanes: bool = True,
 ) -> Road:
-    """Every scenario's road comes from here, so the engine switch is in one place."""
+    """Every scenario's road comes from here, so the engine switch is in one place. ``"jit"`` builds the scene
+    on a stock road, which sim_bridge.jit_env then takes over."""
     if engine == "fast":
         from sim_bridge.fast_road import FastRoad  # lazy: the stock path must not need it
 
         road_class: type[Road] = FastRoad
-    elif engine == "stock":
+    elif engine in ("stock", "jit"):
         road_class = Road
     else:
-        raise ValueError(f"road_engine must be 'fast' or 'stock', not {engine!r}")
+        raise ValueError(f"road_engine must be one of {ENGINES}, not {engine!r}")
     return road_class(
         network=network,
         np_random=np_random,
@@ -162,6 +166,6 @@ def traffic_vehicle_class(engine: str = "stock") -> type[IDMVehicle]:
         from sim_bridge.fast_vehicles import FastIDMVehicle  # lazy: the stock path must not need it
 
         return FastIDMVehicle
-    if engine == "stock":
+    if engine in ("stock", "jit"):
         return IDMVehicle
-    raise ValueError(f"road_engine must be 'fast' or 'stock', not {engine!r}")
+    raise ValueError(f"road_engine must be one of {ENGINES}, not {engine!r}")
