@@ -10,6 +10,11 @@ A run directory ``OUT/<scenario>/<method>-s<seed>`` holds what ``agrl train`` wr
 held-out test episodes) and ``done.json`` (written last: the run is finished). A run with a complete checkpoint
 (policy, learner state and replay buffer) is resumed exactly; one without (e.g. a fresh clone, where replay
 buffers are not committed) is started again from scratch. Re-running a finished grid does nothing.
+
+``batch_seeds = N`` (N > 1) packs the runs that share scenario, method and settings into jobs of up to N seeds,
+each trained by the seed-batched learner (``agrl_ros.batched``; ``update`` picks its update path); every run keeps
+its own directory, resume point and evaluation. With ``batch_seeds = 1`` (the default) each run is a job of its
+own on the one-seed loop (``training.train``). The setting is the grid's, so one grid never mixes the two loops.
 """
 
 from __future__ import annotations
@@ -62,6 +67,8 @@ class Grid:
     report_out: Path | None = None
     reference: Path | None = None
     heatmap: Path | None = None  # checkpoint whose Fig. 9-style attribution heatmap the report draws
+    batch_seeds: int = 1  # > 1: runs of one (scenario, method, settings) trained together, up to this many
+    update: str = "auto"  # the batched learner's update path (agrl_ros.batched.UPDATE_PATHS)
 
 
 def _table(raw: dict[str, Any], key: str, path: Path) -> dict[str, Any]:
@@ -91,6 +98,8 @@ def load_grid(path: str | Path) -> Grid:
         "env",
         "train",
         "report",
+        "batch_seeds",
+        "update",
     }
     unknown = set(raw) - known
     if unknown:
@@ -120,7 +129,13 @@ def load_grid(path: str | Path) -> Grid:
     if unknown:
         raise GridError(f"{path}: [report] {', '.join(unknown)}: not report settings (out, reference, heatmap)")
     paths = {key: (base / report[key]).resolve() if key in report else None for key in ("out", "reference", "heatmap")}
+    batch_seeds, update = raw.get("batch_seeds", 1), raw.get("update", "auto")
+    from agrl_ros.batched import UPDATE_PATHS
+
+    if not isinstance(batch_seeds, int) or batch_seeds < 1 or update not in UPDATE_PATHS:
+        raise GridError(f"{path}: batch_seeds must be an integer >= 1 and update one of {list(UPDATE_PATHS)}")
     grid = Grid(path, out, [], report_out=paths["out"], reference=paths["reference"], heatmap=paths["heatmap"])
+    grid.batch_seeds, grid.update = batch_seeds, update
 
     def env_for(scenario: str) -> dict[str, Any]:
         """[env] keys for every scenario, then [env.<scenario>] on top."""
@@ -177,6 +192,35 @@ def resumable(run: RunSpec) -> bool:
     return all((run.out / name).exists() for name in ("last.pt", "last.state.pt", "last.replay.npz"))
 
 
+def _prepare(run: RunSpec) -> bool:
+    """Whether ``run`` resumes; a partial run without its replay buffer cannot be continued exactly: removed."""
+    resume = resumable(run)
+    if not resume and run.out.exists():
+        shutil.rmtree(run.out)
+    run.out.mkdir(parents=True, exist_ok=True)
+    return resume
+
+
+def _finish(run: RunSpec, summary: dict[str, Any], resume: bool, start: float) -> dict[str, Any]:
+    """Evaluate ``run``'s policy on held-out seeds, then write ``eval.json`` and (last) ``done.json``."""
+    from agrl_ros.evaluation import evaluate_checkpoint
+
+    result = evaluate_checkpoint(run.out / "last.pt", run.eval_episodes, run.eval_seed, run.env)
+    (run.out / "eval.json").write_text(json.dumps(result, indent=1) + "\n")
+    # training's own clock (episodes.csv wall_s) adds up every resumed segment; this call's clock includes eval
+    train_wall = _last_wall(run.out / "episodes.csv")
+    done = {
+        **summary,
+        "run": run.name,
+        "train_wall_s": train_wall,
+        "resumed": resume,
+        "call_wall_s": round(time.perf_counter() - start, 1),
+        "decisions_per_s": round(summary["steps"] / train_wall, 1) if train_wall else None,
+    }
+    (run.out / DONE).write_text(json.dumps(done, indent=1) + "\n")
+    return done
+
+
 def train_and_evaluate(run: RunSpec) -> dict[str, Any]:
     """One grid run in a worker: train (resuming exactly where possible), evaluate on held-out seeds, mark done."""
     import contextlib
@@ -184,18 +228,13 @@ def train_and_evaluate(run: RunSpec) -> dict[str, Any]:
 
     import torch
 
-    from agrl_ros.evaluation import evaluate_checkpoint
     from agrl_ros.training import train
 
     torch.set_num_threads(1)
-    # Local workers: the env also gets a child process of its own (training.loop_env), even with a run on every
-    # core; each episode runs on whichever copy has been faster lately. One worker on two cores trains 1.5x
-    # faster so, two on two cores are no slower (docs/training.md). Ray tasks hold one CPU each and keep the
+    # Local workers: the env also gets a child process of its own (overlap.loop_env), even with a run on every
+    # core; each episode runs on whichever copy has been faster lately. Ray tasks hold one CPU each and keep the
     # env in-process (commands/sweep.py sets AGRL_ENV_PROCESS=0 for them); the caller's setting still decides.
-    resume = resumable(run)
-    if not resume and run.out.exists():
-        shutil.rmtree(run.out)  # a partial run without its replay buffer cannot be continued exactly
-    run.out.mkdir(parents=True, exist_ok=True)
+    resume = _prepare(run)
     start = time.perf_counter()
     with (
         (run.out / "train.log").open("a") as log,
@@ -217,20 +256,71 @@ def train_and_evaluate(run: RunSpec) -> dict[str, Any]:
             tensorboard=False,
             **run.train,
         )
-    result = evaluate_checkpoint(run.out / "last.pt", run.eval_episodes, run.eval_seed, run.env)
-    (run.out / "eval.json").write_text(json.dumps(result, indent=1) + "\n")
-    # training's own clock (episodes.csv wall_s) adds up every resumed segment; this call's clock includes eval
-    train_wall = _last_wall(run.out / "episodes.csv")
-    done = {
-        **summary,
-        "run": run.name,
-        "train_wall_s": train_wall,
-        "resumed": resume,
-        "call_wall_s": round(time.perf_counter() - start, 1),
-        "decisions_per_s": round(summary["steps"] / train_wall, 1) if train_wall else None,
-    }
-    (run.out / DONE).write_text(json.dumps(done, indent=1) + "\n")
-    return done
+    return _finish(run, summary, resume, start)
+
+
+def train_and_evaluate_batch(runs: list[RunSpec], update: str = "auto") -> list[dict[str, Any]]:
+    """Runs of one scenario, method and settings, trained together (``batched.train_seeds``), each evaluated."""
+    import contextlib
+    import io
+
+    import torch
+
+    from agrl_ros.batched import train_seeds
+
+    torch.set_num_threads(1)
+    first = runs[0]
+    resumes = [_prepare(run) for run in runs]
+    start = time.perf_counter()
+    with (
+        (first.out / "train.log").open("a") as log,
+        contextlib.redirect_stderr(log),
+        contextlib.redirect_stdout(io.StringIO()),
+    ):
+        summaries = train_seeds(
+            first.scenario,
+            first.method,
+            [run.seed for run in runs],
+            [run.out for run in runs],
+            episodes=first.episodes,
+            prior=first.prior,
+            resume=True,  # each seed resumes from its own checkpoint where _prepare kept one
+            env_config=first.env,
+            checkpoint_every=first.checkpoint_every,
+            max_steps=first.max_steps,
+            progress=False,
+            tensorboard=False,
+            update=update,
+            **first.train,
+        )
+    return [_finish(r, s, resume, start) for r, s, resume in zip(runs, summaries, resumes, strict=True)]
+
+
+def batch_key(run: RunSpec) -> tuple:
+    """Runs with equal keys may share a batched job: everything but the seed and its directory."""
+    return (
+        run.scenario,
+        run.method,
+        run.episodes,
+        run.max_steps,
+        json.dumps(run.env, sort_keys=True),
+        json.dumps(run.train, sort_keys=True),
+        run.checkpoint_every,
+        run.prior,
+    )
+
+
+def pack(runs: list[RunSpec], size: int) -> list[list[RunSpec]]:
+    """``runs`` in grid order, as jobs of up to ``size`` runs with one batch key each."""
+    groups: dict[tuple, list[list[RunSpec]]] = {}
+    jobs: list[list[RunSpec]] = []
+    for run in runs:
+        chunks = groups.setdefault(batch_key(run), [])
+        if not chunks or len(chunks[-1]) >= size:
+            chunks.append([])
+            jobs.append(chunks[-1])
+        chunks[-1].append(run)
+    return jobs
 
 
 def _last_wall(csv_path: Path) -> float | None:
@@ -285,31 +375,51 @@ def run_grid(
             prior_jobs.add(scenario)
             futures[submit(make_prior, source, prior_file, states, env)] = ("prior", scenario)
             on_event("prior", scenario)
-        for run in [r for r in pending if ready(r)][: max(slots - len(futures), 0)]:
-            pending.remove(run)
-            futures[submit(train_and_evaluate, run)] = ("run", run)
+        if grid.batch_seeds == 1:
+            for run in [r for r in pending if ready(r)][: max(slots - len(futures), 0)]:
+                pending.remove(run)
+                futures[submit(train_and_evaluate, run)] = ("run", run)
+            return
+        for job in pack([r for r in pending if ready(r)], grid.batch_seeds)[: max(slots - len(futures), 0)]:
+            for run in job:
+                pending.remove(run)
+            futures[submit(train_and_evaluate_batch, job, grid.update)] = ("batch", job)
 
     launch()
     while futures:
         done, _ = wait(list(futures), timeout=5.0, return_when=FIRST_COMPLETED)
         for future, (kind, what) in futures.items():
-            if kind == "run" and future not in started:  # at most ``slots`` in flight: each one is running
+            if kind != "prior" and future not in started:  # at most ``slots`` in flight: each one is running
                 started.add(future)
-                on_event("start", what)
-        on_event("tick", [what for f, (kind, what) in futures.items() if kind == "run" and f in started])
+                for run in _runs_of(kind, what):
+                    on_event("start", run)
+        running = [
+            r for f, (kind, what) in futures.items() if kind != "prior" and f in started for r in _runs_of(kind, what)
+        ]
+        on_event("tick", running)
         for future in done:
             kind, what = futures.pop(future)
             try:
                 result = future.result()
             except Exception as err:  # a worker's failure is reported, never fatal to the grid
-                name = what.name if kind == "run" else f"{what}/prior"
-                log = what.out / "train.log" if kind == "run" else None
-                failed[name] = f"{type(err).__name__}: {err}" + (f" (log: {log})" if log else "")
-                on_event("failed", (name, failed[name]))
+                if kind == "prior":
+                    failed[f"{what}/prior"] = f"{type(err).__name__}: {err}"
+                    on_event("failed", (f"{what}/prior", failed[f"{what}/prior"]))
+                    continue
+                log = _runs_of(kind, what)[0].out / "train.log"  # a batch logs into its first run's directory
+                for run in _runs_of(kind, what):
+                    failed[run.name] = f"{type(err).__name__}: {err} (log: {log})"
+                    on_event("failed", (run.name, failed[run.name]))
                 continue
-            if kind == "run":
-                finished.append(what.name)
-                on_event("done", (what, result))
+            if kind != "prior":
+                results = result if kind == "batch" else [result]
+                for run, outcome in zip(_runs_of(kind, what), results, strict=True):
+                    finished.append(run.name)
+                    on_event("done", (run, outcome))
         launch()
     blocked = [r.name for r in pending]
     return {"finished": finished, "failed": failed, "blocked": blocked}
+
+
+def _runs_of(kind: str, what: Any) -> list[RunSpec]:
+    return list(what) if kind == "batch" else [what]
