@@ -37,6 +37,41 @@ def test_registered_and_passes_env_checker(name: str) -> None:
     assert sim_bridge.make(name).spec.id == sim_bridge.make(sim_bridge.SCENARIOS[name]).spec.id
 
 
+def test_specs_carry_the_episode_length_and_r_th() -> None:
+    from agrl_ros.hyperparams import CONVERGENCE
+
+    lengths = {"lane-change": 200, "yielding": 80, "merging": 50}  # duration [s] x 1 decision/s (docs/scenarios.md)
+    for name, env_id in sim_bridge.SCENARIOS.items():
+        spec = gym.spec(env_id)
+        assert spec.max_episode_steps == lengths[name] and spec.reward_threshold == CONVERGENCE[name].threshold
+
+
+@pytest.mark.parametrize(("frequency", "duration"), [(1, 7), (3, 5), (2, 4.7)])
+def test_the_time_limit_ends_an_episode_on_the_step_the_env_ends_it(frequency: int, duration: float) -> None:
+    """The TimeLimit wrapper and the env's own end agree, also where 1/f does not add up to the duration exactly."""
+    env = sim_bridge.make(
+        "lane-change", road_engine="fast", policy_frequency=frequency, simulation_frequency=15, duration=duration
+    )
+    env.reset(seed=3)
+    steps, done, info = 0, False, {}
+    while not done:
+        _, _, terminated, truncated, info = env.step(sim_bridge.SAFE_ACTION)
+        steps, done = steps + 1, terminated or truncated
+    if not terminated:  # a crash may end it first; otherwise the env's own truncation (it sets success) ended it
+        assert steps == env.spec.max_episode_steps and "success" in info
+    env.close()
+
+
+def test_gym_make_without_importing_sim_bridge() -> None:
+    """Gymnasium >= 1.0 has no plugin entry points: its "module:id" form imports the registering module."""
+    import subprocess
+    import sys
+
+    code = "import gymnasium as gym; e = gym.make('sim_bridge:agrl/LaneChange-v1'); print(e.spec.max_episode_steps)"
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert result.returncode == 0 and result.stdout.strip() == "200", result.stderr
+
+
 @pytest.mark.parametrize(("name", "size", "actions"), [("lane-change", 36, 3), ("yielding", 42, 5), ("merging", 36, 5)])
 def test_observation_layout_and_range(name: str, size: int, actions: int) -> None:
     env = sim_bridge.make(name)
