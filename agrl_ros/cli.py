@@ -2,8 +2,8 @@
 
 One general mechanism: ``agrl NAME ...`` runs ``agrl_ros.commands.NAME`` and ``agrl bench NAME ...`` runs
 ``agrl_ros.benchmarks.NAME``. Each such module has a docstring (its first line is the help text),
-``add_arguments(parser)`` and ``main(args) -> int``. Modules are imported only when chosen, so the
-command starts fast and a broken optional module cannot break the others.
+``add_arguments(parser)`` and ``main(args) -> int``. Modules are imported only when chosen (the name list reads
+their docstrings from source), so the command starts fast and a broken optional module cannot break the others.
 
 One error boundary: a usage error, a bad file (checkpoint, prior, grid) or a refused setting prints one line,
 ``agrl NAME: what is wrong``, on stderr and exits 2; ``AGRL_DEBUG=1`` shows the traceback instead.
@@ -12,12 +12,16 @@ One error boundary: a usage error, a bad file (checkpoint, prior, grid) or a ref
 from __future__ import annotations
 
 import argparse
+import ast
+import difflib
 import importlib
+import importlib.util
 import os
 import pkgutil
 import re
 import sys
 import typing
+from pathlib import Path
 from types import ModuleType
 
 GROUPS = {"": "agrl_ros.commands", "bench": "agrl_ros.benchmarks"}
@@ -32,6 +36,16 @@ def _load(package: str, name: str) -> ModuleType:
     return importlib.import_module(f"{package}.{name.replace('-', '_')}")
 
 
+def _summary(package: str, name: str) -> str:
+    """The first line of a command module's docstring, read from its source (importing it could take seconds)."""
+    spec = importlib.util.find_spec(f"{package}.{name}")
+    try:
+        doc = ast.get_docstring(ast.parse(Path(spec.origin).read_text())) if spec and spec.origin else None
+    except (OSError, SyntaxError, ValueError):
+        doc = None
+    return (doc or "").strip().splitlines()[0] if doc and doc.strip() else ""
+
+
 def _usage(group: str) -> str:
     package = GROUPS[group]
     prefix = f"agrl {group} " if group else "agrl "
@@ -43,8 +57,7 @@ def _usage(group: str) -> str:
         if not group and name == "bench":
             lines.append("  bench      benchmarks: " + ", ".join(_names(GROUPS["bench"])))
             continue
-        doc = (_load(package, name).__doc__ or "").strip().splitlines()
-        lines.append(f"  {name.replace('_', '-'):<10} {doc[0] if doc else ''}")
+        lines.append(f"  {name.replace('_', '-'):<10} {_summary(package, name)}")
     return "\n".join(lines)
 
 
@@ -63,8 +76,12 @@ def main(argv: list[str] | None = None) -> int:
         return 0 if argv else 2
     name, rest = argv[0], argv[1:]
     package = GROUPS[group]
-    if name.replace("-", "_") not in _names(package):
-        print(f"agrl: unknown {'benchmark' if group else 'command'} {name!r}\n\n{_usage(group)}", file=sys.stderr)
+    names = [n.replace("_", "-") for n in _names(package)] + ([] if group else ["bench"])
+    if name.replace("_", "-") not in names:
+        close = difflib.get_close_matches(name, names, n=1)
+        hint = f"; did you mean {close[0]!r}?" if close else ""
+        kind, prefix = ("benchmark", "agrl bench") if group else ("command", "agrl")
+        print(f"agrl: unknown {kind} {name!r}{hint} ({prefix} --help lists them)", file=sys.stderr)
         return 2
     module = _load(package, name)
     parser = parser_for(module, group, name)

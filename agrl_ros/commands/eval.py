@@ -60,19 +60,27 @@ def main(args: argparse.Namespace) -> int:
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)
-    m = result["metrics"]
     print(f"{result['method']} on {result['scenario']}, {args.episodes} greedy episodes ({path})")
-    for key, scale in (
-        ("return", 1),
-        ("success", 100),
-        ("avg_speed", 1),
-        ("safety_cost", 1),
-        ("comfort_cost", 1),
-        ("merge_cost", 1),
-        ("steps", 1),
-    ):
-        unit = " %" if key == "success" else ""
-        print(f"  {key:<13} {m[key]['mean'] * scale:9.4f} ± {m[key]['std'] * scale:.4f}{unit}")
+    print(format_metrics(result))
     if args.json:
         print(json.dumps({k: v for k, v in result.items() if k != "per_episode"}))
     return 0
+
+
+def format_metrics(result: dict) -> str:
+    """The test metrics as text: rates as a percentage with their count, the rest as mean ± std over episodes."""
+    m, n = result["metrics"], result["episodes"]
+    lines = []
+    for key, name in (("success", "success rate"), ("collision", "collision rate")):
+        count = round(m[key]["mean"] * n)
+        lines.append(f"  {name:<15} {100 * m[key]['mean']:5.1f} %  ({count} of {n})")
+    for key, name, digits, unit in (
+        ("return", "return", 2, ""),
+        ("avg_speed", "average speed", 1, " m/s"),
+        ("safety_cost", "safety cost", 3, ""),
+        ("comfort_cost", "comfort cost", 3, ""),
+        ("merge_cost", "merge cost", 3, ""),
+        ("steps", "decisions", 1, ""),
+    ):
+        lines.append(f"  {name:<15} {m[key]['mean']:.{digits}f} ± {m[key]['std']:.{digits}f}{unit}")
+    return "\n".join(lines)

@@ -132,7 +132,7 @@ def run_fleet(
             received = sum(a["received"] for a in trainer_counts().get("actors", {}).values())
             if not received_at or received != received_at[-1][1]:
                 received_at.append((time.perf_counter(), received))
-                bar.update(received - bar.n)
+                advance(bar, received)
             return all(any(e["event"] == "done" for e in events[ns]) for ns in names)
 
         client.spin_until(done, timeout, alive=alive)
@@ -212,6 +212,14 @@ def run_fleet(
         "failures": failures,
         "logs": str(procs.log_dir),
     }
+
+
+def advance(bar: Any, received: int) -> None:
+    """Move the bar to ``received`` transitions. Each actor finishes the episode in which it reaches its share of
+    ``--steps``, so the fleet ends past its target: the total grows with the count rather than be overshot."""
+    if received > bar.total:
+        bar.total = received
+    bar.update(received - bar.n)
 
 
 def print_summary(result: dict[str, Any]) -> None:
