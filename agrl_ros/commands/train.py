@@ -56,7 +56,7 @@ def main(args: argparse.Namespace) -> int:
 
     from agrl_ros.checkpoint import shipped_prior_path
     from agrl_ros.commands._args import UsageError
-    from agrl_ros.hyperparams import method_spec, scenario_config
+    from agrl_ros.hyperparams import method_spec
     from agrl_ros.training import train
 
     env, settings = env_overrides(args.scenario, args.env), train_overrides(args.set)
@@ -90,11 +90,4 @@ def main(args: argparse.Namespace) -> int:
         **settings,
     )
     print(json.dumps(summary))
-    if summary["updates"] == 0:
-        starts = scenario_config(args.scenario, **settings).learning_starts
-        print(
-            f"agrl train: warning: no gradient update in {summary['steps']} decisions (learning starts after "
-            f"{starts}): the policy is untrained; raise --episodes / --max-steps or --set learning_starts=N",
-            file=sys.stderr,
-        )
     return 0

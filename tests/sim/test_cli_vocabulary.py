@@ -67,5 +67,5 @@ def test_default_train_runs_from_the_shipped_prior_and_warns_of_no_updates(tmp_p
     )
     assert result.returncode == 0, result.stderr
     assert f"starts from the shipped prior {shipped_prior_path('lane-change')}" in result.stderr
-    assert "warning: no gradient update in 5 decisions (learning starts after 256)" in result.stderr
+    assert "ended with 0 updates (5 decisions; updates start once the buffer holds 256)" in result.stderr
     assert json.loads((tmp_path / "r" / "run.json").read_text())["prior"] == str(shipped_prior_path("lane-change"))
