@@ -293,6 +293,8 @@ def _loop(
     while active:
         t0 = clock()
         decisions = [r.agent.act(r.obs, explore=True) for r in active]
+        for r, d in zip(active, decisions, strict=True):
+            r.log.decision(r.agent.step_count, r.episode, d)
         commands = [
             (r.index, d.action, episode_seed(r.seed, r.episode + 1) if r.episode + 1 < r.episodes else None)
             for r, d in zip(active, decisions, strict=True)
@@ -339,3 +341,4 @@ def _end_episode(run: SeedRun, updates: SeedUpdates, checkpoint_every: int, elap
     if run.episode % checkpoint_every == 0 or run.finished:
         updates.sync()
         run.agent.save(run.out / LAST, extra={"episodes_done": run.episode, "wall_s": row["wall_s"]})
+        run.log.checkpoint()

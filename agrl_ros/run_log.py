@@ -1,9 +1,16 @@
-"""What a training run writes as it goes: ``episodes.csv``, TensorBoard scalars and a progress bar.
+"""What a training run writes as it goes: ``episodes.csv``, ``exploration.npz``, TensorBoard scalars, a bar.
 
 One row per episode (``CSV_COLUMNS``). The CSV is rewritten atomically when a run (re)starts and appended one
 row per episode after that, so a killed run leaves every finished episode's row. TensorBoard scalars are logged
 against the run's decision count (``total_steps``), as Stable-Baselines3 and CleanRL log against steps; the run's
 settings go in as hyperparameters when the log closes, with the final figures as their metrics.
+
+``exploration.npz`` holds one row per exploratory decision (written with each checkpoint): the decision's
+index ``step``, its ``episode``, the ``action`` taken, the ``greedy`` action (argmax Q), D_a for every action
+(``attribution_change``, NaN where the method's exploration computes none) and whether the episode ended in a
+collision on that decision (``collided``). It is what shows whether argmax_a D_a settles on one action per seed
+(``agrl explore-stats``). Each CSV row counts its episode's exploratory picks that equal the greedy action
+(``explored_greedy``) and says whether a collision followed an exploratory decision (``collision_explored``).
 """
 
 from __future__ import annotations
@@ -11,8 +18,11 @@ from __future__ import annotations
 import csv
 import json
 import sys
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+import numpy as np
 
 from agrl_ros.files import atomic_write
 
@@ -33,6 +43,8 @@ CSV_COLUMNS = (
     "explored",
     "loss",
     "lane_changes",
+    "explored_greedy",
+    "collision_explored",
 )
 SCALARS = (
     "return",
@@ -55,6 +67,67 @@ def read_rows(path: Path) -> list[dict[str, str]]:
         return list(csv.DictReader(f))
 
 
+EXPLORATION = "exploration.npz"
+
+
+@dataclass
+class ExplorationLog:
+    """The exploratory decisions of a run (see the module docstring); rows of episodes before ``kept`` survive
+    a resume, the rest are played again."""
+
+    path: Path
+    kept_episodes: int = 0
+    rows: list[tuple] = field(default_factory=list)  # (step, episode, action, greedy, collided, change [A])
+    last_explored: bool = False
+    episode_greedy: int = 0
+
+    def __post_init__(self) -> None:
+        if self.path.exists() and self.kept_episodes:
+            with np.load(self.path, allow_pickle=False) as data:
+                keep = data["episode"] < self.kept_episodes
+                columns = [data[k][keep] for k in ("step", "episode", "action", "greedy", "collided")]
+                changes = data["attribution_change"][keep]
+            self.rows = [(*(int(c[i]) for c in columns), changes[i]) for i in range(len(changes))]
+
+    def decision(self, step: int, episode: int, decision: Any) -> None:
+        self.last_explored = bool(decision.explored)
+        if not decision.explored:
+            return
+        greedy = int(np.argmax(decision.q))
+        change = decision.attribution_change
+        change = np.full(len(decision.q), np.nan, np.float32) if change is None else np.asarray(change, np.float32)
+        self.rows.append((step, episode, int(decision.action), greedy, 0, change))
+        self.episode_greedy += int(decision.action == greedy)
+
+    def end_episode(self, collision: bool) -> dict[str, int]:
+        """The episode's CSV fields; a collision on an exploratory last decision marks that row ``collided``."""
+        collision_explored = bool(collision and self.last_explored)
+        if collision_explored:
+            self.rows[-1] = (*self.rows[-1][:4], 1, self.rows[-1][5])
+        fields = {"explored_greedy": self.episode_greedy, "collision_explored": int(collision_explored)}
+        self.episode_greedy, self.last_explored = 0, False
+        return fields
+
+    def save(self) -> None:
+        n_actions = len(self.rows[0][5]) if self.rows else 0
+        arrays = {
+            name: np.array([r[i] for r in self.rows], dtype=dtype)
+            for i, (name, dtype) in enumerate(
+                [
+                    ("step", np.int64),
+                    ("episode", np.int32),
+                    ("action", np.int16),
+                    ("greedy", np.int16),
+                    ("collided", np.bool_),
+                ]
+            )
+        }
+        arrays["attribution_change"] = (
+            np.stack([r[5] for r in self.rows]) if self.rows else np.zeros((0, n_actions), np.float32)
+        )
+        atomic_write(self.path, lambda f: np.savez(f, **arrays))
+
+
 class RunLog:
     """The run directory's episode log. ``rows`` are the episodes kept from before (a resume) plus new ones."""
 
@@ -70,6 +143,7 @@ class RunLog:
     ) -> None:
         self.out, self.meta = out, meta
         self.csv_path = out / "episodes.csv"
+        self.exploration = ExplorationLog(out / EXPLORATION, kept_episodes)
         self.rows: list[dict[str, Any]] = [r for r in read_rows(self.csv_path) if int(r["episode"]) < kept_episodes]
         atomic_write(out / "run.json", lambda f: f.write(json.dumps(meta, indent=2) + "\n"), text=True)
         atomic_write(self.csv_path, self._write_all, text=True)
@@ -96,8 +170,17 @@ class RunLog:
     def collisions(self) -> int:
         return sum(int(r["collision"]) for r in self.rows)
 
+    def decision(self, step: int, episode: int, decision: Any) -> None:
+        """Note one decision (an ``exploration.Decision``) of ``episode``; ``step`` is the run's decision index."""
+        self.exploration.decision(step, episode, decision)
+
+    def checkpoint(self) -> None:
+        """Write what is kept only at checkpoints (the exploration rows), beside the agent's own files."""
+        self.exploration.save()
+
     def episode(self, row: dict[str, Any], loss: float | None) -> None:
-        """Log one finished episode's row (CSV_COLUMNS keys)."""
+        """Log one finished episode's row (CSV_COLUMNS keys but the exploration counts, which this adds)."""
+        row.update(self.exploration.end_episode(bool(int(row["collision"]))))
         self.rows.append(row)
         with self.csv_path.open("a", newline="") as f:
             csv.DictWriter(f, CSV_COLUMNS).writerow(row)

@@ -102,6 +102,7 @@ def train(
             terminated = truncated = False
             while not (terminated or truncated):
                 decision = agent.act(obs, explore=True)
+                log.decision(agent.step_count, episode, decision)
                 obs, reward, terminated, truncated, info, stats = env.step(obs, decision.action)
                 metrics.add(reward, info)
                 explored += decision.explored
@@ -114,6 +115,7 @@ def train(
             budget_spent = max_steps is not None and agent.step_count >= max_steps
             if (episode + 1) % checkpoint_every == 0 or episode + 1 == episodes or budget_spent:
                 agent.save(last, extra={"episodes_done": episode + 1, "wall_s": row["wall_s"]})
+                log.checkpoint()
     finally:
         env.close()
         log.close()
