@@ -1,8 +1,9 @@
-"""Greedy test episodes and the paper's test metrics (Tables 8-10).
+"""Greedy test episodes and the paper's test metrics (Tables 8-10), and the greedy rollouts the report needs.
 
-Test episodes use seeds far from the training ones (``TEST_SEED_BASE``), the greedy action (ε = 0) and no
-learning. Per method the paper reports the mean and std over episodes of the cumulative reward, the success
-rate, the average speed and the safety, comfort and merge-speed costs; ``summarise`` computes them.
+Test episodes are reset with ``agrl_ros.seeds.held_out_seed`` (never a training episode's seed), take the greedy
+action (ε = 0) and do not learn. Per method the paper reports the mean and std over episodes of the cumulative
+reward, the success rate, the average speed and the safety, comfort and merge-speed costs; ``summarise`` computes
+them.
 """
 
 from __future__ import annotations
@@ -14,13 +15,9 @@ import numpy as np
 import torch
 from torch import nn
 
-TEST_SEED_BASE = 900_000_000
+from agrl_ros.seeds import held_out_seed
+
 METRIC_KEYS = ("return", "success", "collision", "avg_speed", "safety_cost", "comfort_cost", "merge_cost", "steps")
-
-
-def held_out_seed(seed: int, episode: int) -> int:
-    """Reset seed of test episode ``episode`` of evaluation seed ``seed``: never a training episode's seed."""
-    return TEST_SEED_BASE + seed * 10_007 + episode
 
 
 def greedy_policy(model: nn.Module) -> Callable[[np.ndarray], int]:
@@ -77,6 +74,25 @@ def run_episodes(
     finally:
         env.close()
     return rows
+
+
+def state_after(checkpoint: Any, reset_seed: int, steps: int, env_config: dict[str, Any] | None = None) -> np.ndarray:
+    """The observation after ``steps`` greedy decisions of ``checkpoint``'s policy from the reset with ``reset_seed``
+    (or the last one before its episode ended): the state a Fig. 9-style heatmap explains."""
+    from agrl_ros.training import make_env
+
+    act = greedy_policy(checkpoint.model)
+    env = make_env(checkpoint.scenario, env_config)
+    try:
+        obs, _ = env.reset(seed=reset_seed)
+        for _ in range(steps):
+            next_obs, _, terminated, truncated, _ = env.step(act(obs))
+            if terminated or truncated:
+                break
+            obs = next_obs
+    finally:
+        env.close()
+    return obs
 
 
 def summarise(rows: Sequence[dict[str, Any]]) -> dict[str, dict[str, float]]:

@@ -35,8 +35,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def collect_states(checkpoint, n_states: int, seed: int, env_config: dict) -> np.ndarray:
     """M states visited by the greedy policy, over as many episodes as it takes."""
+    from agrl_ros.evaluation import greedy_policy
     from agrl_ros.training import make_env
 
+    act = greedy_policy(checkpoint.model)
     env = make_env(checkpoint.scenario, env_config)
     states, episode = [], 0
     try:
@@ -46,9 +48,7 @@ def collect_states(checkpoint, n_states: int, seed: int, env_config: dict) -> np
             done = False
             while not done and len(states) < n_states:
                 states.append(obs)
-                with torch.no_grad():
-                    action = int(checkpoint.model(torch.as_tensor(obs).unsqueeze(0)).argmax())
-                obs, _, terminated, truncated, _ = env.step(action)
+                obs, _, terminated, truncated, _ = env.step(act(obs))
                 done = terminated or truncated
     finally:
         env.close()

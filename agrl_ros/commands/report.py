@@ -47,6 +47,7 @@ def main(args: argparse.Namespace) -> int:
     from agrl_ros import report
     from agrl_ros.checkpoint import load_checkpoint
     from agrl_ros.commands._args import UsageError, parse_assignments
+    from agrl_ros.evaluation import state_after
 
     if args.label and args.apart:
         raise UsageError("give --label or --apart, not both")
@@ -73,7 +74,7 @@ def main(args: argparse.Namespace) -> int:
     written = report.plot_learning_curves(runs, out, args.smooth, references=references)
     written += report.plot_learning_curves(runs, out, args.smooth, by="decisions", references=references)
     if heatmap is not None:
-        state = report.state_after(heatmap, args.state_seed, args.state_step, parse_assignments(args.env))
+        state = state_after(heatmap, args.state_seed, args.state_step, parse_assignments(args.env))
         written.append(report.plot_attribution_heatmap(heatmap, state, out / "attribution_heatmap.png"))
     print(training)
     print(test)

@@ -1,0 +1,144 @@
+"""Run directories as the report reads them: finding, loading, checking and grouping them.
+
+A run directory holds ``run.json`` and ``episodes.csv`` (``agrl_ros.training``) and, once evaluated, ``eval.json``.
+Runs are pooled over seeds per (scenario, method, label); ``check_runs`` refuses what would pool unlike runs.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+from collections import defaultdict
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, NamedTuple
+
+import numpy as np
+
+from agrl_ros.hyperparams import METHODS
+
+
+@dataclass
+class Run:
+    path: Path
+    scenario: str
+    method: str
+    seed: int
+    rows: list[dict[str, float]]
+    eval: dict[str, Any] | None = None
+    meta: dict[str, Any] = field(default_factory=dict)
+    label: str = ""  # the source it was found under (``--label``): runs of different labels are never pooled
+
+    @property
+    def budget(self) -> tuple[int | None, int | None]:
+        """(episodes, max_steps) the run was started with (run.json)."""
+        episodes, max_steps = self.meta.get("episodes"), self.meta.get("max_steps")
+        return (None if episodes is None else int(episodes)), (None if max_steps is None else int(max_steps))
+
+    def column(self, key: str) -> np.ndarray:
+        return np.array([r[key] for r in self.rows], dtype=np.float64)
+
+
+def load_run(path: Path) -> Run:
+    meta = json.loads((path / "run.json").read_text())
+    with (path / "episodes.csv").open(newline="") as f:
+        rows = [{k: float(v) if v not in ("", None) else float("nan") for k, v in r.items()} for r in csv.DictReader(f)]
+    ev = json.loads((path / "eval.json").read_text()) if (path / "eval.json").exists() else None
+    return Run(path, meta["scenario"], meta["method"], int(meta["seed"]), rows, ev, meta)
+
+
+class ReportError(ValueError):
+    """Runs that cannot be reported together; the message names them and what to do."""
+
+
+def find_runs(dirs: Sequence[str | Path], labels: Sequence[str] | None = None) -> list[Run]:
+    """Every run directory (one holding run.json and episodes.csv) at or below ``dirs``.
+
+    ``labels`` (one per dir) keeps the runs found under each dir apart from the others': they are grouped,
+    tabled and plotted under their label. A run found under two dirs belongs to the first.
+    """
+    if labels is not None and len(labels) != len(dirs):
+        raise ReportError(f"{len(labels)} labels for {len(dirs)} directories: give one label per directory")
+    found: dict[Path, Run] = {}
+    for i, d in enumerate(map(Path, dirs)):
+        for run_json in [d / "run.json", *sorted(d.rglob("run.json"))]:
+            if run_json.exists() and (run_json.parent / "episodes.csv").exists():
+                run = load_run(run_json.parent)
+                run.label = labels[i] if labels is not None else ""
+                if run.rows:  # a run that has not finished an episode yet has nothing to report
+                    found.setdefault(run_json.parent.resolve(), run)
+    return list(found.values())
+
+
+def _budget_text(budget: tuple[int | None, int | None]) -> str:
+    episodes, max_steps = budget
+    return f"{episodes} episodes" + (f" / {max_steps} decisions" if max_steps is not None else "")
+
+
+def check_runs(runs: Sequence[Run]) -> None:
+    """Refuse what would pool unlike runs: one (method, seed) twice, or unequal budgets within a scenario.
+
+    Both are checked per label, so runs kept apart with ``--label`` may repeat seeds and differ in budget.
+    """
+    seen: dict[tuple[str, str, str, int], Run] = {}
+    for run in runs:
+        key = (run.label, run.scenario, run.method, run.seed)
+        if key in seen:
+            raise ReportError(
+                f"{seen[key].path} and {run.path} are both {run.method} seed {run.seed} on {run.scenario}: "
+                "report them apart (--label, one per directory) or leave one out"
+            )
+        seen[key] = run
+    first: dict[tuple[str, str], Run] = {}
+    for run in runs:
+        other = first.setdefault((run.label, run.scenario), run)
+        if other.budget != run.budget:
+            raise ReportError(
+                f"{run.scenario}: {other.path} ran {_budget_text(other.budget)}, {run.path} "
+                f"{_budget_text(run.budget)}: compare equal budgets, or report them apart (--label)"
+            )
+
+
+def load_references(dirs: Sequence[str | Path]) -> dict[str, dict[str, dict[str, Any]]]:
+    """Reference-policy eval files (``agrl headroom --out``, ``agrl eval --policy --out``): scenario → policy → eval."""
+    found: dict[str, dict[str, dict[str, Any]]] = defaultdict(dict)
+    for d in map(Path, dirs):
+        for path in sorted(d.glob("*.json")) if d.is_dir() else [d]:
+            data = json.loads(path.read_text())
+            if isinstance(data, dict) and "policy" in data and "metrics" in data:
+                found[data["scenario"]][data["policy"]] = data
+    return dict(found)
+
+
+class GroupKey(NamedTuple):
+    scenario: str
+    method: str
+    label: str = ""
+
+    @property
+    def title(self) -> str:
+        """The method's name in tables and legends, with its label when it has one."""
+        return f"{label(self.method)} ({self.label})" if self.label else label(self.method)
+
+
+def group(runs: Sequence[Run]) -> dict[GroupKey, list[Run]]:
+    """Runs of one scenario, method and label: the seeds that a table row or a curve averages over."""
+    groups: dict[GroupKey, list[Run]] = defaultdict(list)
+    order = list(METHODS)
+    labels = list(dict.fromkeys(r.label for r in runs))
+    for run in sorted(
+        runs,
+        key=lambda r: (
+            r.scenario,
+            order.index(r.method) if r.method in order else 99,
+            labels.index(r.label),
+            r.seed,
+        ),
+    ):
+        groups[GroupKey(run.scenario, run.method, run.label)].append(run)
+    return groups
+
+
+def label(method: str) -> str:
+    return METHODS[method].label if method in METHODS else method
