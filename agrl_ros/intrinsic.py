@@ -5,14 +5,16 @@ trains its own networks on the same replay batch. Hyper-parameters follow the re
 adapted to a 36-value vector observation instead of Atari frames:
 
 - RND (Burda et al. 2019, openai/random-network-distillation): fixed random target and trained predictor
-  with a 512-d output, predictor Adam lr 1e-4, each batch element used for the predictor loss with
-  probability 0.25 (``update_proportion``), the bonus ‖f̂(s') − f(s')‖² divided by the running std of the
-  discounted intrinsic return (γ_int = 0.99), and intrinsic/extrinsic coefficients 1/2 → β = 0.5. The
-  reference also whitens observations; ours are already normalised to [-1, 1] by the scenario.
-- ICM (Pathak et al. 2017, pathak22/noreward-rl): encoder to a 288-d feature (the reference's conv output
-  size), inverse model [φ(s), φ(s')] → a and forward model [φ(s), a] → φ(s'), loss 0.8·L_inv + 0.2·L_fwd
-  (``FORWARD_LOSS_WT`` 0.2), bonus η·½‖φ̂(s') − φ(s')‖² with η = 0.01 (``PREDICTION_BETA``), module lr
-  5e-3, i.e. 10× the default policy lr (``PREDICTION_LR_SCALE``); a constant that does not follow ``--set lr``.
+  [36, 256, 256, 128] (a 128-d output: the size Table 5's 184,452 parameters imply; the reference's is
+  512), predictor Adam lr 1e-4, each batch element used for the predictor loss with probability 0.25
+  (``update_proportion``), the bonus ‖f̂(s') − f(s')‖² divided by the running std of the discounted
+  intrinsic return (γ_int = 0.99), and intrinsic/extrinsic coefficients 1/2 → β = 0.5. The reference also
+  whitens observations; ours are already normalised to [-1, 1] by the scenario.
+- ICM (Pathak et al. 2017, pathak22/noreward-rl): encoder to a 128-d feature (the size Table 5's 251,911
+  parameters imply with 256 hidden units; the reference's conv output is 288-d), inverse model
+  [φ(s), φ(s')] → a and forward model [φ(s), a] → φ(s'), loss 0.8·L_inv + 0.2·L_fwd (``FORWARD_LOSS_WT``
+  0.2), bonus η·½‖φ̂(s') − φ(s')‖² with η = 0.01 (``PREDICTION_BETA``), module lr 5e-3, i.e. 10× the
+  default policy lr (``PREDICTION_LR_SCALE``); a constant that does not follow ``--set lr``.
 - SimHash (Tang et al. 2017, #Exploration): φ(s) = sign(A s) with A ~ N(0, 1) of k = 32 bits, counts n(φ),
   bonus β/√n(φ(s')) with β = 0.01 (the paper's settings for its low-dimensional control tasks).
 """
@@ -83,7 +85,7 @@ class RND(IntrinsicModule):
     def __init__(
         self,
         n_features: int,
-        embedding: int = 512,
+        embedding: int = 128,
         hidden: int = 256,
         beta: float = 0.5,
         update_proportion: float = 0.25,
@@ -134,7 +136,7 @@ class ICM(IntrinsicModule):
         self,
         n_features: int,
         n_actions: int,
-        feature_dim: int = 288,
+        feature_dim: int = 128,
         hidden: int = 256,
         forward_weight: float = 0.2,
         eta: float = 0.01,

@@ -85,6 +85,10 @@ def test_methods_are_wired_as_the_paper_describes():
         for m in METHODS
     }
     assert count_parameters(agents["dueling"].model) == 76_292
+    for method, table5 in (("rnd", 184_452), ("icm", 251_911), ("simhash", 76_292)):  # Table 5's counts
+        agent = agents[method]
+        intrinsic = [p for p in agent.intrinsic.parameters() if p.requires_grad] if agent.intrinsic else []
+        assert count_parameters(agent.model) + sum(p.numel() for p in intrinsic) == table5, method
     assert not agents["dqn"].model.dueling and not agents["ddqn"].model.dueling and agents["ddqn"].spec.double
     assert count_parameters(agents["kan-idrl"].model) == 2_400 and agents["kan-idrl"].policy.metric == "random"
     assert count_parameters(agents["agrl"].model) == 2_436 and agents["agrl"].policy.metric == "euclidean"
