@@ -19,6 +19,7 @@ import numpy as np
 from agrl_ros.commands._args import UsageError, at_least
 
 CUBE, TEXT_VIEW_FACING = 1, 9  # visualization_msgs/Marker types
+SHORT = {"presence": "p"}  # a feature label that must fit one relevance cell
 
 
 @dataclass
@@ -106,20 +107,6 @@ def pick(frames: list[Frame], count: int, around: str) -> list[Frame]:
     return frames[start : start + count]
 
 
-def _scale_bar(fig: Any, ax: Any) -> None:
-    """The fixed colour scale, labelled in relevance (the signed log of agrl_ros.viewers)."""
-    from matplotlib.colors import ListedColormap
-
-    from agrl_ros.viewers import RELEVANCE_BOUND, colours, scale
-
-    cmap = ListedColormap(colours(np.linspace(-1.0, 1.0, 256)) / 255.0)
-    ax.imshow(np.linspace(-1.0, 1.0, 256)[None, :], cmap=cmap, aspect="auto", extent=(-1, 1, 0, 1))
-    ticks = [-RELEVANCE_BOUND, -1.0, -0.1, -0.01, 0.0, 0.01, 0.1, 1.0, RELEVANCE_BOUND]
-    ax.set_xticks([float(scale(t)) for t in ticks], [f"{t:g}" for t in ticks])
-    ax.set_yticks([])
-    ax.set_xlabel("relevance (fixed signed-log scale: red raises Q, blue lowers it)")
-
-
 def draw(frames: list[Frame], out: str | Path) -> None:
     import matplotlib
 
@@ -127,7 +114,9 @@ def draw(frames: list[Frame], out: str | Path) -> None:
     import matplotlib.pyplot as plt
     from matplotlib.patches import Rectangle
 
+    from agrl_ros.report.plots import relevance_colour_bar
     from agrl_ros.viewers import GAP_PX, MARK_PX, N_FEATURES, SLOTS, column_starts
+    from msg_spec.topics import FEATURES_PER_VEHICLE
     from sim_bridge.roads import WIDTH as LANE_WIDTH
 
     fig = plt.figure(figsize=(13, 2.3 * len(frames) + 0.9), layout="constrained")
@@ -180,11 +169,17 @@ def draw(frames: list[Frame], out: str | Path) -> None:
             fontsize=8,
         )
         n_slots = max(1, round((frame.pixels.shape[1] - MARK_PX + GAP_PX) / (N_FEATURES * cell + GAP_PX)))
-        starts = column_starts(N_FEATURES * n_slots, cell)[::N_FEATURES]
-        image_ax.set_xticks(starts + N_FEATURES * cell / 2, SLOTS[:n_slots], fontsize=7, rotation=20)
+        starts = column_starts(N_FEATURES * n_slots, cell)
+        # every cell's feature below, each vehicle slot's name above its six cells
+        short = [SHORT.get(f, f) for f in FEATURES_PER_VEHICLE]
+        image_ax.set_xticks(starts + cell / 2, short * n_slots, fontsize=6)
+        slot_axis = image_ax.secondary_xaxis("top")
+        slot_axis.set_xticks(starts[::N_FEATURES] + N_FEATURES * cell / 2, SLOTS[:n_slots], fontsize=7)
+        slot_axis.tick_params(length=0)
         if row == len(frames) - 1:
             scene_ax.set_xlabel("x [m] (forward, ego frame)")
-    _scale_bar(fig, fig.add_subplot(grid[len(frames), 1]))
+            image_ax.set_xlabel("each slot's features (p = presence; docs/CONVENTIONS.md)", fontsize=8)
+    relevance_colour_bar(fig, fig.add_subplot(grid[len(frames), 1]), label="relevance")
     Path(out).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(out, dpi=110)
     plt.close(fig)
