@@ -141,8 +141,9 @@ COMFORT_ACC_MAX = float(IDMVehicle.COMFORT_ACC_MAX)
 COMFORT_ACC_MIN = float(IDMVehicle.COMFORT_ACC_MIN)
 DISTANCE_WANTED = float(IDMVehicle.DISTANCE_WANTED)
 TIME_WANTED = float(IDMVehicle.TIME_WANTED)
-DELTA = float(IDMVehicle.DELTA)
 MIN_ACC_GAIN = float(IDMVehicle.LANE_CHANGE_MIN_ACC_GAIN)
+if IDMVehicle.DELTA != 4:  # _power4
+    raise ImportError(f"the jit engine assumes IDM's exponent 4, not {IDMVehicle.DELTA}")
 LANE_CHANGE_DELAY = float(IDMVehicle.LANE_CHANGE_DELAY)
 TAU_PURSUIT = float(IDMVehicle.TAU_PURSUIT)
 KP_A = float(IDMVehicle.KP_A)
@@ -176,8 +177,45 @@ def _not_zero(x):
 
 @njit(cache=True, inline="always")
 def _wrap(x):
-    """utils.wrap_to_pi (numba's float % is Python's)"""
-    return ((x + PI) % TWO_PI) - PI
+    """utils.wrap_to_pi (numba's float % is Python's; a value already in [0, 2 pi) is its own remainder)"""
+    a = x + PI
+    if not (0.0 <= a < TWO_PI):
+        a = a % TWO_PI
+    return a - PI
+
+
+# libm's sin, tan, asin, atan of +-0 are that zero and cos(+-0) is 1, exactly: skipping the call there changes no
+# bit, and most vehicles drive straight along a lane centre (lateral offset, heading and steering all zero).
+@njit(cache=True, inline="always")
+def _sin(x):
+    return x if x == 0.0 else math.sin(x)
+
+
+@njit(cache=True, inline="always")
+def _cos(x):
+    return 1.0 if x == 0.0 else math.cos(x)
+
+
+@njit(cache=True, inline="always")
+def _tan(x):
+    return x if x == 0.0 else math.tan(x)
+
+
+@njit(cache=True, inline="always")
+def _asin(x):
+    return x if x == 0.0 else math.asin(x)
+
+
+@njit(cache=True, inline="always")
+def _atan(x):
+    return x if x == 0.0 else math.atan(x)
+
+
+@njit(cache=True, inline="always")
+def _power4(x):
+    """x ** IDMVehicle.DELTA (4): two squarings, within an ulp or two of pow"""
+    x2 = x * x
+    return x2 * x2
 
 
 @njit(cache=True, inline="always")
@@ -185,7 +223,7 @@ def _clip(x, lo, hi):
     return min(max(x, lo), hi)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def local(lf, li, lane, px, py):
     """StraightLane / SineLane.local_coordinates"""
     dx = px - lf[lane, L_SX]
@@ -193,39 +231,39 @@ def local(lf, li, lane, px, py):
     s = dx * lf[lane, L_DX] + dy * lf[lane, L_DY]
     r = dx * lf[lane, L_LX] + dy * lf[lane, L_LY]
     if li[lane, L_SINE]:
-        r = r - lf[lane, L_AMP] * math.sin(lf[lane, L_PULSE] * s + lf[lane, L_PHASE])
+        r = r - lf[lane, L_AMP] * _sin(lf[lane, L_PULSE] * s + lf[lane, L_PHASE])
     return s, r
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def heading_at(lf, li, lane, s):
     """StraightLane / SineLane.heading_at"""
     if li[lane, L_SINE]:
-        return lf[lane, L_HEADING] + math.atan(
-            lf[lane, L_AMP] * lf[lane, L_PULSE] * math.cos(lf[lane, L_PULSE] * s + lf[lane, L_PHASE])
+        return lf[lane, L_HEADING] + _atan(
+            lf[lane, L_AMP] * lf[lane, L_PULSE] * _cos(lf[lane, L_PULSE] * s + lf[lane, L_PHASE])
         )
     return lf[lane, L_HEADING]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lane_position(lf, li, lane, s, lateral):
     """StraightLane / SineLane.position"""
     if li[lane, L_SINE]:
-        lateral = lateral + lf[lane, L_AMP] * math.sin(lf[lane, L_PULSE] * s + lf[lane, L_PHASE])
+        lateral = lateral + lf[lane, L_AMP] * _sin(lf[lane, L_PULSE] * s + lf[lane, L_PHASE])
     return (
         lf[lane, L_SX] + s * lf[lane, L_DX] + lateral * lf[lane, L_LX],
         lf[lane, L_SY] + s * lf[lane, L_DY] + lateral * lf[lane, L_LY],
     )
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def lane_distance(lf, li, lane, px, py):
     """AbstractLane.distance"""
     s, r = local(lf, li, lane, px, py)
     return abs(r) + max(s - lf[lane, L_LENGTH], 0.0) + max(0.0 - s, 0.0)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def reachable(lf, li, lane, px, py):
     """AbstractLane.is_reachable_from"""
     if li[lane, L_FORBIDDEN]:
@@ -234,7 +272,7 @@ def reachable(lf, li, lane, px, py):
     return abs(r) <= 2 * lf[lane, L_WIDTH] and 0 <= s < lf[lane, L_LENGTH] + VEHICLE_LENGTH
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def closest_lane(lf, li, px, py, heading):
     """RoadNetwork.get_closest_lane_index (distance_with_heading; the first of equal distances)"""
     best, best_d = 0, np.inf
@@ -287,10 +325,10 @@ def freeze(lf, li, f, n_ent, fz):
             fz[lane, e], fz[n + lane, e] = s, r
             on = abs(r) <= lf[lane, L_WIDTH] / 2 + 1 and -VEHICLE_LENGTH <= s < lf[lane, L_LENGTH] + VEHICLE_LENGTH
             fz[2 * n + lane, e] = 1.0 if on else 0.0
-        fz[3 * n, e], fz[3 * n + 1, e] = math.cos(f[HEADING, e]), math.sin(f[HEADING, e])
+        fz[3 * n, e], fz[3 * n + 1, e] = _cos(f[HEADING, e]), _sin(f[HEADING, e])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def neighbours(tables, fz, n_ent, q, lane):
     """Road.neighbour_vehicles(q, lane): (front, rear) entity indices, -1 for none."""
     nb_lane, nb_off, nb_n = tables[2], tables[3], tables[4]
@@ -314,7 +352,7 @@ def neighbours(tables, fz, n_ent, q, lane):
     return front, rear
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def desired_gap(f, fz, ego, front):
     """IDMVehicle.desired_gap (projected)"""
     n3 = fz.shape[0] - 2
@@ -325,7 +363,7 @@ def desired_gap(f, fz, ego, front):
     return DISTANCE_WANTED + v * TIME_WANTED + v * dv / SQRT_AB
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def idm(tables, f, iv, fz, ego, front):
     """IDMVehicle.acceleration(ego_vehicle=ego, front_vehicle=front); -1 is None; an obstacle as ego gives 0."""
     if ego < 0 or iv[KIND, ego] == OBSTACLE:
@@ -336,7 +374,7 @@ def idm(tables, f, iv, fz, ego, front):
     limit = lf[lane, L_SPEED_LIMIT]
     if not math.isnan(limit):
         target = _clip(target, 0.0, limit)
-    acc = COMFORT_ACC_MAX * (1 - (max(f[SPEED, ego], 0.0) / abs(_not_zero(target))) ** DELTA)
+    acc = COMFORT_ACC_MAX * (1 - _power4(max(f[SPEED, ego], 0.0) / abs(_not_zero(target))))
     if front >= 0:
         d = fz[lane, front] - fz[lane, ego]
         ratio = desired_gap(f, fz, ego, front) / _not_zero(d)
@@ -344,7 +382,7 @@ def idm(tables, f, iv, fz, ego, front):
     return acc
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def steering(tables, f, fz, i, target_lane):
     """ControlledVehicle.steering_control, clipped as the vehicles' act() clips it."""
     lf, li = tables[0], tables[1]
@@ -352,15 +390,15 @@ def steering(tables, f, fz, i, target_lane):
     v = f[SPEED, i]
     future_heading = heading_at(lf, li, target_lane, s + v * TAU_PURSUIT)
     lateral_speed_command = -KP_LATERAL * r
-    heading_command = math.asin(_clip(lateral_speed_command / _not_zero(v), -1.0, 1.0))
+    heading_command = _asin(_clip(lateral_speed_command / _not_zero(v), -1.0, 1.0))
     heading_ref = future_heading + _clip(heading_command, -QUARTER_PI, QUARTER_PI)
     heading_rate = KP_HEADING * _wrap(heading_ref - f[HEADING, i])
-    slip = math.asin(_clip(f[LENGTH, i] / 2 / _not_zero(v) * heading_rate, -1.0, 1.0))
-    angle = math.atan(2 * math.tan(slip))
+    slip = _asin(_clip(f[LENGTH, i] / 2 / _not_zero(v) * heading_rate, -1.0, 1.0))
+    angle = _atan(2 * _tan(slip))
     return _clip(angle, -MAX_STEERING, MAX_STEERING)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def follow_road(tables, f, iv, fz, i):
     """ControlledVehicle.follow_road"""
     lf = tables[0]
@@ -463,7 +501,7 @@ def act_ego(tables, f, iv, fz, n_ent, i, ego_idm):
     f[STEER, i] = steer
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def visible_leader(tables, f, iv, fz, n_ent, i):
     """RampVehicle.visible_leader"""
     li = tables[1]
@@ -525,9 +563,9 @@ def move(tables, f, iv, i, dt):
         f[ACC, i] = min(f[ACC, i], 1.0 * (MAX_SPEED - v))
     elif v < MIN_SPEED:
         f[ACC, i] = max(f[ACC, i], 1.0 * (MIN_SPEED - v))
-    beta = math.atan(1 / 2 * math.tan(f[STEER, i]))
+    beta = _atan(1 / 2 * _tan(f[STEER, i]))
     h = f[HEADING, i]
-    vx, vy = v * math.cos(h + beta), v * math.sin(h + beta)
+    vx, vy = v * _cos(h + beta), v * _sin(h + beta)
     f[X, i] += vx * dt
     f[Y, i] += vy * dt
     if iv[HAS_IMPACT, i]:
@@ -535,15 +573,15 @@ def move(tables, f, iv, i, dt):
         f[Y, i] += f[IMPACT_Y, i]
         iv[CRASHED, i] = 1
         iv[HAS_IMPACT, i] = 0
-    f[HEADING, i] = h + v * math.sin(beta) / (f[LENGTH, i] / 2) * dt
+    f[HEADING, i] = h + v * _sin(beta) / (f[LENGTH, i] / 2) * dt
     f[SPEED, i] = v + f[ACC, i] * dt
     iv[LANE, i] = closest_lane(tables[0], tables[1], f[X, i], f[Y, i], f[HEADING, i])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _polygon(f, e, out):
     """RoadObject.polygon: 5 points (the first repeated)"""
-    c, s = math.cos(f[HEADING, e]), math.sin(f[HEADING, e])
+    c, s = _cos(f[HEADING, e]), _sin(f[HEADING, e])
     hl, hw = f[LENGTH, e] / 2, f[WIDTH, e] / 2
     corners = ((-hl, -hw), (-hl, hw), (hl, hw), (hl, -hw))
     for k in range(4):
@@ -553,7 +591,7 @@ def _polygon(f, e, out):
     out[4, 0], out[4, 1] = out[0, 0], out[0, 1]
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _project(poly, nx, ny):
     lo, hi = np.inf, -np.inf
     for k in range(5):
@@ -611,20 +649,13 @@ def polygons_intersecting(a, b, dax, day, dbx, dby):
 
 @njit(cache=True)
 def handle_collision(f, iv, a, b, dt, pa, pb):
-    """RoadObject.handle_collisions(a, b) (every entity here is solid)"""
-    if not (iv[CHECK_COLLISIONS, a] or iv[CHECK_COLLISIONS, b]):
-        return
-    if not (iv[COLLIDABLE, a] and iv[COLLIDABLE, b]):
-        return
-    dx, dy = f[X, b] - f[X, a], f[Y, b] - f[Y, a]
-    if math.sqrt(dx * dx + dy * dy) > (f[DIAGONAL, a] + f[DIAGONAL, b]) / 2 + f[SPEED, a] * dt:
-        return
+    """RoadObject.handle_collisions(a, b) past its early exits (road_substep tests them; every entity is solid)"""
     _polygon(f, a, pa)
     _polygon(f, b, pb)
     ha, hb = f[HEADING, a], f[HEADING, b]
     intersecting, will, tx, ty = polygons_intersecting(
-        pa, pb, f[SPEED, a] * math.cos(ha) * dt, f[SPEED, a] * math.sin(ha) * dt,
-        f[SPEED, b] * math.cos(hb) * dt, f[SPEED, b] * math.sin(hb) * dt,
+        pa, pb, f[SPEED, a] * _cos(ha) * dt, f[SPEED, a] * _sin(ha) * dt,
+        f[SPEED, b] * _cos(hb) * dt, f[SPEED, b] * _sin(hb) * dt,
     )  # fmt: skip
     if will:
         if iv[KIND, b] == OBSTACLE:
@@ -657,6 +688,14 @@ def road_substep(tables, f, iv, fz, n_veh, n_obj, dt, ego_idm, pa, pb):
         move(tables, f, iv, i, dt)
     for i in range(n_veh):
         for j in range(i + 1, n_ent):  # the later vehicles, then the objects
+            # handle_collisions' early exits, here so that the (rare) full check is the only call
+            if not (iv[CHECK_COLLISIONS, i] or iv[CHECK_COLLISIONS, j]) or not (
+                iv[COLLIDABLE, i] and iv[COLLIDABLE, j]
+            ):
+                continue
+            dx, dy = f[X, j] - f[X, i], f[Y, j] - f[Y, i]
+            if math.sqrt(dx * dx + dy * dy) > (f[DIAGONAL, i] + f[DIAGONAL, j]) / 2 + f[SPEED, i] * dt:
+                continue
             handle_collision(f, iv, i, j, dt, pa, pb)
 
 
@@ -682,7 +721,7 @@ def command(tables, params, f, iv, ego, action):
     return False
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def _gap(params, rng):
     """Traffic.gap"""
     extra = params[P_SPACING_MEAN] - params[P_SPACING_MIN]
@@ -790,8 +829,8 @@ def observe(tables, params, f, iv, env_i, ego, obs):
         if column >= lanes or params[P_MERGE_START] <= ex <= params[P_MERGE_END]:
             main = main + width
         right = main - ey
-    evx = f[SPEED, ego] * math.cos(f[HEADING, ego])
-    evy = f[SPEED, ego] * math.sin(f[HEADING, ego])
+    evx = f[SPEED, ego] * _cos(f[HEADING, ego])
+    evy = f[SPEED, ego] * _sin(f[HEADING, ego])
     br = params[P_BOUNDARY_RANGE]
     out[0, 0] = 1.0
     out[0, 1] = (ey + width / 2) / br
@@ -828,8 +867,8 @@ def observe(tables, params, f, iv, env_i, ego, obs):
         e = best[row]
         if e < 0:
             continue
-        vx = f[SPEED, e] * math.cos(f[HEADING, e])
-        vy = f[SPEED, e] * math.sin(f[HEADING, e])
+        vx = f[SPEED, e] * _cos(f[HEADING, e])
+        vy = f[SPEED, e] * _sin(f[HEADING, e])
         ax = f[ACC, e] if iv[KIND, e] != OBSTACLE else 0.0
         out[row, 0] = 1.0
         out[row, 1] = (f[X, e] - ex) / scale[0]
