@@ -14,6 +14,7 @@ from agrl_ros.commands.eval import format_metrics
 from agrl_ros.commands.fleet import advance
 
 
+@pytest.mark.processes
 def test_the_name_list_imports_no_command() -> None:
     code = (
         "import sys; from agrl_ros.cli import main; main(['--help']);"

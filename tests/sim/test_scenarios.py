@@ -62,6 +62,7 @@ def test_the_time_limit_ends_an_episode_on_the_step_the_env_ends_it(frequency: i
     env.close()
 
 
+@pytest.mark.processes
 def test_gym_make_without_importing_sim_bridge() -> None:
     """Gymnasium >= 1.0 has no plugin entry points: its "module:id" form imports the registering module."""
     import subprocess
