@@ -31,7 +31,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("--episodes", type=at_least(1), default=3, help="episodes the bridge runs")
     parser.add_argument("--json", action="store_true", help="print a JSON summary as the last line")
-    parser.add_argument("--scenario", default="lane-change", choices=SCENARIOS)
+    parser.add_argument("--scenario", default="lane-change", choices=SCENARIOS, help="paper §4 scenario")
     parser.add_argument("--checkpoint", default="", help="policy checkpoint (default: the scenario's shipped policy)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bridge's episodes and of exploration")
     parser.add_argument("--explore", action="store_true", help="attribution-guided exploration instead of greedy")

@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     from agrl_ros.hyperparams import METHODS
 
     parser.add_argument("--actors", type=at_least(1), default=2, help="actor pairs (bridge + decision node)")
-    parser.add_argument("--scenario", default="lane-change", choices=SCENARIOS)
+    parser.add_argument("--scenario", default="lane-change", choices=SCENARIOS, help="paper §4 scenario")
     parser.add_argument(
         "--method", default="agrl", choices=list(METHODS), metavar="METHOD", help="the trainer's method (listed below)"
     )
@@ -257,7 +257,10 @@ def problems(result: dict[str, Any]) -> list[str]:
 
 
 def main(args: argparse.Namespace) -> int:
-    from agrl_ros.commands._args import env_overrides, train_overrides
+    from agrl_ros.commands._args import UsageError, env_overrides, train_overrides
+
+    if args.prior and not Path(args.prior).is_file():
+        raise UsageError(f"--prior {args.prior}: no such file")
 
     result = run_fleet(
         args.actors,

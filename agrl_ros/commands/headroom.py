@@ -22,7 +22,7 @@ POLICIES = ("keep", "random", "expert")
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     from agrl_ros.commands._args import at_least
 
-    parser.add_argument("--scenario", nargs="*", choices=SCENARIOS, default=list(SCENARIOS))
+    parser.add_argument("--scenario", nargs="*", choices=SCENARIOS, default=list(SCENARIOS), help="scenarios to check")
     parser.add_argument("--episodes", type=at_least(1), default=50, help="held-out episodes per policy and scenario")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed: picks the held-out episodes")
     parser.add_argument("--workers", type=at_least(1), default=2, help="processes (one scenario x policy each)")

@@ -16,7 +16,9 @@ from agrl_ros.commands._args import UsageError, add_env_argument, at_least, env_
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenario", choices=("lane-change", "yielding", "merging"), default="lane-change")
+    parser.add_argument(
+        "--scenario", choices=("lane-change", "yielding", "merging"), default="lane-change", help="paper §4 scenario"
+    )
     parser.add_argument("--episodes", type=at_least(1), default=1, help="episodes to run")
     parser.add_argument(
         "--policy",

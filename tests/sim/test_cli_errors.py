@@ -72,6 +72,7 @@ def test_user_mistakes_are_one_line_and_exit_2(tmp_path: Path) -> None:
         "README.md: not a readable checkpoint": ["eval", "--checkpoint", str(ROOT / "README.md")],
         "argument --method: invalid choice: 'dqnn'": ["fleet", "--method", "dqnn", "--steps", "10"],
         "--env durationn: not lane-change config keys": ["fleet", "--env", "durationn=5"],
+        "fleet: --prior /nonexistent.pt: no such file": ["fleet", "--prior", "/nonexistent.pt"],
         "demo: --env durationn: not lane-change config keys": ["demo", "--episodes", "1", "--env", "durationn=5"],
         "--workers: 0 is below the minimum 1": ["sweep", "grid.toml", "--workers", "0"],
         "headroom: argument --episodes: 0 is below": ["headroom", "--episodes", "0"],

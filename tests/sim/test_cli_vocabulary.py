@@ -69,3 +69,15 @@ def test_default_train_runs_from_the_shipped_prior_and_warns_of_no_updates(tmp_p
     assert f"starts from the shipped prior {shipped_prior_path('lane-change')}" in result.stderr
     assert "ended with 0 updates (5 decisions; updates start once the buffer holds 256)" in result.stderr
     assert json.loads((tmp_path / "r" / "run.json").read_text())["prior"] == str(shipped_prior_path("lane-change"))
+
+
+@pytest.mark.parametrize("name", cli._names("agrl_ros.commands"))
+def test_every_option_with_a_default_shows_it(name: str) -> None:
+    parser = cli.parser_for(cli._load("agrl_ros.commands", name), "", name)
+    text = " ".join(parser.format_help().split())
+    for action in parser._actions:
+        if action.option_strings and action.default not in (None, False, [], "", "==SUPPRESS==") and action.help:
+            shown = " ".join(map(str, action.default)) if isinstance(action.default, list) else str(action.default)
+            assert f"(default: {shown})" in text, (name, action.option_strings)
+        if action.option_strings and action.dest != "help":
+            assert action.help, (name, action.option_strings)  # without help argparse prints no default either
