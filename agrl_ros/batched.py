@@ -67,13 +67,56 @@ class EnvGroup:
             env.close()
 
 
+class JitEnvGroup:
+    """``EnvGroup``'s commands on the compiled engine: every env of the group stepped in one call
+    (``sim_bridge.jit_env.JitEngine``); a reset still builds its scene with the scenario's own code."""
+
+    def __init__(self, scenario: str, config: dict[str, Any], n: int) -> None:
+        from sim_bridge.jit_env import JitVectorEnv
+
+        self.vector = JitVectorEnv(scenario, n, **config)
+        self.unwrapped = self.vector.envs[0]
+
+    def step(self, commands: list[tuple[int, int | None, int | None]]) -> list[tuple]:
+        from sim_bridge.jit_state import I_TERMINATED, I_TIME, I_TRUNCATED
+
+        envs, engine = self.vector.envs, self.vector.engine
+        out: dict[int, tuple] = {}
+        actions, active = np.zeros(len(envs), dtype=np.int64), np.zeros(len(envs), dtype=np.bool_)
+        for i, action, reset_seed in commands:
+            if action is None:
+                out[i] = (envs[i].reset(seed=reset_seed)[0],)
+            else:
+                actions[i], active[i] = action, True
+        if active.any():
+            engine.step(actions, active)
+        for i, action, reset_seed in commands:
+            if action is None:
+                continue
+            row = engine.batch.info[i]
+            envs[i].time = float(row[I_TIME])  # what AgrlEnv.step keeps of a compiled step
+            terminated, truncated = bool(row[I_TERMINATED]), bool(row[I_TRUNCATED])
+            result = (engine.batch.obs[i].copy(), float(engine.batch.reward[i]), terminated, truncated, engine.info(i))
+            first = envs[i].reset(seed=reset_seed)[0] if (terminated or truncated) and reset_seed is not None else None
+            out[i] = (*result, first)
+        return [out[c[0]] for c in commands]
+
+    def close(self) -> None:
+        self.vector.close()
+
+
 class SeedEnvs:
     """The S seeds' envs: the first half in this process, the rest (with two cores) in one child process that
-    steps its share while this process steps its own (``sim_bridge.env_process.EnvProcess``)."""
+    steps its share while this process steps its own (``sim_bridge.env_process.EnvProcess``); on the jit engine
+    all of them in this process, stepped by one compiled call."""
 
     def __init__(self, scenario: str, config: dict[str, Any], n: int, child: bool) -> None:
         from sim_bridge.env_process import EnvProcess
 
+        if config.get("road_engine") == "jit":  # one compiled call steps them all: no child needed
+            self.local, self.remote, self.split = JitEnvGroup(scenario, config, n), None, n
+            self.unwrapped = self.local.unwrapped
+            return
         split = (n + 1) // 2 if child and n > 1 else n
         self.local = EnvGroup(scenario, config, list(range(split)))
         self.remote = EnvProcess(partial(EnvGroup, scenario, config, list(range(split, n)))) if split < n else None

@@ -12,8 +12,8 @@ gradient step). Stable-Baselines3 is an optional benchmark dependency (``require
 the SB3 rows are skipped with a line that says so.
 
 ``--seeds S`` measures the seed-batched learner instead (``agrl train --seeds``): S seeds of AGRL and of Dueling
-DQN in one process against one-seed ``agrl train`` of the same method and SB3 DQN, in the same run, each for
-``--decisions`` decisions per seed. The figure is seed-decisions per CPU-second (user + system time of the
+DQN in one process on ``--batch-engine`` (default jit) against one-seed ``agrl train`` of the same method and SB3
+DQN on today's default engine (fast), in the same run, each for ``--decisions`` decisions per seed. The figure is seed-decisions per CPU-second (user + system time of the
 process and its env children): "per core", whatever number of cores a loop keeps busy. It prints the batch's
 per-decision split (act, env, update) and each update's arithmetic limit: its flop count at the rate this
 machine multiplies 256×256 float32 matrices on one thread.
@@ -45,6 +45,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--json", action="store_true", help="end with one JSON line")
     parser.add_argument(
         "--seeds", type=int, default=0, help="measure the seed-batched learner with this many seeds (0: the loops)"
+    )
+    parser.add_argument(
+        "--batch-engine", choices=("fast", "jit"), default="jit", help="the batched runs' road_engine (default jit)"
     )
 
 
@@ -216,7 +219,7 @@ def run_single(method: str, scenario: str, decisions: int, seed: int) -> dict[st
     return {"per_cpu_s": summary["steps"] / cpu, "per_s": summary["steps"] / wall, "updates": summary["updates"]}
 
 
-def run_batched(method: str, scenario: str, decisions: int, seeds: int) -> dict[str, Any]:
+def run_batched(method: str, scenario: str, decisions: int, seeds: int, engine: str) -> dict[str, Any]:
     from agrl_ros.batched import resolve_update, train_seeds
 
     profile: dict[str, float] = {}
@@ -253,12 +256,18 @@ def main_seeds(args: argparse.Namespace) -> int:
     torch.set_num_threads(1)
     with_sb3 = sb3_available()
     _warm(with_sb3)
-    result: dict[str, Any] = {"scenario": args.scenario, "decisions_per_seed": args.decisions, "seeds": args.seeds}
+    result: dict[str, Any] = {
+        "scenario": args.scenario,
+        "decisions_per_seed": args.decisions,
+        "seeds": args.seeds,
+        "batch_engine": args.batch_engine,
+        "single_engine": _env_config()["road_engine"],
+    }
     rate = matmul_flops_per_s()
     result["matmul_gflops"] = round(rate / 1e9, 2)
     for method in BATCHED_METHODS:
         single = run_single(method, args.scenario, args.decisions, args.seed)
-        batched = run_batched(method, args.scenario, args.decisions, args.seeds)
+        batched = run_batched(method, args.scenario, args.decisions, args.seeds, args.batch_engine)
         ratio = batched["per_cpu_s"] / single["per_cpu_s"]
         result[method] = {
             "single": single,

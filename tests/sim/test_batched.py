@@ -82,3 +82,14 @@ def test_a_resumed_batch_continues_each_seed(tmp_path):
     train_seeds("lane-change", "dueling", SEEDS, outs, episodes=4, resume=True, **common)
     for out, result in zip(outs, whole, strict=True):
         _same(_result(out), result)
+
+
+def test_batched_seeds_on_the_jit_engine_equal_single_runs(tmp_path):
+    """The batch's one compiled call for all envs gives each seed its single run (an engine of its own)."""
+    jit = {"road_engine": "jit"}
+    outs = [tmp_path / "batch" / f"s{s}" for s in SEEDS[:2]]
+    common = dict(episodes=3, env_config=jit, max_steps=90, progress=False, tensorboard=False, **SMALL)
+    train_seeds("lane-change", "dueling", SEEDS[:2], outs, update="torch", **common)
+    for seed, out in zip(SEEDS[:2], outs, strict=True):
+        train("lane-change", "dueling", seed, tmp_path / f"single{seed}", **common)
+        _same(_result(out), _result(tmp_path / f"single{seed}"))
