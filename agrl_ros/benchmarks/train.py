@@ -13,10 +13,11 @@ the SB3 rows are skipped with a line that says so.
 
 ``--seeds S`` measures the seed-batched learner instead (``agrl train --seeds``): S seeds of AGRL and of Dueling
 DQN in one process on ``--batch-engine`` (default jit) against one-seed ``agrl train`` of the same method and SB3
-DQN on today's default engine (fast), in the same run, each for ``--decisions`` decisions per seed. The figure is seed-decisions per CPU-second (user + system time of the
-process and its env children): "per core", whatever number of cores a loop keeps busy. It prints the batch's
-per-decision split (act, env, update) and each update's arithmetic limit: its flop count at the rate this
-machine multiplies 256×256 float32 matrices on one thread.
+DQN on today's default engine (fast), in the same run, each for ``--decisions`` decisions per seed. The figure
+is seed-decisions per CPU-second (user + system time of the process and its env children): "per core",
+whatever number of cores a loop keeps busy. It prints the batch's per-decision split (act, env, update) and
+each update's arithmetic limit: its flop count at the rate this machine multiplies 256×256 float32 matrices on
+one thread.
 """
 
 from __future__ import annotations
