@@ -9,6 +9,7 @@ keys are those of ``AgrlEnv.step``; sim_bridge.metrics.EpisodeMetrics reads them
 
 from __future__ import annotations
 
+import time
 from typing import Any
 
 import gymnasium as gym
@@ -21,6 +22,7 @@ from sim_bridge.jit_state import (
     I_COLLISION,
     I_FAILURE,
     I_LANE_CHANGE,
+    I_SPEED,
     I_SUCCESS,
     I_TERMINATED,
     I_TIME,
@@ -157,6 +159,7 @@ class JitVectorEnv(gym.vector.VectorEnv):
         self._seed = seed
         self._needs_reset = np.zeros(num_envs, dtype=np.bool_)
         self._obs = np.zeros((num_envs, *self.single_observation_space.shape), dtype=np.float32)
+        self.autoreset_seconds = 0.0  # spent in step() on autoresets (the scene is built in Python)
 
     def reset(self, *, seed: int | list | None = None, options: dict[str, Any] | None = None) -> tuple[Any, dict]:
         if seed is None and self._seed is not None:
@@ -185,12 +188,14 @@ class JitVectorEnv(gym.vector.VectorEnv):
         b = self.engine.batch
         self.engine.step(actions, active)
         obs, rewards, info = b.obs.copy(), b.reward.copy(), b.info.copy()
+        start = time.perf_counter()
         for k in np.flatnonzero(resetting):
             obs[k], reset_info = self.envs[k].reset()
             rewards[k] = 0.0
             info[k] = 0.0
             info[k, I_TIME] = reset_info["time"]
-            info[k, 0] = reset_info["speed"]
+            info[k, I_SPEED] = reset_info["speed"]
+        self.autoreset_seconds += time.perf_counter() - start
         terminated = (info[:, I_TERMINATED] != 0) & active
         truncated = (info[:, I_TRUNCATED] != 0) & active
         self._needs_reset = terminated | truncated

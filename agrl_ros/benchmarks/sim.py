@@ -7,6 +7,11 @@ All with random actions, in one run, as medians over repeats (resets are not tim
 - lane change with ``road_engine`` "fast" (FastRoad + sim_bridge.fast_vehicles) and "stock" at 20, 50 and 100
   vehicles (the traffic window is stretched so that that many vehicles fit at the paper's ~30 m spacing), with the
   ratio; fast and stock alternate within each repeat so that they see the same machine load;
+- lane change with ``road_engine`` "jit" (sim_bridge.jit_env: numba-compiled traffic on arrays), alone at the
+  default config (``jit_vs_fast``, against the lane-change figure above) and at the traffic sizes above
+  (``jit_vs_stock_50``), and ``--batch`` envs stepped per call in ``JitVectorEnv`` (``jit_batch16_vs_fast``, per
+  env step; its autoresets, which build the scene in Python, are left out as the other figures leave resets out,
+  and given separately as ``..._with_resets``);
 - lane change (fast) in ``sim_bridge.vector.make_vector_env`` with 1 and 2 workers on the same envs (seeds):
   total decisions/s, and
   beside it the machine's own ceiling: the same number of plain processes, each stepping its own env with no
@@ -14,7 +19,8 @@ All with random actions, in one run, as medians over repeats (resets are not tim
   ``parallel_2_vs_1``: where both are ~1, the cores were not free (other work on them), not the workers slow.
 
 The JSON line has one key per scenario, ``stock_highway_v0``, ``fast_vs_stock_50`` (lane change, 50 vehicles),
-``vector_2_vs_1``, ``parallel_2_vs_1`` and the details under ``engines``, ``vector`` and ``parallel``.
+``jit_vs_fast``, ``jit_batch16_vs_fast``, ``jit_vs_stock_50``, ``vector_2_vs_1``, ``parallel_2_vs_1`` and the
+details under ``engines``, ``vector`` and ``parallel``.
 """
 
 from __future__ import annotations
@@ -51,6 +57,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=300,
         help="timed decisions per env and repeat for the vector and plain-process figures",
     )
+    parser.add_argument(
+        "--jit-decisions", type=at_least(1), default=200, help="timed decisions per repeat of the jit figures"
+    )
+    parser.add_argument("--batch", type=at_least(1), default=16, help="envs per call of the batched jit figure")
     parser.add_argument("--json", action="store_true", help="end with one JSON line")
 
 
@@ -67,6 +77,12 @@ def lane_change_traffic(vehicles: int) -> dict[str, Any]:
     }
 
 
+def _vehicles(env: Any) -> int:
+    """Vehicles on the road now (the jit engine keeps them in its arrays, not in ``road.vehicles``)."""
+    binding = getattr(env, "jit_binding", None)
+    return binding[0].vehicles(binding[1]) if binding else len(env.road.vehicles)
+
+
 def run_env(env: gym.Env, decisions: int, seed: int) -> tuple[float, float]:
     """(decisions/s, mean number of vehicles) over ``decisions`` random-action steps; resets are not timed."""
     env.reset(seed=seed)
@@ -78,7 +94,7 @@ def run_env(env: gym.Env, decisions: int, seed: int) -> tuple[float, float]:
         start = time.perf_counter()
         _, _, terminated, truncated, _ = env.step(action)
         elapsed += time.perf_counter() - start
-        counts.append(len(env.unwrapped.road.vehicles))
+        counts.append(_vehicles(env.unwrapped))
         if terminated or truncated:
             episode += 1
             env.reset(seed=seed + 1000 * episode)
@@ -110,6 +126,26 @@ def run_vector(workers: int, decisions: int, seed: int, envs: int) -> float:
         finally:
             vector.close()
     return decisions * envs / elapsed
+
+
+def run_jit_batch(envs: int, decisions: int, seed: int) -> tuple[float, float]:
+    """(env-steps/s without and with the autoresets) of ``JitVectorEnv("lane-change", envs)`` with random
+    actions: ``decisions`` calls of one step for every env; the first call (compilation cache load) not timed."""
+    from sim_bridge.jit_env import JitVectorEnv
+
+    vector = JitVectorEnv("lane-change", envs, seed=seed)
+    vector.reset()
+    rng = np.random.default_rng(seed)
+    n_actions = int(vector.single_action_space.n)
+    vector.step(rng.integers(n_actions, size=envs))
+    vector.autoreset_seconds = 0.0
+    start = time.perf_counter()
+    for _ in range(decisions):
+        vector.step(rng.integers(n_actions, size=envs))
+    elapsed = time.perf_counter() - start
+    vector.close()
+    steps = decisions * envs
+    return steps / (elapsed - vector.autoreset_seconds), steps / elapsed
 
 
 def _plain_worker(decisions: int, seed: int, ready, results) -> None:
@@ -163,13 +199,19 @@ def main(args: argparse.Namespace) -> int:
     jobs.append(
         ("stock_highway_v0", lambda seed: run_env(gym.make("highway-v0", config=STOCK_HIGHWAY), args.decisions, seed))
     )
+    jobs.append(
+        ("jit", lambda seed: run_env(sim_bridge.make("lane-change", road_engine="jit"), args.jit_decisions, seed))
+    )
+    # (env-steps/s, the same with autoresets) in the (rate, count) slots of a sample
+    jobs.append(("jit_batch", lambda seed: run_jit_batch(args.batch, args.jit_decisions, seed)))
     for n in args.vehicles:
-        for engine in ("fast", "stock"):
+        for engine in ("fast", "stock", "jit"):
             config = {**lane_change_traffic(n), "road_engine": engine}
+            decisions = args.jit_decisions if engine == "jit" else args.decisions
             jobs.append(
                 (
                     f"{engine}@{n}",
-                    lambda seed, config=config: run_env(sim_bridge.make("lane-change", **config), args.decisions, seed),
+                    lambda seed, config=config, d=decisions: run_env(sim_bridge.make("lane-change", **config), d, seed),
                 )
             )
     envs, steps = math.lcm(*args.workers), args.vector_decisions
@@ -191,22 +233,39 @@ def main(args: argparse.Namespace) -> int:
         str(n): {
             "fast": rate[f"fast@{n}"],
             "stock": rate[f"stock@{n}"],
+            "jit": rate[f"jit@{n}"],
             "ratio": rate[f"fast@{n}"] / rate[f"stock@{n}"],
+            "jit_vs_stock": rate[f"jit@{n}"] / rate[f"stock@{n}"],
             "vehicles": count[f"fast@{n}"],
         }
         for n in args.vehicles
+    }
+    jit = {
+        "jit": rate["jit"],
+        "jit_batch": rate["jit_batch"],
+        "jit_batch_with_resets": count["jit_batch"],
+        "batch": args.batch,
+        "jit_vs_fast": rate["jit"] / rate["lane-change"],
+        f"jit_batch{args.batch}_vs_fast": rate["jit_batch"] / rate["lane-change"],
+        f"jit_batch{args.batch}_with_resets_vs_fast": count["jit_batch"] / rate["lane-change"],
     }
     vector = {str(k): rate[f"vector@{k}"] for k in args.workers}
     parallel = {str(k): rate[f"parallel@{k}"] for k in args.workers}
     print(f"decisions/s, random actions, median of {args.repeats} x {args.decisions} decisions")
     for key in (*SCENARIOS, "stock_highway_v0"):
         print(f"  {key:<18} {rate[key]:8.1f}   ({count[key]:.0f} vehicles)")
-    print("lane change, fast vs stock engine (road and vehicles):")
+    print("lane change, fast and jit vs stock engine (road and vehicles):")
     for n, row in engines.items():
         print(
             f"  {n:>4} vehicles (~{row['vehicles']:.0f} alive)  fast {row['fast']:7.1f}  stock {row['stock']:7.1f}"
-            f"  ratio {row['ratio']:5.2f}"
+            f"  ratio {row['ratio']:5.2f}   jit {row['jit']:8.1f}  jit/stock {row['jit_vs_stock']:6.1f}"
         )
+    print(
+        f"lane change (default), jit engine: {jit['jit']:.1f} decisions/s ({jit['jit_vs_fast']:.1f}x fast); "
+        f"{args.batch} envs per call: {jit['jit_batch']:.1f} env-steps/s "
+        f"({jit[f'jit_batch{args.batch}_vs_fast']:.1f}x fast; with the autoresets "
+        f"{jit['jit_batch_with_resets']:.1f}, {jit[f'jit_batch{args.batch}_with_resets_vs_fast']:.1f}x)"
+    )
     print(
         f"lane change (fast) vectorised, the same {envs} envs x {steps} decisions each, total decisions/s "
         "(plain processes: the machine's ceiling):"
@@ -223,6 +282,8 @@ def main(args: argparse.Namespace) -> int:
         result: dict[str, Any] = {key: rate[key] for key in (*SCENARIOS, "stock_highway_v0")}
         if "50" in engines:
             result["fast_vs_stock_50"] = engines["50"]["ratio"]
+            result["jit_vs_stock_50"] = engines["50"]["jit_vs_stock"]
+        result.update(jit)
         result.update(
             scaling,
             engines=engines,
@@ -230,6 +291,7 @@ def main(args: argparse.Namespace) -> int:
             parallel=parallel,
             decisions=args.decisions,
             vector_decisions=steps,
+            jit_decisions=args.jit_decisions,
             repeats=args.repeats,
         )
         print(json.dumps(result))

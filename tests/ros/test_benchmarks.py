@@ -61,13 +61,19 @@ def test_bench_train_json():
 
 def test_bench_sim_json():
     """Every scenario, the engines at one traffic size, and the vector env against plain processes, shrunk."""
-    result = run_json("sim", "--decisions", "2", "--repeats", "1", "--vehicles", "50", "--vector-decisions", "4")
+    result = run_json(
+        "sim", "--decisions", "2", "--repeats", "1", "--vehicles", "50", "--vector-decisions", "4",
+        "--jit-decisions", "3", "--batch", "16",
+    )  # fmt: skip
     for key in (
         "lane-change",
         "yielding",
         "merging",
         "stock_highway_v0",
         "fast_vs_stock_50",
+        "jit_vs_fast",
+        "jit_batch16_vs_fast",
+        "jit_vs_stock_50",
         "vector_2_vs_1",
         "parallel_2_vs_1",
     ):
