@@ -14,10 +14,19 @@ passes through unchanged: the relevance computed for ŝ_i belongs to the raw fea
 
 One propagation per action, all actions and the whole batch at once: ``[B, A, F]``.
 
+Two rules (``RULES``). ``lrp`` is the paper's: it redistributes phi(x) itself, and since a KAN edge has
+phi(0) ≠ 0, an input that is 0 (an absent vehicle, a centred value) still gets relevance. ``lrp-ref``, the
+reference-point rule, redistributes the differences from a reference state x₀ instead, edge by edge:
+Δphi_ki = phi_ki(x_i) − phi_ki(x₀_i), Δh_k = Σ_i Δphi_ki, ΔR_ak = R_ak(x) − R_ak(x₀), and
+R_ai = Σ_k Δphi_ki / (Δh_k + ε·sign) · ΔR_ak. So Σ_i R_ai = Q_a(x) − Q_a(x₀) (less what ε absorbs), and a
+feature equal to its reference value gets exactly 0. ΔR_ak / Δh_k is a finite-difference slope of the head,
+bounded where Δh_k → 0, so the rule does not blow up like 1/h_k. x₀ is ``reference_state``: the empty road.
+
 The residual. Σ_i R_i = Σ_k h_k / (h_k + ε·sign) · R_k, which is Q_a only where no |h_k| is near ε: the
 stabiliser absorbs the rest. Every path therefore also returns, per action, residual_a = Q_a − Σ_i R_ai
 (float64 sums of the returned float32 or float64 values), so that relevance + residual = Q holds to the
-rounding of the residual itself, whatever the state.
+rounding of the residual itself, whatever the state. Under ``lrp-ref`` the residual is Q_a(x₀) plus what
+ε absorbed: the part of Q that no feature's difference from x₀ carries.
 
 One rule, four copies, held equal by tests (tests/unit/test_attribution, test_inference, test_kernel):
 
@@ -36,14 +45,41 @@ from __future__ import annotations
 
 import copy
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
+import numpy as np
 import torch
 from torch import Tensor
 
 from agrl_ros.models import PAEKAN, KANTrace
 
 EPSILON = 1e-6
+RULES = ("lrp", "lrp-ref")  # the paper's LRP-KAN (eq. 12–13); the reference-point rule against the empty road
+EGO_PRESENCE = "ego.presence"
+
+
+def reference_state(feature_names: Sequence[str]) -> np.ndarray:
+    """x₀ of ``lrp-ref``: the empty road. Every vehicle slot absent, which the observation writes as all zeros
+    (presence 0, kinematics 0), and the ego present (``ego.presence`` 1) with its own kinematics at 0.
+
+    Why this x₀ and not the feature-wise mean of real states: an absent vehicle's features equal it exactly, so
+    they get no relevance (the mean's presence, e.g. 0.6, is no vehicle at all, and absent slots would get
+    relevance again); ``ego.presence`` is 1 in every state and gets none; the centred 0 of the ego's kinematics
+    is also the value the deletion checks and IntegratedGradients' baseline use; and it is fixed by the feature
+    names alone, so the node, bags and every checkpoint of a scenario agree without shipping statistics.
+    """
+    x0 = np.zeros(len(feature_names), np.float32)
+    if EGO_PRESENCE in feature_names:
+        x0[list(feature_names).index(EGO_PRESENCE)] = 1.0
+    return x0
+
+
+def rule_reference(rule: str, feature_names: Sequence[str]) -> np.ndarray | None:
+    """The reference the engines take for ``rule``: None for the paper's ``lrp``, x₀ for ``lrp-ref``."""
+    if rule not in RULES:
+        raise ValueError(f"unknown attribution rule {rule!r}; choose from {', '.join(RULES)}")
+    return None if rule == "lrp" else reference_state(feature_names)
 
 
 def stabilise(z: Tensor, eps: float = EPSILON) -> Tensor:
@@ -51,13 +87,19 @@ def stabilise(z: Tensor, eps: float = EPSILON) -> Tensor:
     return z + eps * torch.where(z >= 0, 1.0, -1.0)
 
 
-def lrp_from_trace(trace: KANTrace, eps: float = EPSILON) -> Tensor:
-    """LRP-KAN relevances ``[B, A, F]`` from a forward pass already computed (see ``PAEKAN.trace``)."""
+def lrp_from_trace(trace: KANTrace, eps: float = EPSILON, reference: KANTrace | None = None) -> Tensor:
+    """LRP-KAN relevances ``[B, A, F]`` from a forward pass already computed (see ``PAEKAN.trace``); with
+    ``reference`` (the trace of x₀, batch 1) the reference-point rule: every edge and node as its difference."""
+    shared_edges, hidden = trace.shared_edges, trace.hidden
+    value_edges, advantage_edges = trace.value_edges, trace.advantage_edges
+    if reference is not None:
+        shared_edges, hidden = shared_edges - reference.shared_edges, hidden - reference.hidden
+        value_edges, advantage_edges = value_edges - reference.value_edges, advantage_edges - reference.advantage_edges
     hidden_relevance = (
-        trace.value_edges + trace.advantage_edges - trace.advantage_edges.mean(1, keepdim=True)
-    )  # [B, A, H]: relevance of each hidden node for each Q_a; Σ_k equals Q_a exactly
-    weights = hidden_relevance / stabilise(trace.hidden, eps).unsqueeze(1)  # R_k / a_k
-    return torch.bmm(weights, trace.shared_edges)  # Σ_k (R_k / a_k)·phi_ki
+        value_edges + advantage_edges - advantage_edges.mean(1, keepdim=True)
+    )  # [B, A, H]: relevance of each hidden node for each Q_a; Σ_k equals Q_a (− Q_a(x₀)) exactly
+    weights = hidden_relevance / stabilise(hidden, eps).unsqueeze(1)  # R_k / a_k
+    return torch.bmm(weights, shared_edges)  # Σ_k (R_k / a_k)·phi_ki
 
 
 class Attribution(NamedTuple):
@@ -73,22 +115,32 @@ def residual(q: Tensor, relevance: Tensor) -> Tensor:
     return (q.double() - relevance.double().sum(-1)).to(q.dtype)
 
 
-def attribute(model: PAEKAN, states: Tensor, eps: float = EPSILON) -> Attribution:
-    """Q, LRP-KAN relevance and the residual of every state, for every action (torch: the training path)."""
+def _reference_trace(model: PAEKAN, reference: Tensor | np.ndarray | None, like: Tensor) -> KANTrace | None:
+    if reference is None:
+        return None
+    return model.trace(torch.as_tensor(reference).to(like).reshape(1, -1))
+
+
+def attribute(
+    model: PAEKAN, states: Tensor, eps: float = EPSILON, reference: Tensor | np.ndarray | None = None
+) -> Attribution:
+    """Q, LRP-KAN relevance and the residual of every state, for every action (torch: the training path);
+    ``reference`` x₀ [F] for the reference-point rule (``rule_reference``)."""
     with torch.no_grad():
         trace = model.trace(states)
-        relevance = lrp_from_trace(trace, eps)
+        relevance = lrp_from_trace(trace, eps, _reference_trace(model, reference, states))
         return Attribution(trace.q, relevance, residual(trace.q, relevance))
 
 
-def lrp(model: PAEKAN, states: Tensor, eps: float = EPSILON) -> Tensor:
-    """Relevance of every input feature for every action's Q-value: ``[B, A, F]`` (eq. 12–13).
+def lrp(model: PAEKAN, states: Tensor, eps: float = EPSILON, reference: Tensor | np.ndarray | None = None) -> Tensor:
+    """Relevance of every input feature for every action's Q-value: ``[B, A, F]`` (eq. 12–13; with
+    ``reference`` x₀ the reference-point rule).
 
-    Conservation: ``lrp(model, s).sum(-1)`` equals ``model(s)`` wherever no hidden activation is near 0;
-    ``attribute`` also returns the residual that makes it exact everywhere.
+    Conservation: ``lrp(model, s).sum(-1)`` equals ``model(s)`` (``model(s) − model(x₀)``) wherever no hidden
+    activation (difference) is near 0; ``attribute`` also returns the residual that makes it exact everywhere.
     """
     with torch.no_grad():
-        return lrp_from_trace(model.trace(states), eps)
+        return lrp_from_trace(model.trace(states), eps, _reference_trace(model, reference, states))
 
 
 # ----------------------------------------------------------------------------------------------------------
@@ -136,11 +188,29 @@ def _sign_stable(z: float, eps: float) -> float:
     return z + eps * (1.0 if z >= 0 else -1.0)
 
 
-@torch.no_grad()
-def lrp_reference(model: PAEKAN, state: Tensor, eps: float = EPSILON) -> Tensor:
-    """Slow, explicit LRP-KAN for one state ``[F]`` → ``[A, F]``: a loop over every edge with a scalar
-    B-spline. It shares no arithmetic with the fast paths and exists to check them."""
+def _explicit_differences(model: PAEKAN, state: Tensor, reference: Tensor | np.ndarray | None) -> tuple:
+    """The explicit pass at ``state``, each quantity less its value at ``reference`` (unchanged without one)."""
     phi1, hidden, phi_v, phi_a = _explicit_pass(model, state)
+    if reference is None:
+        return phi1, hidden, phi_v, phi_a, [0.0] * len(phi_a)
+    phi1_0, hidden_0, phi_v0, phi_a0 = _explicit_pass(model, torch.as_tensor(reference, dtype=state.dtype))
+    n_hidden = len(hidden)
+    q_0 = [sum(_hidden_relevance(phi_v0, phi_a0, a, k) for k in range(n_hidden)) for a in range(len(phi_a))]
+    phi1 = [[v - v0 for v, v0 in zip(row, row0, strict=True)] for row, row0 in zip(phi1, phi1_0, strict=True)]
+    hidden = [h - h0 for h, h0 in zip(hidden, hidden_0, strict=True)]
+    phi_v = [v - v0 for v, v0 in zip(phi_v, phi_v0, strict=True)]
+    phi_a = [[v - v0 for v, v0 in zip(row, row0, strict=True)] for row, row0 in zip(phi_a, phi_a0, strict=True)]
+    return phi1, hidden, phi_v, phi_a, q_0
+
+
+@torch.no_grad()
+def lrp_reference(
+    model: PAEKAN, state: Tensor, eps: float = EPSILON, reference: Tensor | np.ndarray | None = None
+) -> Tensor:
+    """Slow, explicit LRP-KAN for one state ``[F]`` → ``[A, F]`` (with ``reference`` x₀: the reference-point
+    rule): a loop over every edge with a scalar B-spline. It shares no arithmetic with the fast paths and
+    exists to check them."""
+    phi1, hidden, phi_v, phi_a, _ = _explicit_differences(model, state, reference)
     out = torch.zeros(len(phi_a), len(phi1[0]), dtype=torch.float64)
     for a in range(len(phi_a)):
         for k in range(len(hidden)):
@@ -151,11 +221,13 @@ def lrp_reference(model: PAEKAN, state: Tensor, eps: float = EPSILON) -> Tensor:
 
 
 @torch.no_grad()
-def absorbed_reference(model: PAEKAN, state: Tensor, eps: float = EPSILON) -> Tensor:
-    """What the stabiliser absorbs for one state, per action ``[A]``, explicitly:
-    Σ_k R_ak − Σ_i R_ai = Σ_k R_ak · ε·sign(h_k) / (h_k + ε·sign(h_k)) (the residual of every fast path)."""
-    phi1, hidden, phi_v, phi_a = _explicit_pass(model, state)
-    out = torch.zeros(len(phi_a), dtype=torch.float64)
+def absorbed_reference(
+    model: PAEKAN, state: Tensor, eps: float = EPSILON, reference: Tensor | np.ndarray | None = None
+) -> Tensor:
+    """The residual of one state, per action ``[A]``, explicitly: what the stabiliser absorbs,
+    Σ_k R_ak − Σ_i R_ai = Σ_k R_ak · ε·sign(h_k) / (h_k + ε·sign(h_k)), plus Q_a(x₀) under the reference rule."""
+    phi1, hidden, phi_v, phi_a, q_0 = _explicit_differences(model, state, reference)
+    out = torch.tensor(q_0, dtype=torch.float64)
     for a in range(len(phi_a)):
         for k, h in enumerate(hidden):
             out[a] += _hidden_relevance(phi_v, phi_a, a, k) * (_sign_stable(h, eps) - h) / _sign_stable(h, eps)

@@ -15,6 +15,7 @@ from dataclasses import dataclass
 import numpy as np
 import torch
 
+from agrl_ros.attribution import RULES, rule_reference
 from agrl_ros.inference import DecisionArrays, make_engine
 from agrl_ros.models import PAEKAN
 
@@ -119,6 +120,9 @@ class AttributionGuidedPolicy:
     the kernel is off. The noise for s̃ is drawn here either way, so both paths draw alike. Seeded: the same
     seed and the same states give the same decisions. Any Q-network with ``n_features`` works with
     ``metric="random"`` and ``attribution=False`` (the MLP baselines).
+
+    ``attribution``: the rule of the relevance a Decision carries (``attribution.RULES``): the paper's ``lrp``,
+    or ``lrp-ref`` against the empty road. D_a, and so exploration, always uses the paper's rule.
     """
 
     def __init__(
@@ -127,10 +131,14 @@ class AttributionGuidedPolicy:
         feature_names: Sequence[str],
         metric: str = "euclidean",
         seed: int = 0,
+        attribution: str = "lrp",
     ) -> None:
         if metric not in METRICS:
             raise ValueError(f"unknown exploration metric {metric!r}; choose from {METRICS}")
-        self.model, self.metric = model, metric
+        if attribution not in RULES:
+            raise ValueError(f"unknown attribution rule {attribution!r}; choose from {RULES}")
+        self.model, self.metric, self.attribution = model, metric, attribution
+        self.reference = rule_reference(attribution, feature_names)  # None for the paper's rule
         self.sigma = perturbation_scales(feature_names)
         if len(self.sigma) != model.n_features:
             raise ValueError(f"{len(self.sigma)} feature names for a model of {model.n_features} inputs")
@@ -154,12 +162,19 @@ class AttributionGuidedPolicy:
         noise = self.rng.standard_normal(states.shape, dtype=np.float32)  # what perturb draws, in its order
         fused = getattr(self.engine, "decision", None)
         if fused is not None:
-            return fused(states, noise, self.sigma, metric, TOP_K)
+            return fused(states, noise, self.sigma, metric, TOP_K, self.reference)
         batch = states.shape[0]
         both = np.concatenate([states, perturb_with(states, noise, self.sigma)]).astype(np.float32, copy=False)
         out = self.engine(both)
         r, r_tilde = out.relevance[:batch], out.relevance[batch:]
-        return DecisionArrays(out.q[:batch], r, r_tilde, attribution_change(r, r_tilde, metric), out.residual[:batch])
+        explained = out if self.reference is None else self.engine(both[:batch], self.reference)
+        return DecisionArrays(
+            q=out.q[:batch],
+            relevance=explained.relevance[:batch],
+            relevance_perturbed=r_tilde,
+            attribution_change=attribution_change(r, r_tilde, metric),
+            residual=explained.residual[:batch],
+        )
 
     def decide(
         self,
@@ -185,24 +200,32 @@ class AttributionGuidedPolicy:
             q_early = self.q_values(state)
             on_action(int(q_early.argmax()), False)
         if not attribution and (not explore or self.metric == "random"):
-            row = None
             q = self.q_values(state) if q_early is None else q_early
+            decision = Decision(-1, explore, float(epsilon), q, None, None, None, None)
             # draw the perturbation anyway: the random stream, and so every later decision, must not depend on
             # whether relevances were wanted (training skips them, the decision node publishes them)
             self.rng.standard_normal(state.shape, dtype=np.float32)
         else:
-            row = DecisionArrays._make(array[0] for array in self.attributions(state))  # this state's rows
+            arrays = self.attributions(state)
+            q, residual = arrays.q[0], arrays.residual[0]
             if q_early is not None:  # keep the Q-values the early action was taken on, and the residual true to them
-                row = row._replace(q=q_early, residual=row.residual + (q_early - row.q))
-            q = row.q
+                q, residual = q_early, residual + (q_early - q)
+            decision = Decision(
+                -1,
+                explore,
+                float(epsilon),
+                q,
+                arrays.relevance[0],
+                arrays.relevance_perturbed[0],
+                arrays.attribution_change[0],
+                residual,
+            )
         if not explore:
-            action = int(q.argmax())
+            decision.action = int(q.argmax())
         elif self.metric == "random":
-            action = int(self.rng.integers(len(q)))
+            decision.action = int(self.rng.integers(len(q)))
         else:
-            action = argmax_random_ties(row.attribution_change, self.rng)
+            decision.action = argmax_random_ties(decision.attribution_change, self.rng)
         if on_action is not None and explore:
-            on_action(action, True)
-        if row is None:
-            return Decision(action, explore, float(epsilon), q, None, None, None, None)
-        return Decision(action, explore, float(epsilon), *row)
+            on_action(decision.action, True)
+        return decision

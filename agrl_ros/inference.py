@@ -72,7 +72,7 @@ class NumpyTrace:
 
     q: np.ndarray  # [B, A]
     relevance: np.ndarray  # [B, A, F]
-    residual: np.ndarray  # [B, A]: Q_a − Σ_i R_ai, what the ε stabiliser absorbed
+    residual: np.ndarray  # [B, A]: Q_a − Σ_i R_ai: what the ε stabiliser absorbed (+ Q_a(x₀) under lrp-ref)
 
 
 class DecisionArrays(NamedTuple):
@@ -117,8 +117,13 @@ class NumpyPAEKAN:
         """Q ``[B, A]`` alone: the forward pass without LRP, for an action that cannot wait for attribution."""
         return self._forward(states)[3].astype(np.float32, copy=False)
 
-    def __call__(self, states: np.ndarray) -> NumpyTrace:
+    def __call__(self, states: np.ndarray, reference: np.ndarray | None = None) -> NumpyTrace:
+        """Q, relevance and residual of every state, by the paper's rule or, with ``reference`` x₀ [F], the
+        reference-point rule (every edge, node and head output taken as its difference from x₀'s)."""
         shared, hidden, heads, q = self._forward(states)
+        if reference is not None:
+            shared_0, hidden_0, heads_0, _ = self._forward(np.asarray(reference, states.dtype).reshape(1, -1))
+            shared, hidden, heads = shared - shared_0, hidden - hidden_0, heads - heads_0
         value, advantage = heads[:, :1], heads[:, 1:]
         hidden_relevance = value + advantage - advantage.mean(1, keepdims=True)  # [B, A, H]
         denominator = hidden + self.eps * np.where(hidden >= 0, 1.0, -1.0)

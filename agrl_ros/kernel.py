@@ -65,8 +65,9 @@ _V, _M, _T = float32[::1], float32[:, ::1], float32[:, :, ::1]  # C-contiguous f
 
 
 class ModelWeights(NamedTuple):
-    """The model as the kernels take it, flat (a namedtuple argument costs ~2 µs to unbox per call; flat arrays
-    ~0.4): the gate, then per layer its ``LayerWeights`` fields. Views of the live torch parameters."""
+    """The model as the kernels take it: the gate, then per layer its ``LayerWeights`` fields, flat (numba unboxes
+    a namedtuple argument field by field at every call, several times the cost of flat arrays on this per-step
+    path). Views of the live torch parameters."""
 
     gate_logits: np.ndarray  # [F] float32, empty without a gate (KAN-IDRL)
     gate_scale: float  # λ of g = λ·σ(z)
@@ -185,6 +186,27 @@ def _forward(s: np.ndarray, gate: np.ndarray, shared: LayerWeights, heads: Layer
         q[a] = value + q[a] - mean
 
 
+class Baseline(NamedTuple):
+    """The trace at the reference x₀ that the reference-point rule takes differences from."""
+
+    shared_edges: np.ndarray  # [H, F]
+    hidden: np.ndarray  # [H]
+    head_edges: np.ndarray  # [1 + A, H]
+
+
+@_inline
+def _baseline(
+    reference: np.ndarray, gate: np.ndarray, shared: LayerWeights, heads: LayerWeights, work: Work
+) -> Baseline:
+    """The forward pass at x₀, once per call (x₀ is the same for every state). For the paper's rule
+    (``reference`` empty), which never reads it, views of ``work`` instead of new arrays."""
+    if reference.size == 0:
+        return Baseline(work.shared_edges, work.hidden, work.head_edges)
+    work = _work(shared, heads)
+    _forward(reference, gate, shared, heads, work)
+    return Baseline(work.shared_edges, work.hidden, work.head_edges)
+
+
 @_inline
 def _relevance(eps: float, work: Work) -> None:
     """LRP-KAN (eq. 12–13, ``attribution.lrp_from_trace``) into ``work.relevance`` [A, F]: hidden node k's
@@ -206,6 +228,19 @@ def _relevance(eps: float, work: Work) -> None:
             weight = ratio[a, k]
             for i in range(n_features):
                 r[a, i] += weight * phi1[k, i]
+
+
+@_inline
+def _less_baseline(work: Work, base: Baseline) -> None:
+    """The reference-point rule's trace: every edge and node output of ``work`` less its value at x₀, in place
+    (``work.q`` keeps Q(x)). ``_relevance`` of the result is the rule: the dueling combination is linear, so
+    Δ(phi^V_k + phi^A_ak − mean_j phi^A_jk) is the same combination of the Δphi."""
+    for k in range(work.hidden.size):
+        work.hidden[k] -= base.hidden[k]
+        for i in range(work.shared_edges.shape[1]):
+            work.shared_edges[k, i] -= base.shared_edges[k, i]
+        for j in range(work.head_edges.shape[0]):
+            work.head_edges[j, k] -= base.head_edges[j, k]
 
 
 @_inline
@@ -291,7 +326,7 @@ def q_kernel(
         q_out[b] = work.q
 
 
-@_compiled(_M, *_MODEL, float64, _M, _T, _M)
+@_compiled(_M, *_MODEL, float64, _V, _M, _T, _M)
 def attribute_kernel(
     states: np.ndarray,
     gate_logits: np.ndarray,
@@ -307,21 +342,31 @@ def attribute_kernel(
     heads_poly: np.ndarray,
     heads_grid: np.ndarray,
     eps: float,
+    reference: np.ndarray,
     q_out: np.ndarray,
     relevance_out: np.ndarray,
     residual_out: np.ndarray,
 ) -> None:
-    """Q ``[B, A]``, LRP-KAN relevance ``[B, A, F]`` and residual ``[B, A]`` of every state (batch mode)."""
+    """Q ``[B, A]``, LRP-KAN relevance ``[B, A, F]`` and residual ``[B, A]`` of every state (batch mode), by the
+    paper's rule (``reference`` empty) or against the reference state x₀ [F]."""
     shared = LayerWeights(shared_base, shared_coef, shared_scale, shared_poly, shared_grid)
     heads = LayerWeights(heads_base, heads_coef, heads_scale, heads_poly, heads_grid)
     gate, work = _gate(gate_logits, gate_scale, shared_base.shape[1]), _work(shared, heads)
+    if reference.size == 0:  # two loops, not a branch in one: the paper's loop stays as tight as without x₀
+        for b in range(states.shape[0]):
+            _forward(states[b], gate, shared, heads, work)
+            _relevance(eps, work)
+            _store(work, q_out[b], relevance_out[b], residual_out[b])
+        return
+    base = _baseline(reference, gate, shared, heads, work)
     for b in range(states.shape[0]):
         _forward(states[b], gate, shared, heads, work)
+        _less_baseline(work, base)
         _relevance(eps, work)
         _store(work, q_out[b], relevance_out[b], residual_out[b])
 
 
-@_compiled(_M, _M, _V, int64, int64, *_MODEL, float64, _M, _T, _T, _M, _M)
+@_compiled(_M, _M, _V, int64, int64, *_MODEL, float64, _V, _M, _T, _T, _M, _M)
 def decision_kernel(
     states: np.ndarray,
     noise: np.ndarray,
@@ -341,6 +386,7 @@ def decision_kernel(
     heads_poly: np.ndarray,
     heads_grid: np.ndarray,
     eps: float,
+    reference: np.ndarray,
     q_out: np.ndarray,
     relevance_out: np.ndarray,
     relevance_perturbed_out: np.ndarray,
@@ -348,24 +394,33 @@ def decision_kernel(
     residual_out: np.ndarray,
 ) -> None:
     """Everything of one decision per state: Q, r and the residual at s, s̃ = clip(s + noise·σ, −1, 1), r at
-    s̃, D_a."""
+    s̃, D_a. D_a always compares the paper's rule at s and s̃; with a ``reference`` x₀ [F] the relevance and
+    residual returned for s are the reference-point rule's (from the same forward pass)."""
     shared = LayerWeights(shared_base, shared_coef, shared_scale, shared_poly, shared_grid)
     heads = LayerWeights(heads_base, heads_coef, heads_scale, heads_poly, heads_grid)
     gate, work = _gate(gate_logits, gate_scale, shared_base.shape[1]), _work(shared, heads)
+    base = _baseline(reference, gate, shared, heads, work)
+    paper_relevance = np.empty(relevance_out.shape[1:], np.float32)  # r(s) by the paper's rule, where not returned
     s_tilde = np.empty(states.shape[1], np.float32)
     for b in range(states.shape[0]):
         _forward(states[b], gate, shared, heads, work)
         _relevance(eps, work)
-        _store(work, q_out[b], relevance_out[b], residual_out[b])
+        if reference.size == 0:
+            _store(work, q_out[b], relevance_out[b], residual_out[b])
+            r = relevance_out[b]
+        else:
+            paper_relevance[:] = work.relevance
+            _less_baseline(work, base)
+            _relevance(eps, work)
+            _store(work, q_out[b], relevance_out[b], residual_out[b])
+            r = paper_relevance
         for i in range(s_tilde.size):  # float32 throughout, as exploration.perturb
             s_tilde[i] = min(max(states[b, i] + noise[b, i] * sigma[i], np.float32(-1.0)), np.float32(1.0))
         _forward(s_tilde, gate, shared, heads, work)
         _relevance(eps, work)
         relevance_perturbed_out[b] = work.relevance
         for a in range(q_out.shape[1]):
-            attribution_change_out[b, a] = _attribution_change(
-                relevance_out[b, a], relevance_perturbed_out[b, a], metric, k
-            )
+            attribution_change_out[b, a] = _attribution_change(r[a], relevance_perturbed_out[b, a], metric, k)
 
 
 def _layer_args(layer: KANLayer) -> tuple[np.ndarray, ...]:
@@ -381,9 +436,13 @@ def _layer_args(layer: KANLayer) -> tuple[np.ndarray, ...]:
     )
 
 
+NO_REFERENCE = np.empty(0, np.float32)  # the kernels' "paper's rule"
+
+
 class FusedPAEKAN:
     """The NumPy path's interface (``q_values``, ``__call__``) on the compiled kernels, plus ``decision``:
-    Q, r(s), r(s̃) and D_a in one call. Reads the live torch weights through views, like the NumPy path."""
+    Q, r(s), r(s̃) and D_a in one call. Reads the live torch weights through views, like the NumPy path.
+    ``reference``: None for the paper's LRP-KAN, or x₀ [F] for the reference-point rule (``attribution``)."""
 
     def __init__(self, model: PAEKAN, eps: float = EPSILON) -> None:
         if any(p.dtype != torch.float32 or not p.is_contiguous() for p in model.parameters()):
@@ -395,12 +454,23 @@ class FusedPAEKAN:
         gate_scale = float(model.gate.scale) if model.gate is not None else 1.0
         self.weights = ModelWeights(logits, gate_scale, *_layer_args(model.shared), *_layer_args(model.heads))
         self.n_features, self.n_actions = model.n_features, model.n_actions
+        self._checked_reference: np.ndarray | None = None
 
     def _states(self, states: np.ndarray) -> np.ndarray:
         states = np.ascontiguousarray(states, dtype=np.float32)
         if states.ndim != 2 or states.shape[1] != self.n_features:
             raise ValueError(f"states must be [B, {self.n_features}], got {states.shape}")
         return states
+
+    def _reference(self, reference: np.ndarray) -> np.ndarray:
+        """``reference`` checked (not None: callers pass ``NO_REFERENCE`` for the paper's rule themselves)."""
+        if reference is self._checked_reference:  # the policy passes the same x₀ at every step
+            return reference
+        reference = np.ascontiguousarray(reference, dtype=np.float32)
+        if reference.shape != (self.n_features,):
+            raise ValueError(f"reference must be [{self.n_features}], got {reference.shape}")
+        self._checked_reference = reference
+        return reference
 
     def q_values(self, states: np.ndarray) -> np.ndarray:
         """Q ``[B, A]`` (float32)."""
@@ -409,36 +479,46 @@ class FusedPAEKAN:
         q_kernel(states, *self.weights, q)
         return q
 
-    def __call__(self, states: np.ndarray) -> NumpyTrace:
+    def __call__(self, states: np.ndarray, reference: np.ndarray | None = None) -> NumpyTrace:
         """Q ``[B, A]``, relevance ``[B, A, F]`` and residual ``[B, A]`` of every state: also the batch mode for
         recorded runs."""
         states = self._states(states)
         batch, n_actions, n_features = states.shape[0], self.n_actions, self.n_features
-        out = NumpyTrace(
-            q=np.empty((batch, n_actions), np.float32),
-            relevance=np.empty((batch, n_actions, n_features), np.float32),
-            residual=np.empty((batch, n_actions), np.float32),
-        )
-        attribute_kernel(states, *self.weights, self.eps, out.q, out.relevance, out.residual)
-        return out
+        q, residual = np.empty((batch, n_actions), np.float32), np.empty((batch, n_actions), np.float32)
+        relevance = np.empty((batch, n_actions, n_features), np.float32)
+        reference = NO_REFERENCE if reference is None else self._reference(reference)
+        attribute_kernel(states, *self.weights, self.eps, reference, q, relevance, residual)
+        return NumpyTrace(q, relevance, residual)
 
     def decision(
-        self, states: np.ndarray, noise: np.ndarray, sigma: np.ndarray, metric: str = "euclidean", k: int = 5
+        self,
+        states: np.ndarray,
+        noise: np.ndarray,
+        sigma: np.ndarray,
+        metric: str = "euclidean",
+        k: int = 5,
+        reference: np.ndarray | None = None,
     ) -> DecisionArrays:
         """For states ``[B, F]`` and standard-normal noise ``[B, F]``: Q ``[B, A]``, r(s) and r(s̃)
         ``[B, A, F]``, D ``[B, A]`` by ``metric`` and the residual at s ``[B, A]``, with
-        s̃ = clip(s + noise·σ, −1, 1). Fresh arrays each call (a Decision keeps them)."""
+        s̃ = clip(s + noise·σ, −1, 1). r(s̃) and D are always the paper's rule (exploration's); r(s) and the
+        residual are ``reference``'s rule. Fresh arrays each call (a Decision keeps them)."""
         states = self._states(states)
         noise, sigma = np.ascontiguousarray(noise, np.float32), np.ascontiguousarray(sigma, np.float32)
         if noise.shape != states.shape or sigma.shape != (self.n_features,):
             raise ValueError(f"noise {noise.shape} and sigma {sigma.shape} do not fit states {states.shape}")
         batch, n_actions, n_features = states.shape[0], self.n_actions, self.n_features
-        out = DecisionArrays(
-            q=np.empty((batch, n_actions), np.float32),
-            relevance=np.empty((batch, n_actions, n_features), np.float32),
-            relevance_perturbed=np.empty((batch, n_actions, n_features), np.float32),
-            attribution_change=np.empty((batch, n_actions), np.float32),
-            residual=np.empty((batch, n_actions), np.float32),
+        # tuple.__new__: the named tuple without its Python-level __new__, on the per-step path
+        out = tuple.__new__(
+            DecisionArrays,
+            (
+                np.empty((batch, n_actions), np.float32),
+                np.empty((batch, n_actions, n_features), np.float32),
+                np.empty((batch, n_actions, n_features), np.float32),
+                np.empty((batch, n_actions), np.float32),
+                np.empty((batch, n_actions), np.float32),
+            ),
         )
-        decision_kernel(states, noise, sigma, METRIC_CODES[metric], k, *self.weights, self.eps, *out)
+        reference = NO_REFERENCE if reference is None else self._reference(reference)
+        decision_kernel(states, noise, sigma, METRIC_CODES[metric], k, *self.weights, self.eps, reference, *out)
         return out

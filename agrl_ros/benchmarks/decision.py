@@ -4,9 +4,11 @@ A decision is everything of Algorithm 1's action selection: Q-values, LRP-KAN re
 perturbed s̃ for every action, D_a, and the choice. The per-step figures are timed on the engine the policy
 uses (the fused kernel, ``agrl_ros.kernel``, unless it is off) and on the NumPy reference path, in
 interleaved rounds so that both see the same machine; the batch figure is relevance for every state of a
-run-sized batch on both. The baselines are captum's InputXGradient (gradient × input, the gradient
-analogue of relevance) and IntegratedGradients, each for every action, on the same PAE-KAN. One thread,
-medians and p99 over many repeats after warm-up, all in one run.
+run-sized batch on both. The reference-point rule (``lrp-ref``, ``agrl_ros.attribution``) is timed beside the
+paper's on the same engine: its attribution alone, and a decision that publishes it (D_a stays the paper's),
+with its cost as a ratio to the paper's rule from the same rounds. The baselines are captum's InputXGradient
+(gradient × input, the gradient analogue of relevance) and IntegratedGradients, each for every action, on the
+same PAE-KAN. One thread, medians and p99 over many repeats after warm-up, all in one run.
 """
 
 from __future__ import annotations
@@ -71,6 +73,7 @@ def main(args: argparse.Namespace) -> int:
     model = PAEKAN(36, 3).eval()
     names = feature_names(6)  # the lane-change observation's 36 names
     policy = AttributionGuidedPolicy(model, names, seed=0)
+    policy_ref = AttributionGuidedPolicy(model, names, seed=0, attribution="lrp-ref")
     reference = AttributionGuidedPolicy(model, names, seed=0)
     reference.engine = NumpyPAEKAN(model)  # the NumPy path, whatever the default engine is
     engine = "fused" if type(policy.engine) is not NumpyPAEKAN else "numpy"
@@ -84,6 +87,9 @@ def main(args: argparse.Namespace) -> int:
 
     def lrp_all_actions(p: AttributionGuidedPolicy) -> Callable[[], object]:  # forward + relevance, all actions
         return lambda: p.engine(state[None])
+
+    def lrp_ref_all_actions(p: AttributionGuidedPolicy) -> Callable[[], object]:  # the same, against x₀
+        return lambda: p.engine(state[None], p.reference)
 
     def lrp_torch() -> None:
         lrp(model, state_t)
@@ -106,6 +112,8 @@ def main(args: argparse.Namespace) -> int:
             "greedy_q_numpy": greedy(reference),
             "attribution": lrp_all_actions(policy),
             "attribution_numpy": lrp_all_actions(reference),
+            "decision_ref": lambda: policy_ref.decide(state, epsilon=1.0),
+            "attribution_ref": lrp_ref_all_actions(policy_ref),
         },
         args.repeats,
     )
@@ -121,6 +129,8 @@ def main(args: argparse.Namespace) -> int:
         "greedy_q_numpy": "greedy Q, NumPy path",
         "attribution": f"LRP-KAN, all actions (forward + relevance), {engine}",
         "attribution_numpy": "LRP-KAN, all actions, NumPy path",
+        "decision_ref": f"AGRL decision publishing lrp-ref (D_a by the paper's rule), {engine}",
+        "attribution_ref": f"lrp-ref, all actions (forward at s and x0 + relevance), {engine}",
         "attribution_torch": "LRP-KAN in torch (training path), all actions",
         "baseline_attribution": "captum InputXGradient, all actions",
         "integrated_gradients": "captum IntegratedGradients (32 steps), all actions",
@@ -136,6 +146,9 @@ def main(args: argparse.Namespace) -> int:
     def ratio(key: str) -> float:  # NumPy path / default engine, medians of the same run: > 1 is faster
         return round(float(np.median(results[f"{key}_numpy"]) / np.median(results[key])), 2)
 
+    def cost(key: str, base: str) -> float:  # median of key / median of base, same run: > 1 is slower
+        return round(float(np.median(results[key]) / np.median(results[base])), 2)
+
     print(f"PAE-KAN(36, 3): {count_parameters(model)} parameters; batch 1, 1 thread; engine: {engine}")
     for key, samples in results.items():
         print(f"  {labels[key]:<62} p50 {np.median(samples):9.1f} us   p99 {np.percentile(samples, 99):9.1f} us")
@@ -144,6 +157,10 @@ def main(args: argparse.Namespace) -> int:
     print(
         f"  {engine} vs NumPy path: decision {ratio('decision')}x, greedy Q {ratio('greedy_q')}x, "
         f"LRP-KAN {ratio('attribution')}x faster (medians, same run)"
+    )
+    print(
+        f"  lrp-ref / lrp on {engine}: decision {cost('decision_ref', 'decision')}x, "
+        f"attribution {cost('attribution_ref', 'attribution')}x (medians, same run; issue 25's bound: 2x)"
     )
     print(
         f"  batch mode, relevance for {args.batch} states: {engine} {batch_rate['batch']:,.0f} states/s, NumPy "
@@ -161,6 +178,8 @@ def main(args: argparse.Namespace) -> int:
             summary[f"{key}_p99_us"] = round(float(np.percentile(samples, 99)), 1)
         for key in ("decision", "greedy_q", "attribution"):
             summary[f"{key}_vs_numpy"] = ratio(key)
+        summary["decision_ref_vs_lrp"] = cost("decision_ref", "decision")
+        summary["attribution_ref_vs_lrp"] = cost("attribution_ref", "attribution")
         summary["batch_states"] = args.batch
         summary |= {f"{key}_states_per_s": round(rate) for key, rate in batch_rate.items()}
         summary["batch_vs_numpy"] = round(batch_rate["batch"] / batch_rate["batch_numpy"], 2)

@@ -2,6 +2,7 @@
 
 import math
 
+import numpy as np
 import pytest
 import torch
 
@@ -13,6 +14,8 @@ from agrl_ros.attribution import (
     lrp,
     lrp_from_trace,
     lrp_reference,
+    reference_state,
+    rule_reference,
     stabilise,
     vanishing_hidden_state,
 )
@@ -164,3 +167,54 @@ def test_global_importance_is_mean_absolute_greedy_relevance():
     r = lrp_from_trace(trace)[torch.arange(300), greedy].detach()
     torch.testing.assert_close(u, r.abs().mean(0), atol=1e-6, rtol=1e-5)
     torch.testing.assert_close(global_importance(torch.tensor([[1.0, -2.0], [-3.0, 0.0]])), torch.tensor([2.0, 1.0]))
+
+
+def test_reference_state_is_the_empty_road_and_rules_are_checked():
+    names = ["ego.presence", "ego.x", "leader.presence", "leader.vx"]
+    assert reference_state(names).tolist() == [1.0, 0.0, 0.0, 0.0]
+    assert rule_reference("lrp", names) is None
+    np.testing.assert_array_equal(rule_reference("lrp-ref", names), reference_state(names))
+    with pytest.raises(ValueError, match="lrp, lrp-ref"):
+        rule_reference("deeplift", names)
+
+
+def test_reference_rule_sums_to_q_minus_the_reference_q():
+    model = trained_looking_model().double()
+    x0 = reference_state([f"{slot}.{f}" for slot in ("ego", *"abcde") for f in ("presence", *"xyuvw")])
+    states = torch.cat([vanishing_states(model, 4), random_states(128).double()])
+    out = attribute(model, states, reference=x0)
+    q0 = model(torch.from_numpy(x0).double()[None]).detach()
+    total = out.relevance.sum(-1) + out.residual
+    torch.testing.assert_close(total, out.q, rtol=1e-12, atol=1e-12)
+    # the residual is Q(x₀) and what ε absorbed, which stays small: ΔR_k / Δh_k is a bounded slope, not 1/h_k
+    assert (out.residual - q0).abs().max() < 1e-4
+    assert (out.relevance.sum(-1) - (out.q - q0)).abs().max() < 1e-4
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
+def test_a_feature_equal_to_its_reference_gets_no_relevance(dtype):
+    model = trained_looking_model(12, 3, seed=4).to(dtype)
+    x0 = torch.zeros(12, dtype=dtype)
+    x0[0] = 1.0
+    states = random_states(32, 12).to(dtype)
+    at_reference = torch.rand(32, 12) < 0.4
+    states[at_reference] = x0.expand(32, 12)[at_reference]
+    at_reference = states == x0  # presence flags may equal it already
+    relevance = lrp(model, states, reference=x0)
+    assert relevance.abs().amax(1)[at_reference].max() <= 1e-6 * relevance.abs().max()
+    assert (relevance.abs().amax(1)[~at_reference] > 0).all()
+
+
+def test_reference_rule_equals_slow_explicit_loop_and_its_residual():
+    model = trained_looking_model(12, 5, seed=3)
+    x0 = torch.rand(12) * 2 - 1
+    s = random_states(4, 12)
+    out = attribute(model, s, reference=x0)
+    for b in range(4):
+        torch.testing.assert_close(
+            out.relevance[b].double(), lrp_reference(model, s[b], reference=x0), atol=2e-5, rtol=1e-4
+        )
+        torch.testing.assert_close(
+            out.residual[b].double(), absorbed_reference(model, s[b], reference=x0), atol=2e-5, rtol=1e-4
+        )
+    assert (out.residual.abs() > 1e-3).any(), "Q(x₀) is in the residual"

@@ -196,3 +196,25 @@ def test_feature_count_must_match_model():
     model, _ = model_and_states()
     with pytest.raises(ValueError, match="feature names"):
         AttributionGuidedPolicy(model, NAMES[:30])
+
+
+def test_reference_rule_changes_the_explanation_not_the_exploration():
+    model, states = model_and_states(4)
+    paper = AttributionGuidedPolicy(model, NAMES, seed=3)
+    by_reference = AttributionGuidedPolicy(model, NAMES, seed=3, attribution="lrp-ref")
+    x0 = by_reference.reference
+    assert x0[NAMES.index("ego.presence")] == 1.0 and np.count_nonzero(x0) == 1
+    q0 = model(torch.from_numpy(x0)[None]).detach().numpy()[0]
+    for s in states[:24]:
+        a, b = paper.decide(s, epsilon=0.5), by_reference.decide(s, epsilon=0.5)
+        assert (a.action, a.explored) == (b.action, b.explored)
+        np.testing.assert_array_equal(a.attribution_change, b.attribution_change)
+        np.testing.assert_array_equal(a.relevance_perturbed, b.relevance_perturbed)
+        # relevance sums to Q(s) − Q(x₀): the reference's Q is in the residual
+        np.testing.assert_allclose(b.relevance.astype(np.float64).sum(-1) + b.residual, b.q, rtol=1e-6, atol=1e-6)
+        np.testing.assert_allclose(b.residual, q0, atol=1e-3)
+        absent = s == x0
+        assert np.all(b.relevance[:, absent] == 0.0)
+    assert paper.rng.bit_generator.state == by_reference.rng.bit_generator.state
+    with pytest.raises(ValueError, match="attribution rule"):
+        AttributionGuidedPolicy(model, NAMES, attribution="lrp-eps")

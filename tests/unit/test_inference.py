@@ -5,7 +5,7 @@ import copy
 import numpy as np
 import torch
 
-from agrl_ros.attribution import attribute, lrp, vanishing_hidden_state
+from agrl_ros.attribution import attribute, lrp, reference_state, vanishing_hidden_state
 from agrl_ros.inference import NumpyPAEKAN
 from agrl_ros.models import PAEKAN
 
@@ -87,3 +87,26 @@ def test_relevance_plus_residual_is_q_on_the_numpy_path_where_a_hidden_activatio
         assert (np.abs(out.residual[:4]) / np.abs(out.q[:4])).max() > 1e-2, "the stabiliser absorbed a clear share"
         torch_residual = attribute(model, torch.from_numpy(states)).residual.numpy()
         np.testing.assert_allclose(out.residual[4:], torch_residual[4:], atol=1e-4)
+
+
+def test_reference_rule_on_the_numpy_path_equals_torch():
+    torch.manual_seed(4)
+    model = PAEKAN(36, 3)
+    with torch.no_grad():
+        for p in model.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    x0 = reference_state(
+        [f"{slot}.{f}" for slot in ("ego", *"abcde") for f in ("presence", "x", "y", "vx", "vy", "ax")]
+    )
+    states = np.random.default_rng(2).uniform(-1, 1, (64, 36)).astype(np.float32)
+    states[:, 6::6] = 0.0  # absent vehicles' presence, as in real states: equal to the reference
+    engine = NumpyPAEKAN(model)
+    out = engine(states, reference=x0)
+    expected = attribute(model, torch.from_numpy(states), reference=x0)
+    np.testing.assert_allclose(out.q, expected.q.numpy(), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(out.relevance, expected.relevance.numpy(), rtol=1e-4, atol=1e-4)
+    np.testing.assert_allclose(out.residual, expected.residual.numpy(), rtol=1e-4, atol=1e-4)
+    total = out.relevance.astype(np.float64).sum(-1) + out.residual
+    np.testing.assert_array_less(np.abs(total - out.q), 1e-6 * (np.abs(out.q) + np.abs(out.residual)) + 1e-12)
+    assert np.abs(out.relevance[:, :, 6::6]).max() <= 1e-6 * np.abs(out.relevance).max(), "equal to x₀: none"
+    assert not np.allclose(out.relevance, engine(states).relevance, atol=1e-3), "a rule of its own"

@@ -109,6 +109,57 @@ def test_relevance_plus_residual_is_q_where_a_hidden_activation_vanishes():
         np.testing.assert_array_less(np.abs(batch.residual[b] - expected), bound)
 
 
+def empty_road(model: PAEKAN) -> np.ndarray:
+    x0 = np.zeros(model.n_features, np.float32)
+    x0[0] = 1.0  # ego.presence
+    return x0
+
+
+@pytest.mark.parametrize(
+    "model",
+    [PAEKAN(36, 3), PAEKAN(42, 5, gate=False), PAEKAN(20, 4, hidden=8, grid_size=7)],
+    ids=["paekan", "kan-idrl", "wider-finer"],
+)
+def test_reference_rule_equals_the_numpy_reference(model):
+    model = trained_like(model, 10)
+    fused, reference = kernel.FusedPAEKAN(model), NumpyPAEKAN(model)
+    rng = np.random.default_rng(1)
+    for x0 in (empty_road(model), rng.uniform(-1, 1, model.n_features).astype(np.float32)):
+        states = states_for(model, 128, seed=11)
+        at_reference = rng.random(states.shape) < 0.3  # absent vehicles under the empty road, say
+        states[at_reference] = np.broadcast_to(x0, states.shape)[at_reference]
+        out, ref = fused(states, x0), reference(states.astype(np.float64), x0)
+        np.testing.assert_array_equal(out.q, fused(states).q)
+        with torch.no_grad():
+            hidden = model.trace(torch.from_numpy(np.vstack([states, x0]))).hidden.numpy()
+        clear = np.abs(hidden[:-1] - hidden[-1]).min(-1) > 1e-3
+        assert clear.sum() > 100
+        assert_relevance_close(out.relevance[clear], ref.relevance[clear], 1e-5)
+        np.testing.assert_allclose(out.residual[clear], ref.residual[clear], rtol=1e-4, atol=1e-4)
+        total = out.relevance.astype(np.float64).sum(-1) + out.residual
+        np.testing.assert_array_less(np.abs(total - out.q), 1e-6 * (np.abs(out.q) + np.abs(out.residual)) + 1e-12)
+        equal = states == x0  # a feature at its reference value gets exactly nothing, for every action
+        assert equal.sum() > 100 and np.all(out.relevance.transpose(0, 2, 1)[equal] == 0.0)
+
+
+def test_decision_with_a_reference_explains_by_it_and_explores_by_the_paper_rule():
+    model = trained_like(PAEKAN(36, 3), 12)
+    fused = kernel.FusedPAEKAN(model)
+    sigma = np.tile(np.array([0.0, 0.03, 0.03, 0.02, 0.02, 0.01], np.float32), 6)
+    states = states_for(model, 64, seed=13)
+    noise = np.random.default_rng(3).standard_normal(states.shape, dtype=np.float32)
+    x0 = empty_road(model)
+    paper, by_reference = fused.decision(states, noise, sigma), fused.decision(states, noise, sigma, reference=x0)
+    for field in ("q", "relevance_perturbed", "attribution_change"):  # exploration's arrays: the same bits
+        np.testing.assert_array_equal(getattr(by_reference, field), getattr(paper, field))
+    batch = fused(states, x0)
+    np.testing.assert_array_equal(by_reference.relevance, batch.relevance)
+    np.testing.assert_array_equal(by_reference.residual, batch.residual)
+    np.testing.assert_array_equal(paper.relevance, fused(states).relevance)
+    with pytest.raises(ValueError, match="reference must be"):
+        fused(states, x0[:-1])
+
+
 def test_batch_mode_equals_one_state_at_a_time():
     model = trained_like(PAEKAN(36, 3), 1)
     fused = kernel.FusedPAEKAN(model)
@@ -148,11 +199,11 @@ def test_fused_decision_equals_the_reference_at_s_and_s_tilde(metric):
     assert chosen == [argmax_random_ties(d, rng_b) for d in expected[clear].astype(np.float32)]
 
 
-@pytest.mark.parametrize("metric", ["euclidean", "topk"])
-def test_policy_decisions_and_draws_are_the_same_on_both_paths(metric):
+@pytest.mark.parametrize(("metric", "rule"), [("euclidean", "lrp"), ("topk", "lrp"), ("euclidean", "lrp-ref")])
+def test_policy_decisions_and_draws_are_the_same_on_both_paths(metric, rule):
     model = trained_like(PAEKAN(36, 3), 4)
-    fast = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11)
-    slow = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11)
+    fast = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11, attribution=rule)
+    slow = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11, attribution=rule)
     slow.engine = NumpyPAEKAN(model)
     assert isinstance(fast.engine, kernel.FusedPAEKAN)
     states = states_for(model, 96, seed=5)
@@ -165,6 +216,7 @@ def test_policy_decisions_and_draws_are_the_same_on_both_paths(metric):
         if ok:
             assert_relevance_close(a.relevance, b.relevance, 1e-4)
             assert_relevance_close(a.relevance_perturbed, b.relevance_perturbed, 1e-4)
+            np.testing.assert_allclose(a.residual, b.residual, rtol=1e-4, atol=1e-4)
         explored += a.explored
     assert 20 < explored < 76, "both kinds of step were exercised"
     assert fast.rng.bit_generator.state == slow.rng.bit_generator.state, "the same draws, in the same order"
