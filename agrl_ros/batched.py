@@ -174,11 +174,10 @@ def _fused_available() -> bool:
 class SeedUpdates:
     """Every due seed's update in one call: ``learn(agents)`` → one stats dict (or None) per agent, in order."""
 
-    def __init__(self, agents: list[Agent], path: str) -> None:
+    def __init__(self, path: str) -> None:
         self.path = path
         self._fused: Any = None
         self._members: tuple[int, ...] = ()
-        self.agents = agents
 
     def learn(self, agents: list[Agent]) -> list[dict[str, float] | None]:
         due = [a for a in agents if a.learn_due()]
@@ -193,19 +192,14 @@ class SeedUpdates:
         return [stats.get(id(a)) for a in agents]
 
     def _fused_for(self, due: list[Agent]) -> Any:
-        """The fused step over exactly the due agents (rebuilt, state handed back first, when the set changes)."""
+        """The fused step over exactly the due agents, rebuilt when that set changes (a seed finished). The
+        agents' torch parameters and Adam state are views of its arrays, so nothing needs handing back."""
         members = tuple(id(a) for a in due)
         if members != self._members:
             from agrl_ros.kan_update import FusedKANUpdate
 
-            self.sync()
             self._fused, self._members = FusedKANUpdate(due), members
         return self._fused
-
-    def sync(self) -> None:
-        """Hand the fused step's state (weights, Adam moments) back to the agents' torch objects."""
-        if self._fused is not None:
-            self._fused.sync_to_torch()
 
 
 # ---- one seed's run -------------------------------------------------------------------------------------------
@@ -297,7 +291,7 @@ def train_seeds(
 
             left = sum(max(0, r.episodes - r.episode) for r in runs if not r.finished)
             bar = tqdm(total=left, desc=f"{method} {scenario} {len(runs)} seeds", unit="ep", dynamic_ncols=True)
-        _loop(runs, envs, SeedUpdates([r.agent for r in runs], path), checkpoint_every, bar, profile)
+        _loop(runs, envs, SeedUpdates(path), checkpoint_every, bar, profile)
     finally:
         if bar is not None:
             bar.total = bar.n  # runs that spent their decision budget end before their episode count
@@ -363,7 +357,7 @@ def _loop(
         for r in list(active):
             _, _, terminated, truncated, _, first_obs = results[r.index]
             if terminated or truncated:
-                _end_episode(r, updates, checkpoint_every, time.perf_counter() - start)
+                _end_episode(r, checkpoint_every, time.perf_counter() - start)
                 if bar is not None:
                     bar.update(1)
                     bar.set_postfix(collisions=sum(x.log.collisions for x in runs))
@@ -375,13 +369,12 @@ def _loop(
         profile.update(spent)
 
 
-def _end_episode(run: SeedRun, updates: SeedUpdates, checkpoint_every: int, elapsed: float) -> None:
+def _end_episode(run: SeedRun, checkpoint_every: int, elapsed: float) -> None:
     row = episode_row(run.episode, run.metrics.summary(), run.agent, run.epsilon, run.explored)
     row["wall_s"] = round(run.wall_offset + elapsed, 2)
     row["loss"] = round(float(np.mean(run.losses)), 6) if run.losses else ""
     run.log.episode(row, float(np.mean(run.losses)) if run.losses else None)
     run.episode += 1
     if run.episode % checkpoint_every == 0 or run.finished:
-        updates.sync()
         run.agent.save(run.out / LAST, extra={"episodes_done": run.episode, "wall_s": row["wall_s"]})
         run.log.checkpoint()

@@ -93,3 +93,27 @@ def test_batched_seeds_on_the_jit_engine_equal_single_runs(tmp_path):
     for seed, out in zip(SEEDS[:2], outs, strict=True):
         train("lane-change", "dueling", seed, tmp_path / f"single{seed}", **common)
         _same(_result(out), _result(tmp_path / f"single{seed}"))
+
+
+@pytest.mark.parametrize("method", ["agrl-uniform-pa", "kan-idrl"])
+def test_the_fused_update_gives_each_seed_the_run_it_makes_alone(tmp_path, method):
+    """The fused step's arithmetic per seed does not depend on the other seeds in the call: S = 3 equals three
+    batches of one, bit for bit; and it learns (its weights leave the torch path's by rounding only)."""
+    batched = _batched(tmp_path, method, "fused")
+    for seed, result in zip(SEEDS, batched, strict=True):
+        _same(result, _batched(tmp_path, method, "fused", seeds=[seed], tag=f"alone{seed}")[0])
+    torch_path = _batched(tmp_path, method, "torch", tag="torch")
+    for (rows_f, w_f), (rows_t, w_t) in zip(batched, torch_path, strict=True):
+        assert int(rows_f[-1]["updates"]) > 20
+        for key in w_t:
+            torch.testing.assert_close(w_f[key], w_t[key], rtol=1e-2, atol=1e-3)
+
+
+def test_a_resumed_fused_batch_continues_each_seed(tmp_path):
+    whole = _batched(tmp_path, "agrl-uniform-pa", "fused", tag="whole")
+    outs = [tmp_path / "parts" / f"s{s}" for s in SEEDS]
+    common = dict(env_config=ENV, max_steps=90, progress=False, tensorboard=False, update="fused", **SMALL)
+    train_seeds("lane-change", "agrl-uniform-pa", SEEDS, outs, episodes=2, checkpoint_every=1, **common)
+    train_seeds("lane-change", "agrl-uniform-pa", SEEDS, outs, episodes=4, resume=True, **common)
+    for out, result in zip(outs, whole, strict=True):
+        _same(_result(out), result)
