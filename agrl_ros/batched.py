@@ -152,7 +152,7 @@ def child_process_wanted(n: int) -> bool:
 # ---- the updates of all seeds ---------------------------------------------------------------------------------
 def resolve_update(update: str, method: str) -> str:
     """``auto``: the fused step for the KAN methods (where it exists), torch otherwise; ``AGRL_UPDATE`` overrides."""
-    update = os.environ.get("AGRL_UPDATE", update)
+    update = os.environ.get("AGRL_UPDATE") or update
     if update not in UPDATE_PATHS:
         raise ValueError(f"unknown update path {update!r}; choose from {UPDATE_PATHS}")
     kan = method_spec(method).backbone == "kan"
