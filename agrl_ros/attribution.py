@@ -44,6 +44,7 @@ basis' own reference and ``inference.NumpyPAEKAN`` (run on float64 states) the c
 from __future__ import annotations
 
 import copy
+import dataclasses
 import math
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -115,10 +116,14 @@ def residual(q: Tensor, relevance: Tensor) -> Tensor:
     return (q.double() - relevance.double().sum(-1)).to(q.dtype)
 
 
-def _reference_trace(model: PAEKAN, reference: Tensor | np.ndarray | None, like: Tensor) -> KANTrace | None:
+def _traces(model: PAEKAN, states: Tensor, reference: Tensor | np.ndarray | None) -> tuple[KANTrace, KANTrace | None]:
+    """The trace of ``states`` and, with a reference, of x₀: one forward pass of both, so that a feature equal to
+    its reference value goes through the same arithmetic and gets exactly 0."""
     if reference is None:
-        return None
-    return model.trace(torch.as_tensor(reference).to(like).reshape(1, -1))
+        return model.trace(states), None
+    both = model.trace(torch.cat([states, torch.as_tensor(reference).to(states).reshape(1, -1)]))
+    parts = [getattr(both, f.name) for f in dataclasses.fields(both)]
+    return KANTrace(*(p[:-1] for p in parts)), KANTrace(*(p[-1:] for p in parts))
 
 
 def attribute(
@@ -127,8 +132,8 @@ def attribute(
     """Q, LRP-KAN relevance and the residual of every state, for every action (torch: the training path);
     ``reference`` x₀ [F] for the reference-point rule (``rule_reference``)."""
     with torch.no_grad():
-        trace = model.trace(states)
-        relevance = lrp_from_trace(trace, eps, _reference_trace(model, reference, states))
+        trace, at_reference = _traces(model, states, reference)
+        relevance = lrp_from_trace(trace, eps, at_reference)
         return Attribution(trace.q, relevance, residual(trace.q, relevance))
 
 
@@ -140,7 +145,8 @@ def lrp(model: PAEKAN, states: Tensor, eps: float = EPSILON, reference: Tensor |
     activation (difference) is near 0; ``attribute`` also returns the residual that makes it exact everywhere.
     """
     with torch.no_grad():
-        return lrp_from_trace(model.trace(states), eps, _reference_trace(model, reference, states))
+        trace, at_reference = _traces(model, states, reference)
+        return lrp_from_trace(trace, eps, at_reference)
 
 
 # ----------------------------------------------------------------------------------------------------------
