@@ -3,7 +3,9 @@
 from __future__ import annotations
 
 import contextlib
+import signal
 import sys
+import threading
 import time
 from collections.abc import Callable
 from typing import Any
@@ -13,7 +15,7 @@ from rcl_interfaces.msg import FloatingPointRange, IntegerRange, ParameterDescri
 from rclpy.exceptions import InvalidParameterTypeException, InvalidParameterValueException
 from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
-from rclpy.signals import SignalHandlerGuardCondition
+from rclpy.signals import SignalHandlerGuardCondition, uninstall_signal_handlers
 
 from msg_spec import TOPICS, encode_json, message_class, qos_profile
 
@@ -192,7 +194,9 @@ class LockstepWait:
         self.subscription = subscription
         self.context = node.context
         self.wait_set = one_subscription_wait_set(node.context)
-        self.sigint = SignalHandlerGuardCondition(node.context)  # Ctrl-C wakes the wait
+        self.sigint: SignalHandlerGuardCondition | None = SignalHandlerGuardCondition(node.context)  # Ctrl-C wakes
+        # run_node destroys it, after rclpy's signal thread has stopped and before the node's entities go
+        node.__dict__.setdefault("_lockstep_waits", []).append(self)
 
     def spin_once(self, timeout_sec: float, busy_sec: float = 0.0) -> bool:
         """Wait up to ``timeout_sec`` for a message and run the callback on it; True if one was handled.
@@ -210,6 +214,8 @@ class LockstepWait:
 
     def _take(self, timeout_ns: int) -> bool:
         sub, wait_set = self.subscription, self.wait_set
+        if self.sigint is None:
+            raise ExternalShutdownException()
         wait_set.clear_entities()
         wait_set.add_subscription(sub.handle)
         wait_set.add_guard_condition(self.sigint.handle)
@@ -226,14 +232,20 @@ class LockstepWait:
         return True
 
     def destroy(self) -> None:
-        """Unregister the Ctrl-C guard condition (before the subscription goes)."""
+        """Empty and free the wait set, then unregister and free the Ctrl-C guard condition; the subscription
+        itself is the node's. Idempotent. Safe only while no signal is being handled (see ``run_node``)."""
+        if self.sigint is None:
+            return
+        self.wait_set.clear_entities()
+        self.wait_set.destroy_when_not_in_use()
         self.sigint.destroy()
+        self.sigint = None
 
 
 def spin_lockstep(node: Node, executor: SingleThreadedExecutor, subscription: Any, poll_s: float = 0.05) -> None:
     """``executor.spin()`` for a node that answers one topic in lock step: that subscription through a
     ``LockstepWait``, and after each message or ``poll_s`` of quiet the executor for everything else."""
-    hot = LockstepWait(node, subscription)
+    hot = LockstepWait(node, subscription)  # destroyed by run_node, in its order
     while node.context.ok():
         hot.spin_once(poll_s)
         executor.spin_once(timeout_sec=0)
@@ -250,11 +262,20 @@ def run_node(
     its cleanup (``node.close()``: the trainer's last checkpoint, the recorder's bag close). A node that
     cannot start prints one line instead of a traceback and exits with status 2 for a bad parameter value
     (``ParameterError``), 1 for anything else (an unreadable initial checkpoint, say).
+
+    SIGINT stops a node the way SIGTERM does, through rclpy's context shutdown alone: Python's own handler
+    (KeyboardInterrupt) is set to ignore first, because a KeyboardInterrupt raised inside an rclpy call
+    surfaces as a RuntimeError at a random point. Loops that do not spin check ``node.context.ok()``.
+    Teardown order: rclpy's signal thread first (``stop_signal_thread``), then the lock-step wait sets, then
+    ``close()``, then the node's entities, the executor and the context.
     """
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # rclpy's handler, installed next, chains to nothing
     rclpy.init(args=sys.argv if args is None else args)
     executor = SingleThreadedExecutor()
     node: Node | None = None
     code = 0
+    signalled = False
     try:
         node = make()
         executor.add_node(node)
@@ -263,12 +284,20 @@ def run_node(
         else:
             code = int(body(node, executor) or 0)
     except (KeyboardInterrupt, ExternalShutdownException):
-        pass
+        signalled = True
     except StartupError as err:
         print(f"[ERROR] {err}", file=sys.stderr)
         code = 2 if isinstance(err, ParameterError) else 1
+    except Exception:
+        # rclpy raises RCLError ("context is not valid") when the shutdown lands inside one of its calls
+        if executor.context.ok():
+            raise
+        signalled = True
     finally:
+        stop_signal_thread(executor.context, signalled)
         if node is not None:
+            for wait in node.__dict__.get("_lockstep_waits", []):
+                wait.destroy()
             close = getattr(node, "close", None)
             if close is not None:
                 close()
@@ -277,6 +306,24 @@ def run_node(
         executor.shutdown()
         rclpy.try_shutdown()
     return code
+
+
+def stop_signal_thread(context: Any, signalled: bool) -> None:
+    """Stop rclpy's signal thread before anything it touches is destroyed.
+
+    On SIGINT or SIGTERM that thread triggers every registered Ctrl-C guard condition (the executor's, each
+    ``LockstepWait``'s) and then shuts the context down, holding no lock against their destruction: one
+    destroyed during that pass is a use after free (SIGSEGV). The context is shut down last in a pass, so
+    once it is not ok the pass is over; uninstalling the handlers then joins the thread, and a second signal
+    during teardown cannot start another pass: SIGINT stays ignored (the process is ending), SIGTERM terminates.
+    """
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # replaces rclpy's handler: no new pass
+    if signalled:
+        deadline = time.monotonic() + 5.0  # a bound only: the join below also waits for a pass in progress
+        while context.ok() and time.monotonic() < deadline:
+            time.sleep(0.01)  # releases the GIL to the signal thread
+    uninstall_signal_handlers()
 
 
 class StartupError(RuntimeError):

@@ -17,6 +17,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
 from agrl_ros.checkpoint import CheckpointError, load_checkpoint, shipped_policy_path
@@ -200,6 +201,8 @@ class DecisionNode(Node):
         try:
             self._decide(msg)
         except Exception as err:  # noqa: BLE001 - no input may take the vehicle's decider down
+            if not self.context.ok():  # stopping: the answer could not go out, and nobody is waiting for it
+                raise ExternalShutdownException() from None
             self.get_logger().error(f"observation not handled: {type(err).__name__}: {err}")
 
     def _decide(self, msg: Any) -> None:
