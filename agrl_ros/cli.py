@@ -53,16 +53,24 @@ def _usage(group: str) -> str:
     names = _names(package)
     if not group:
         names = ["bench", *names]
+    width = max(len(n) for n in names)
     for name in names:
         if not group and name == "bench":
-            lines.append("  bench      benchmarks: " + ", ".join(_names(GROUPS["bench"])))
+            lines.append(f"  {'bench':<{width}}  benchmarks: " + ", ".join(_names(GROUPS["bench"])))
             continue
-        lines.append(f"  {name.replace('_', '-'):<10} {_summary(package, name)}")
+        lines.append(f"  {name.replace('_', '-'):<{width}}  {_summary(package, name)}")
     return "\n".join(lines)
 
 
 def main(argv: list[str] | None = None) -> int:
-    argv = list(sys.argv[1:] if argv is None else argv)
+    try:
+        return _main(list(sys.argv[1:] if argv is None else argv))
+    except BrokenPipeError:  # `agrl ... | head` closed stdout: stop quietly (the Python docs' recipe)
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 141
+
+
+def _main(argv: list[str]) -> int:
     group = ""
     if argv and argv[0] == "bench":
         group, argv = "bench", argv[1:]

@@ -22,7 +22,9 @@ def test_the_name_list_imports_no_command() -> None:
     )
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=60)
     assert result.returncode == 0 and result.stdout.strip().endswith("[]"), result.stdout[-500:]
-    assert "train      Train one method on one scenario" in result.stdout
+    rows = [line for line in result.stdout.splitlines() if line.startswith("  ")]
+    assert any(line.split()[0] == "train" and "Train one method on one scenario" in line for line in rows)
+    assert len({len(line) - len(line[2:].split(maxsplit=1)[1]) for line in rows}) == 1  # one column for the text
 
 
 @pytest.mark.parametrize(("argv", "hint"), [(["trian"], "'train'"), (["bench", "decison"], "'decision'")])
@@ -52,3 +54,14 @@ def test_the_fleet_bar_ends_at_its_count() -> None:
     assert (bar.n, bar.total) == (361, 361)
     bar.close()
     assert "361/361" in out.getvalue() and "361/300" not in out.getvalue()
+
+
+@pytest.mark.processes
+def test_a_closed_pipe_is_no_traceback() -> None:
+    """``agrl --help | head -1``: the reader goes away early; the command stops without a traceback."""
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "agrl_ros.cli", "--help"], stdout=subprocess.PIPE, stderr=subprocess.PIPE, bufsize=0
+    )
+    proc.stdout.close()  # nothing will read what it prints
+    err = proc.stderr.read().decode()
+    assert proc.wait(60) in (0, 141) and "Traceback" not in err, err
