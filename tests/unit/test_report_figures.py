@@ -3,6 +3,8 @@ relevance colour scale shared with the viewers (agrl_ros.viewers)."""
 
 from __future__ import annotations
 
+import csv
+import json
 from pathlib import Path
 
 import matplotlib.image
@@ -13,8 +15,19 @@ from agrl_ros.attribution import lrp
 from agrl_ros.checkpoint import load_checkpoint, shipped_policy_path
 from agrl_ros.report import find_runs, group
 from agrl_ros.report.plots import band, heatmap_figure, learning_curves_figure, plot_learning_curves
+from agrl_ros.training import CSV_COLUMNS
 from agrl_ros.viewers import relevance_colour, scale
-from tests.unit.test_report_runs import make_run
+
+
+def make_run(folder: Path, method: str, seed: int, returns: list[float]) -> None:
+    """A run directory in the training loop's layout: run.json and one episodes.csv row per return."""
+    folder.mkdir(parents=True)
+    (folder / "run.json").write_text(json.dumps({"scenario": "lane-change", "method": method, "seed": seed}))
+    with (folder / "episodes.csv").open("w", newline="") as f:
+        writer = csv.DictWriter(f, CSV_COLUMNS)
+        writer.writeheader()
+        for e, ret in enumerate(returns):
+            writer.writerow({**dict.fromkeys(CSV_COLUMNS, 0), "episode": e, "return": ret, "total_steps": 10 * (e + 1)})
 
 
 def test_every_metric_in_a_grid_that_fits_a_readme(tmp_path: Path) -> None:
