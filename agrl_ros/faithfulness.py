@@ -64,6 +64,7 @@ class MethodScores:
     zero_abs_share: float  # share of Σ|r| on inputs that are 0
     top_is_zero: float  # share of states whose top-|r| feature is an input at 0
     randomisation_spearman: float | None  # None for the random order
+    top_features: list[tuple[str, float]] = field(default_factory=list)  # most frequent top-|r| features, share
     deletion_curve: list[float] = field(default_factory=list)  # mean D_k, k = 0…K
     insertion_curve: list[float] = field(default_factory=list)  # mean I_k, k = 0…K
 
@@ -137,6 +138,13 @@ def zero_input_figures(states: Tensor, relevance: Tensor) -> tuple[float, float]
     share = float((magnitude * zero).sum() / magnitude.sum().clamp_min(1e-30))
     top = magnitude.argmax(1)
     return share, float(zero[torch.arange(len(states)), top].double().mean())
+
+
+def top_features(relevance: Tensor, feature_names: Sequence[str], n: int = 3) -> list[tuple[str, float]]:
+    """The ``n`` features most often ranked first by |r|, with the share of states in which each is."""
+    counts = torch.bincount(relevance.abs().argmax(1), minlength=len(feature_names))
+    order = torch.argsort(counts, descending=True, stable=True)[:n]
+    return [(feature_names[i], float(counts[i]) / len(relevance)) for i in order.tolist() if counts[i] > 0]
 
 
 def average_ranks(values: np.ndarray) -> np.ndarray:
@@ -237,6 +245,7 @@ def evaluate(
             zero_abs_share=zero_share,
             top_is_zero=top_zero,
             randomisation_spearman=stable,
+            top_features=top_features(relevance, feature_names),
             deletion_curve=[float(v) for v in deletion.mean(0)],
             insertion_curve=[float(v) for v in insertion.mean(0)],
         )
@@ -267,6 +276,15 @@ def markdown_table(report: dict[str, Any]) -> str:
             f"| {100 * s['zero_abs_share']:.0f} % | {100 * s['top_is_zero']:.0f} % "
             f"| {number(s['randomisation_spearman'], 2)} |"
         )
+    return "\n".join(lines)
+
+
+def top_feature_table(report: dict[str, Any]) -> str:
+    """Which features each method most often ranks first (by |r|), as a markdown table."""
+    lines = ["| method | most often the top feature (share of states) |", "| --- | --- |"]
+    for method, s in report["methods"].items():
+        tops = ", ".join(f"`{name}` {100 * share:.0f} %" for name, share in s["top_features"])
+        lines.append(f"| {LABELS.get(method, method)} | {tops} |")
     return "\n".join(lines)
 
 

@@ -52,7 +52,7 @@ def targets(report: dict[str, Any]) -> dict[str, Any]:
 
 
 def markdown(report: dict[str, Any], command: str) -> str:
-    from agrl_ros.faithfulness import DELETION_STEPS, markdown_table
+    from agrl_ros.faithfulness import DELETION_STEPS, markdown_table, top_feature_table
 
     t = report["targets"]
     residual = report["residual"]
@@ -68,6 +68,8 @@ def markdown(report: dict[str, Any], command: str) -> str:
             "(agrl_ros/faithfulness.py says how each figure is made).",
             "",
             markdown_table(report),
+            "",
+            top_feature_table(report),
             "",
             f"Issue 25's targets for `lrp-ref`: deletion AOPC {100 * t['lrp_ref_deletion_vs_ig']:.0f} % of "
             f"IntegratedGradients' (target ≥ {100 * TARGET_SHARE_OF_IG:.0f} %: "

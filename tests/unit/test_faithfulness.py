@@ -110,6 +110,9 @@ def test_evaluate_reports_every_method_and_the_table_names_them():
         assert np.isfinite([s["deletion_aopc"], s["insertion_aopc"], s["infidelity"]]).all()
         assert len(s["deletion_curve"]) == 5
         assert (s["randomisation_spearman"] is None) == (name == "random")
+        shares = [share for _, share in s["top_features"]]
+        assert shares == sorted(shares, reverse=True) and 0 < sum(shares) <= 1
+        assert {feature for feature, _ in s["top_features"]} <= set(NAMES)
     assert report["methods"]["lrp-ref"]["zero_abs_share"] == 0.0
     assert report["residual"]["lrp-ref"]["max"] < 1e-4
     table = markdown_table(report)
