@@ -25,6 +25,7 @@ its own tensors.
 from __future__ import annotations
 
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numba
@@ -458,6 +459,20 @@ def update_kernel(
         )
 
 
+@dataclass
+class StackedBatch:
+    """S batches as the kernel reads them (``FusedKANUpdate.stack``); passed to ``update`` it is not checked again."""
+
+    obs: np.ndarray  # [S, B, F] float32
+    action: np.ndarray  # [S, B] int64
+    reward: np.ndarray  # [S, B] float32
+    next_obs: np.ndarray  # [S, B, F] float32
+    terminated: np.ndarray  # [S, B] float32 (1 = no bootstrap)
+
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return self.obs, self.action, self.reward, self.next_obs, self.terminated
+
+
 def _grid(layer: Any) -> np.ndarray:
     lo, hi = layer.grid_range
     return np.array([lo, hi, layer.grid_size / (hi - lo), layer.grid_size], dtype=np.float64)
@@ -590,9 +605,10 @@ class FusedKANUpdate:
             self._vectors[key].append(vector)
         self._vectors["step"].append(steps)
 
-    def _stack(self, batches: Any) -> tuple[np.ndarray, ...]:
+    def stack(self, batches: Any) -> StackedBatch:
         """obs [S, B, F], action [S, B], reward [S, B], next_obs [S, B, F], terminated [S, B] as the kernel's
-        arrays, from one object with those stacked fields or a sequence of S ``replay.Batch``."""
+        arrays, from one object with those stacked fields (arrays or tensors) or a sequence of S
+        ``replay.Batch``; checked against this update's seeds and model."""
         fields = ("obs", "action", "reward", "next_obs", "terminated")
         if isinstance(batches, Sequence):
             if len(batches) != self.n_seeds:
@@ -615,7 +631,7 @@ class FusedKANUpdate:
         n_actions = int(self._layout[2]) - 1
         if action.min() < 0 or action.max() >= n_actions:
             raise ValueError(f"actions must lie in [0, {n_actions})")
-        return obs, action, reward, next_obs, terminated
+        return StackedBatch(obs, action, reward, next_obs, terminated)
 
     def _run(self, batches: Any, apply: bool) -> list[dict[str, float]]:
         v = self._vectors
@@ -625,7 +641,7 @@ class FusedKANUpdate:
             v["m"],
             v["v"],
             v["step"],
-            *self._stack(batches),
+            *(batches if isinstance(batches, StackedBatch) else self.stack(batches)).arrays(),
             self._layout,
             self._grid,
             self._poly,

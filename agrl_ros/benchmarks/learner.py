@@ -4,6 +4,11 @@ Update time: one ``Agent.learn()`` (sample 256, TD target, backward, Adam, soft 
 Decisions/s: the real scenario env in the loop (act → step → observe [→ learn]), with and without the
 simulator's share (the agent-only rate counts just act + observe [+ learn]). ε is held at 0.3 so AGRL's
 exploratory attribution pass runs on about a third of the decisions.
+
+``--fused``: instead, ms per seed-update of the fused KAN training step (``agrl_ros.kan_update``) for S seeds
+per call (``--seeds``, numba threads ``--numba-threads``) against ``Agent.learn`` in the same run, each
+method's update drawing its batch from replay as ``Agent.learn`` does; also the kernel alone on a batch
+already stacked. Times are the best of ``--repeats`` rounds (the machine is shared: the least disturbed).
 """
 
 from __future__ import annotations
@@ -31,6 +36,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--scenario", default="lane-change")
     parser.add_argument("--threads", type=int, default=1)
     parser.add_argument("--json", action="store_true")
+    parser.add_argument("--fused", action="store_true", help="only the fused KAN update against Agent.learn")
+    parser.add_argument("--seeds", type=int, nargs="*", default=[1, 4, 16], help="seeds per fused call (--fused)")
+    parser.add_argument("--numba-threads", type=int, nargs="*", default=[1], help="numba threads (--fused)")
+    parser.add_argument("--repeats", type=int, default=5, help="rounds per figure, the best is kept (--fused)")
 
 
 def _fill(agent, n: int, rng: np.random.Generator) -> None:
@@ -89,11 +98,82 @@ def decisions_per_second(method: str, scenario: str, steps: int, learn: bool, pr
     return steps / (time.perf_counter() - start), steps / agent_s
 
 
+def _best_ms(run, calls: int, repeats: int) -> float:
+    """ms per call of ``run``: the best of ``repeats`` rounds of ``calls`` calls."""
+    run()
+    best = float("inf")
+    for _ in range(repeats):
+        start = time.perf_counter()
+        for _ in range(calls):
+            run()
+        best = min(best, (time.perf_counter() - start) / calls)
+    return 1e3 * best
+
+
+def fused_update_ms(method: str, features, actions, scenario: str, args: argparse.Namespace) -> dict:
+    """Per seed-update ms of Agent.learn and of FusedKANUpdate for each S and numba thread count."""
+    import numba
+
+    from agrl_ros.agents import build_agent
+    from agrl_ros.kan_update import FusedKANUpdate
+
+    prior = torch.rand(len(features), generator=torch.Generator().manual_seed(0)) if method == "agrl" else None
+
+    def agents(n: int) -> list:
+        out = []
+        for seed in range(n):
+            agent = build_agent(method, features, actions, scenario, seed, prior=prior, buffer_size=10_000)
+            _fill(agent, 2_000, np.random.default_rng(seed))
+            out.append(agent)
+        return out
+
+    (reference,) = agents(1)
+    calls = max(10, args.updates // 4)
+    result = {"torch_ms": round(_best_ms(reference.learn, calls, args.repeats), 4), "fused": {}}
+    print(f"fused   {method:<16} torch Agent.learn {result['torch_ms']:8.3f} ms per update")
+    for threads in args.numba_threads:
+        numba.set_num_threads(threads)
+        for n_seeds in args.seeds:
+            seeds = agents(n_seeds)
+            fused = FusedKANUpdate(seeds)
+
+            def sampled(seeds=seeds, fused=fused) -> None:  # as Agent.learn: draw and gather, then the step
+                fused.update([a.replay.gather(a.replay.draw(a.config.batch_size)) for a in seeds])
+
+            stacked = fused.stack([a.replay.gather(a.replay.draw(a.config.batch_size)) for a in seeds])
+            per_call = max(3, calls // n_seeds)
+            with_sampling = _best_ms(sampled, per_call, args.repeats) / n_seeds
+            kernel = _best_ms(lambda fused=fused, stacked=stacked: fused.update(stacked), per_call, args.repeats)
+            kernel /= n_seeds
+            key = f"S={n_seeds},threads={threads}"
+            result["fused"][key] = {
+                "ms_per_seed_update": round(with_sampling, 4),
+                "kernel_ms_per_seed_update": round(kernel, 4),
+                "speedup_vs_torch": round(result["torch_ms"] / with_sampling, 2),
+            }
+            print(
+                f"fused   {method:<16} S={n_seeds:<3} numba threads {threads}: {with_sampling:7.3f} ms per seed-update "
+                f"({kernel:6.3f} kernel alone), {result['torch_ms'] / with_sampling:5.1f}x torch"
+            )
+    return result
+
+
 def main(args: argparse.Namespace) -> int:
     from agrl_ros.checkpoint import load_prior, shipped_prior_path
     from agrl_ros.training import env_names, make_env
 
     torch.set_num_threads(args.threads)
+    if args.fused:
+        env = make_env(args.scenario, {"road_engine": "fast"})
+        features, actions = env_names(env)
+        env.close()
+        methods = [m for m in args.methods if m in ("kan-idrl", "agrl", "agrl-uniform-pa")] or ["agrl"]
+        fused = {"threads": args.threads, "batch": 256}
+        for method in methods:
+            fused[method] = fused_update_ms(method, features, actions, args.scenario, args)
+        if args.json:
+            print(json.dumps(fused))
+        return 0
     env = make_env(args.scenario, {"road_engine": "fast"})
     features, actions = env_names(env)
     env.close()
