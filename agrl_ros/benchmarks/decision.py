@@ -129,7 +129,7 @@ def main(args: argparse.Namespace) -> int:
         "greedy_q_numpy": "greedy Q, NumPy path",
         "attribution": f"LRP-KAN, all actions (forward + relevance), {engine}",
         "attribution_numpy": "LRP-KAN, all actions, NumPy path",
-        "decision_ref": f"AGRL decision publishing lrp-ref (D_a by the paper's rule), {engine}",
+        "decision_ref": f"AGRL decision publishing lrp-ref (D_a: the paper's rule), {engine}",
         "attribution_ref": f"lrp-ref, all actions (forward at s and x0 + relevance), {engine}",
         "attribution_torch": "LRP-KAN in torch (training path), all actions",
         "baseline_attribution": "captum InputXGradient, all actions",
