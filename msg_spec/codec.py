@@ -56,6 +56,42 @@ class StepKey(NamedTuple):
 NO_KEY = StepKey(-1, -1, 0, 0)  # a maneuver answering an observation whose header could not be read
 
 
+class GapCounter:
+    """Messages that never arrived, counted from gaps in the (episode, step) sequence.
+
+    The bridge numbers the steps of each episode 0, 1, 2, ... and publishes each once, so a jump means a
+    message was lost (a depth-10 queue overflowed, or nobody was subscribed); DDS itself does not report it.
+    A message that arrived but was rejected is not lost: a readable header is passed to ``see`` like any
+    other, and one whose header cannot be read is passed to ``see_unplaced``, which fills (part of) the gap
+    before the next readable header. A lower episode, or a step at or below the last one, starts a new
+    sequence (a new run or a test probe).
+    """
+
+    def __init__(self) -> None:
+        self.last: tuple[int, int] | None = None
+        self.lost = 0
+        self.unplaced = 0  # arrived since the last readable header, with no readable header of their own
+
+    def see(self, episode: int, step: int) -> int:
+        """Record a message; how many were lost just before it."""
+        gap = 0
+        if self.last is not None:
+            last_episode, last_step = self.last
+            if episode == last_episode and step > last_step + 1:
+                gap = step - last_step - 1
+            elif episode > last_episode:
+                gap = step  # the first steps of this episode never arrived (the last one's tail is unknown)
+        gap -= min(gap, self.unplaced)
+        self.unplaced = 0
+        self.last = (episode, step)
+        self.lost += gap
+        return gap
+
+    def see_unplaced(self) -> None:
+        """Record a message that arrived without a readable header."""
+        self.unplaced += 1
+
+
 # --------------------------------------------------------------------------------------------------------
 # layouts
 

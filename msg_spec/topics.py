@@ -20,6 +20,7 @@ RAMP_SLOT = "ramp"
 ACTION_NAMES = ("lane_left", "lane_keep", "lane_right", "accelerate", "decelerate")
 SAFE_ACTION = 1  # lane_keep: what every node answers when it cannot trust its input
 SCENARIOS = ("lane-change", "yielding", "merging")
+STATUS_PERIOD_S = 0.25  # a latched status is republished at most this often, and within this long of a change
 
 # Every array message starts with this header, held in the MultiArray's leading padding
 # (``layout.data_offset`` = 4): the step the message belongs to and the sim-time stamp of that step.
@@ -78,7 +79,8 @@ class QoS:
 
 LOCKSTEP = QoS(reliable=True, depth=10)
 # The trainer may fall behind while it learns: keep every transition (depth is unused with keep_all); once DDS
-# holds all it can, the bridge waits for the learner (backpressure, `SimBridgeNode.send_replay`), never drops.
+# holds all it can, the bridge waits for the learner (backpressure, `agrl_ros.nodes.common.publish_waiting`),
+# never drops.
 REPLAY = QoS(reliable=True, depth=1000, keep_all=True)
 LATCHED = QoS(reliable=True, transient_local=True, depth=1)
 # Viewer streams (image, markers): a frame lost or a slow viewer must never hold up the lock step, and
@@ -203,7 +205,7 @@ STATUS = Topic(
     LATCHED,
     "decision_node",
     'JSON: {"observations", "decisions", "fallbacks", "dropped", "reasons", "last_fallback"}: counts since '
-    "start, republished within 0.25 s of a change (fallback = answered with lane keep)",
+    f"start, republished within {STATUS_PERIOD_S} s of a change (fallback = answered with lane keep)",
 )
 TRAINER_STATUS = Topic(
     "trainer_status",
@@ -212,7 +214,8 @@ TRAINER_STATUS = Topic(
     LATCHED,
     "trainer_node",
     'JSON: {"actors": {replay topic: {"received", "lost", "rejected"}}, "transitions", "updates", "rejected", '
-    '"lost", "last_checkpoint_step"}: republished within 0.25 s of a change (lost = gaps in an actor\'s steps)',
+    f'"lost", "last_checkpoint_step"}}: republished within {STATUS_PERIOD_S} s of a change (lost: never arrived, '
+    "a gap in an actor's steps; rejected: arrived, not learned from)",
 )
 CLOCK = Topic(
     "clock",

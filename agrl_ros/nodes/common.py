@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import json
 import signal
 import sys
 import threading
@@ -17,14 +18,17 @@ from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rclpy.signals import SignalHandlerGuardCondition, uninstall_signal_handlers
 
-from msg_spec import TOPICS, encode_json, message_class, qos_profile
+from msg_spec import STATUS_PERIOD_S, TOPICS, encode_json, message_class, qos_profile
 
 RECORDER_NODE = "recorder_node"  # the node name `agrl record` runs under; the bridge looks for it in the graph
 
 
+DRAIN_S = 0.3  # see drain
+
+
 def limit_torch_threads() -> None:
-    """One intra-op thread: at batch 1 torch's thread pool costs 10+ ms per decision on a busy 2-core
-    machine (measured 0.56 ms with one thread, 15 ms with two while other processes run)."""
+    """One intra-op thread: at batch 1 a thread pool only adds wake-ups and contention with the other nodes
+    on the machine (docs/ros.md)."""
     import torch
 
     torch.set_num_threads(1)
@@ -73,6 +77,27 @@ def declare(
     return value
 
 
+def declare_json_object(node: Node, name: str, description: str) -> dict[str, Any]:
+    """Declare a string parameter holding a JSON object (default ``{}``) and return it parsed; a value that is
+    not a JSON object is a ``ParameterError`` naming it."""
+    text = declare(node, name, "{}", description)
+    try:
+        value = json.loads(text)
+    except ValueError as err:
+        raise ParameterError(f"{node.get_name()}: parameter {name}={text!r}: {err}") from None
+    if not isinstance(value, dict):
+        raise ParameterError(f"{node.get_name()}: parameter {name}={text!r}: not a JSON object")
+    return value
+
+
+def drain(executor: SingleThreadedExecutor, seconds: float = DRAIN_S) -> None:
+    """Spin ``seconds`` before the node goes, so that reliable delivery of its last messages (a "done" event,
+    a final checkpoint announcement) completes: DDS retransmits only while the writer exists."""
+    end = time.monotonic() + seconds
+    while executor.context.ok() and time.monotonic() < end:
+        executor.spin_once(timeout_sec=min(0.05, max(0.0, end - time.monotonic())))
+
+
 def publisher(node: Node, key: str, under: str = "") -> Any:
     """A publisher of topic ``key`` with the contract's type and QoS. Its name is relative, so rcl resolves it
     in the node's namespace and ``--ros-args -r maneuver:=...`` remaps it; ``under`` puts it under another
@@ -93,7 +118,9 @@ class LatchedStatus:
     """A node's JSON status on a latched topic: republished at most every ``period_s`` and only after
     ``changed()`` (a burst of changes must not flood it), and once more at ``close``."""
 
-    def __init__(self, node: Node, key: str, build: Callable[[], dict[str, Any]], period_s: float = 0.25) -> None:
+    def __init__(
+        self, node: Node, key: str, build: Callable[[], dict[str, Any]], period_s: float = STATUS_PERIOD_S
+    ) -> None:
         self.pub = publisher(node, key)
         self.build = build
         self.dirty = True
@@ -138,32 +165,6 @@ def topic_name(key: str, under: str = "") -> str:
     """The name a node creates for topic ``key``: relative (resolved in its namespace), or under ``under``."""
     topic = TOPICS[key]
     return topic.name(under) if under else topic.relative
-
-
-class GapCounter:
-    """Messages lost before this node took them, counted from gaps in the (episode, step) sequence.
-
-    The bridge numbers the steps of each episode 0, 1, 2, ... and publishes each once, so a jump means a
-    depth-10 queue overflowed (a burst faster than this node decides); DDS itself does not report it.
-    A lower episode, or a step at or below the last one, starts a new sequence (a new run or a test probe).
-    """
-
-    def __init__(self) -> None:
-        self.last: tuple[int, int] | None = None
-        self.lost = 0
-
-    def see(self, episode: int, step: int) -> int:
-        """Record a message; how many were lost just before it."""
-        gap = 0
-        if self.last is not None:
-            last_episode, last_step = self.last
-            if episode == last_episode and step > last_step + 1:
-                gap = step - last_step - 1
-            elif episode > last_episode:
-                gap = step  # the first steps of this episode never arrived (the last one's tail is unknown)
-        self.last = (episode, step)
-        self.lost += gap
-        return gap
 
 
 def one_subscription_wait_set(context: Any) -> Any:

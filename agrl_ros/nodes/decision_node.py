@@ -23,7 +23,6 @@ from rclpy.node import Node
 from agrl_ros.checkpoint import CheckpointError, load_checkpoint, shipped_policy_path
 from agrl_ros.exploration import METRICS, AttributionGuidedPolicy, EpsilonSchedule
 from agrl_ros.nodes.common import (
-    GapCounter,
     LatchedStatus,
     ParameterError,
     StartupError,
@@ -39,6 +38,7 @@ from msg_spec import (
     NO_KEY,
     SAFE_ACTION,
     SCENARIOS,
+    GapCounter,
     ManeuverCodec,
     ObservationCodec,
     SpecError,
@@ -52,8 +52,6 @@ from msg_spec import (
     relevance_codec,
     spec_mismatch,
 )
-
-STATUS_PERIOD_S = 0.25  # the status is republished at most this often (a burst must not flood it)
 
 
 class DecisionNode(Node):
@@ -125,7 +123,7 @@ class DecisionNode(Node):
         self.pub_policy = publisher(self, "policy")
         self.viewers = ViewerPublisher(self) if self.publish_viewers else None
         self._announce_policy()
-        self.status_out = LatchedStatus(self, "status", self.status, STATUS_PERIOD_S)
+        self.status_out = LatchedStatus(self, "status", self.status)
         self.sub_observation = subscription(self, "observation", self.on_observation)
         subscription(self, "checkpoint", self.on_checkpoint)
         subscription(self, "spec", self.on_spec)
@@ -249,6 +247,7 @@ class DecisionNode(Node):
 
     def _count_gap(self, key: Any) -> None:
         if key == NO_KEY:
+            self.gaps.see_unplaced()  # it arrived: not lost, whatever gap follows it
             return
         lost = self.gaps.see(key.episode, key.step)
         if lost:

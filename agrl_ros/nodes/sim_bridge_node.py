@@ -15,7 +15,6 @@ after the last one ended, so a ``use_sim_time`` node never sees time go back (th
 
 from __future__ import annotations
 
-import json
 import time
 from typing import Any
 
@@ -30,6 +29,8 @@ from agrl_ros.nodes.common import (
     ParameterError,
     StartupError,
     declare,
+    declare_json_object,
+    drain,
     publish_waiting,
     publisher,
     run_node,
@@ -61,10 +62,9 @@ class SimBridgeNode(Node):
         """``node_options`` go to ``rclpy.node.Node`` (e.g. ``parameter_overrides`` for an in-process bridge)."""
         super().__init__("sim_bridge_node", **node_options)
         self.scenario = declare(self, "scenario", "lane-change", "scenario to run", choices=SCENARIOS)
-        config = declare(
+        overrides = declare_json_object(
             self,
             "scenario_config",
-            "{}",
             'JSON object of scenario config overrides (e.g. {"duration": 30, "road_engine": "fast"})',
         )
         self.seed = declare(self, "seed", 0, "seed of the first episode; episode i uses seed + i", minimum=0)
@@ -119,12 +119,6 @@ class SimBridgeNode(Node):
             minimum=0.0,
         )
         self.publish_replay = declare(self, "publish_replay", True, "publish transitions on the replay topic")
-        try:
-            overrides = json.loads(config)
-            if not isinstance(overrides, dict):
-                raise ValueError("not a JSON object")
-        except ValueError as err:
-            raise ParameterError(f"sim_bridge_node: parameter scenario_config={config!r}: {err}") from None
 
         import sim_bridge  # lazy: highway-env is slow to import, and parameters are checked first
         from sim_bridge.config import default_config
@@ -300,9 +294,7 @@ class SimBridgeNode(Node):
             total += self.run_episode(executor, episode, period)["steps"]
             episode += 1
         self.pub_episode.publish(encode_json({"event": "done", "episodes": episode, "scenario": self.scenario}))
-        end = time.monotonic() + 0.3  # reliable delivery of the last messages before the node goes away
-        while time.monotonic() < end:
-            executor.spin_once(timeout_sec=0.05)
+        drain(executor)
         return 0
 
     def run_episode(self, executor: SingleThreadedExecutor, episode: int, period: float) -> dict[str, Any]:

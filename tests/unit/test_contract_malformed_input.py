@@ -19,9 +19,9 @@ from std_msgs.msg import Float64MultiArray, Int64MultiArray, MultiArrayDimension
 
 import msg_spec
 from agrl_ros.checkpoint import CheckpointError, load_checkpoint, shipped_policy_path, shipped_prior_path
-from agrl_ros.nodes.common import GapCounter
 from agrl_ros.recording import BagMessage, BagWriter, RecordingError, read_bag
 from msg_spec import (
+    GapCounter,
     ManeuverCodec,
     ObservationCodec,
     SpecError,
