@@ -24,7 +24,6 @@ import numpy as np
 
 from msg_spec.topics import HEADER_FIELDS, HEADER_SIZE, SPEC_VERSION, STEP_FIELDS, transition_fields
 
-RANGE_TOLERANCE = 1e-6  # observations are clipped to [-1, 1] in float32; allow rounding, nothing more
 # Header values must be integers a float64 holds exactly (and an int64 maneuver can echo): 2**53 is both
 # bounds. A header of 1e19 would otherwise pass as an "integer" and overflow the int64 answer.
 HEADER_LIMIT = 2**53
@@ -204,17 +203,19 @@ def decode_header(msg: Any) -> StepKey:
 
 
 def check_finite_in_range(values: np.ndarray, what: str, bound: float | None = 1.0) -> None:
-    """SpecError naming the first NaN/Inf or out-of-range element (with its index)."""
+    """SpecError naming the first NaN/Inf or out-of-range element (with its index). The range is closed and
+    exact, [-bound, bound] in float64 with no tolerance: the bridge clips in float64 before its float32 cast,
+    which holds ±1 exactly, so 1.0000000000000002 is out of range."""
     if values.size:  # the common case in two NumPy calls: a NaN makes the max NaN, and both comparisons False
         top = np.abs(values).max()
-        if (top < np.inf) if bound is None else (top <= bound + RANGE_TOLERANCE):
+        if (top < np.inf) if bound is None else (top <= bound):
             return
     bad = ~np.isfinite(values)
     if bad.any():
         i = int(np.flatnonzero(bad.reshape(-1))[0])
         raise SpecError(f"{what} has NaN or Inf ({int(bad.sum())} values; first at index {i}: {values.flat[i]})")
     if bound is not None:
-        out = np.abs(values) > bound + RANGE_TOLERANCE
+        out = np.abs(values) > bound
         if out.any():
             i = int(np.flatnonzero(out.reshape(-1))[0])
             raise SpecError(

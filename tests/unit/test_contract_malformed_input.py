@@ -227,7 +227,7 @@ def test_fuzz_array_decoders_raise_only_spec_error(head, body, dims, offset):
         _check_key(out if name == "header" else out[0])
         if name in ("observation", "transition"):
             state = out[1]
-            assert np.isfinite(state).all() and np.abs(state).max(initial=0) <= 1 + 1e-6
+            assert np.isfinite(state).all() and np.abs(state).max(initial=0) <= 1
         if name == "transition":
             assert out.terminated in (True, False) and out.truncated in (True, False)
 
@@ -314,3 +314,35 @@ def test_fuzz_arbitrary_bytes_raise_only_recording_error(data, magic):
         _read_all(bag)
         with contextlib.suppress(RecordingError):
             BagMessage(REPLAY, FLOAT_TYPE, 0, data).decode()
+
+
+def test_the_documented_range_is_the_enforced_one():
+    """Issue 23, defect 5: values of ±1.0000000000000002 were decided by the policy (a hidden 1e-6 tolerance)."""
+    codec, transitions = ObservationCodec(36), TransitionCodec(36, 3)
+    edge = np.full(36, 1.0)
+    edge[::2] = -1.0
+    assert np.array_equal(codec.decode(codec.encode(StepKey(0, 0, 0, 0), edge))[1], edge)  # ±1 is in range
+    for value in (np.nextafter(1.0, 2.0), np.nextafter(-1.0, -2.0)):
+        state = edge.copy()
+        state[7] = value
+        with pytest.raises(SpecError, match="out of range"):
+            codec.decode(codec.encode(StepKey(0, 0, 0, 0), state))
+        with pytest.raises(SpecError, match="out of range"):
+            transitions.decode_transition(
+                transitions.encode_transition(StepKey(0, 0, 0, 0), state, 1, 0.0, edge, False, False)
+            )
+
+
+def test_the_bridge_observation_holds_the_range_exactly():
+    """What makes the exact bound safe: observations are clipped in float64, and ±1 survives the float32 cast."""
+    sim_bridge = pytest.importorskip("sim_bridge")
+    env = sim_bridge.make("lane-change", road_engine="fast", duration=3, vehicles_count=30)
+    obs, _ = env.reset(seed=3)
+    states = [obs]
+    for _ in range(3):
+        obs, *_ = env.step(1)
+        states.append(obs)
+    codec = ObservationCodec(36)
+    for state in states:
+        codec.decode(codec.encode(StepKey(0, 0, 0, 0), state))  # never out of range
+    assert max(np.abs(s).max() for s in states) <= 1.0
