@@ -1,8 +1,8 @@
 """The per-step inference path: PAE-KAN forward pass and LRP-KAN on live views of the torch weights.
 
 At batch 1 or 2 a PAE-KAN forward pass is ~4,200 floating-point operations (a whole AGRL decision, two
-passes with LRP for every action and D_a, ~11,600), and torch's per-operator dispatch (a few µs each, ~70
-operators) costs many times the arithmetic. So the decision path (Algorithm 1 at every step, in training
+passes with LRP for every action and D_a, ~11,600), and torch's per-operator dispatch (~70 operators)
+costs many times the arithmetic. So the decision path (Algorithm 1 at every step, in training
 and in the decision node) runs outside torch, while training (batch 256, autograd) stays in torch.
 
 Two engines with one interface (``q_values``, ``__call__``): ``NumpyPAEKAN`` here, the reference, and

@@ -1,17 +1,19 @@
 """The fused per-step kernel: one AGRL decision's arithmetic in one compiled call (numba).
 
-A decision is ~11,600 flops (forward at s and s̃, LRP-KAN for every action at both, D_a): a few µs of
-arithmetic, on which the NumPy path (``agrl_ros.inference.NumpyPAEKAN``, the reference the tests compare
-with) spends ~80 µs, nearly all of it per-call overhead on tiny arrays. Here the same maths is plain loops,
-compiled with explicit signatures and ``cache=True``: the first import compiles (15-25 s here) and writes
-the machine code beside this file (``__pycache__``); later imports only load it (~0.4 s, after numba's own
-~0.3 s import). Where the package is installed read-only numba caches in ``~/.cache/numba`` (or in
-``NUMBA_CACHE_DIR``), and where that cannot be written either, in a per-user temporary directory
-(``_cache_dir_fallback``). A fresh install compiles at its first start: run ``python -c "import
-agrl_ros.kernel"`` once after installing to take that off the first node start.
+A decision is ~11,600 flops (forward at s and s̃, LRP-KAN for every action at both, D_a), on which the NumPy
+path (``agrl_ros.inference.NumpyPAEKAN``, the reference the tests compare with) spends nearly all its time in
+per-call overhead on tiny arrays. Here the same maths is plain loops, compiled with explicit signatures and
+``cache=True``: the first import compiles (tens of seconds) and writes the machine code beside this file
+(``__pycache__``); later imports only load it. ``agrl bench decision`` measures both paths. Where the
+package is installed read-only numba caches in ``~/.cache/numba`` (or in ``NUMBA_CACHE_DIR``), and where that
+cannot be written either, in a per-user temporary directory (``_cache_dir_fallback``). A fresh install
+compiles at its first start: run ``python -c "import agrl_ros.kernel"`` once after installing to take that
+off the first node start.
 
 Precision: float64 inside (LRP divides by hidden activations, which amplifies rounding), the weights read
-as they are (float32 views of the live torch parameters), results stored as float32 like the NumPy path.
+as they are (float32 views of the live torch parameters), results stored as float32 like the NumPy path,
+with each action's residual Q − Σ relevance computed from the stored values (``attribution``'s contract).
+Both attribution rules run here: the paper's, and the reference-point rule against x₀ (``reference``).
 The perturbation noise is drawn by the caller's Generator and passed in, so seeded runs draw the same
 numbers in the same order whichever path runs; s̃ = clip(s + noise·σ, −1, 1) is formed in float32 with the
 operations of ``exploration.perturb``, so it has the same bits.
