@@ -20,6 +20,9 @@ baseline 0: r_i = Q_g(x) − Q_g(x with x_i = 0)), and a random order (the floor
   0 all methods but ``lrp`` and random give exactly 0 whatever the weights). Near 0 = the method reads the
   learned weights; near 1 = it mostly reflects the input.
 - **residual** (both rules): |Q_g − Σ_i r_i − Q_g(x₀)| / |Q_g| quantiles: what the ε stabiliser absorbed.
+- **exploration under each rule**: D_a (eq. 21) from each rule at s and at Table 1's perturbed s̃: the median
+  of max_a D_a, how often the exploratory pick argmax_a D_a is the greedy action, and how often the two rules
+  pick the same action. Exploration itself keeps the paper's rule; this says what the other would change.
 """
 
 from __future__ import annotations
@@ -196,6 +199,29 @@ def residual_quantiles(model: PAEKAN, states: Tensor, target: Tensor, feature_na
     return out
 
 
+def exploration_under_each_rule(
+    model: PAEKAN, states: Tensor, target: Tensor, feature_names: Sequence[str], seed: int
+) -> dict[str, Any]:
+    """D_a of both rules on the same perturbed states (see the module docstring)."""
+    from agrl_ros.exploration import attribution_change, perturb, perturbation_scales
+
+    perturbed = perturb(states.numpy(), perturbation_scales(feature_names), np.random.default_rng(seed))
+    out: dict[str, Any] = {}
+    picks = {}
+    for rule in RULES:
+        reference = rule_reference(rule, feature_names)
+        r = lrp(model, states, reference=reference).numpy()
+        r_tilde = lrp(model, torch.from_numpy(perturbed), reference=reference).numpy()
+        change = attribution_change(r.astype(np.float64), r_tilde.astype(np.float64))  # [N, A]
+        picks[rule] = change.argmax(1)
+        out[rule] = {
+            "median_max_attribution_change": float(np.median(change.max(1))),
+            "pick_is_greedy": float((picks[rule] == target.numpy()).mean()),
+        }
+    out["same_pick"] = float((picks["lrp"] == picks["lrp-ref"]).mean())
+    return out
+
+
 def evaluate(
     model: PAEKAN,
     states: np.ndarray,
@@ -255,6 +281,7 @@ def evaluate(
         "deletion_steps": min(steps, x.shape[1]),
         "methods": {method: vars(s) for method, s in scores.items()},
         "residual": residual_quantiles(model, x, target, feature_names),
+        "exploration": exploration_under_each_rule(model, x, target, feature_names, seed),
     }
 
 

@@ -83,6 +83,15 @@ def markdown(report: dict[str, Any], command: str) -> str:
             )
             + ".",
             "",
+            "Exploration under each rule (D_a, eq. 21, at Table 1's perturbation; exploration keeps `lrp`): "
+            + "; ".join(
+                f"`{rule}` median max_a D_a {e['median_max_attribution_change']:.3g}, its pick the greedy action in "
+                f"{100 * e['pick_is_greedy']:.0f} % of states"
+                for rule, e in report["exploration"].items()
+                if rule != "same_pick"
+            )
+            + f"; the two rules pick the same action in {100 * report['exploration']['same_pick']:.0f} % of states.",
+            "",
         ]
     )
 

@@ -115,5 +115,7 @@ def test_evaluate_reports_every_method_and_the_table_names_them():
         assert {feature for feature, _ in s["top_features"]} <= set(NAMES)
     assert report["methods"]["lrp-ref"]["zero_abs_share"] == 0.0
     assert report["residual"]["lrp-ref"]["max"] < 1e-4
+    exploration = report["exploration"]
+    assert 0 <= exploration["same_pick"] <= 1 and exploration["lrp"]["median_max_attribution_change"] > 0
     table = markdown_table(report)
     assert table.count("\n") == len(METHODS) + 1 and "| random order |" in table
