@@ -1,12 +1,16 @@
 """The fused KAN training step (agrl_ros.kan_update) against the torch path (Agent.learn on the same batches).
 
 Tolerances: the fused step sums the forward and backward in float64 in its own order, torch in float32 in
-another, so the two agree to float32 rounding, not bit for bit. Loss and gradient norm: 1e-6 relative; mean Q (whose terms may cancel): 1e-6 absolute.
-Gradients: 1e-5 of the tensor's largest entry (torch's float32 sums over the 256-sample batch carry ~1e-6).
-After 20 Adam steps: parameters and the target to 2e-5 absolute, 0.2 % of the furthest Adam can move a
-parameter in 20 steps (20·lr = 1e-2): Adam divides by √v, so an entry whose gradient is near the rounding
-level moves by different fractions of lr in the two paths. Adam moments: 1e-5 of the tensor's largest.
+another, so the two agree to float32 rounding, not bit for bit. Loss and gradient norm: 1e-6 relative; mean
+Q (whose terms may cancel): 1e-6 absolute. Gradients: 1e-5 of the tensor's largest entry (torch's float32
+sums over the 256-sample batch carry ~1e-6 of it). After 20 Adam steps: parameters and the target to 2e-5
+absolute, 0.2 % of the furthest Adam can move a parameter in 20 steps (20·lr = 1e-2): Adam divides by √v, so
+an entry whose gradient is near the rounding level moves by different fractions of lr in the two paths.
+Adam moments: 1e-5 of the tensor's largest entry.
 """
+
+import subprocess
+import sys
 
 import numpy as np
 import pytest
@@ -187,3 +191,14 @@ def test_agents_it_cannot_update_are_refused():
         FusedKANUpdate([plain, gated])
     with pytest.raises(ValueError, match="at least one"):
         FusedKANUpdate([])
+
+
+def test_the_kernel_is_loaded_from_the_cache_in_a_new_process():
+    code = (
+        "import agrl_ros.kan_update_kernel as k; s = k.update_kernel.stats; "
+        "print(s.cache_hits.total(), s.cache_misses.total())"
+    )
+    hits, misses = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
+    ).stdout.split()
+    assert (int(hits), int(misses)) == (1, 0), "this process compiled the kernel; a new one only loads it"
