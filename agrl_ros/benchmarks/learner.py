@@ -98,16 +98,18 @@ def decisions_per_second(method: str, scenario: str, steps: int, learn: bool, pr
     return steps / (time.perf_counter() - start), steps / agent_s
 
 
-def _best_ms(run, calls: int, repeats: int) -> float:
-    """ms per call of ``run``: the best of ``repeats`` rounds of ``calls`` calls."""
+def _best_ms(run, calls: int, repeats: int) -> tuple[float, float]:
+    """(wall ms, process CPU ms) per call of ``run``, each the best of ``repeats`` rounds of ``calls`` calls.
+    CPU time counts every thread of the process and none of the time others' processes hold the cores."""
     run()
-    best = float("inf")
+    wall, cpu = float("inf"), float("inf")
     for _ in range(repeats):
-        start = time.perf_counter()
+        start, start_cpu = time.perf_counter(), time.process_time()
         for _ in range(calls):
             run()
-        best = min(best, (time.perf_counter() - start) / calls)
-    return 1e3 * best
+        wall = min(wall, (time.perf_counter() - start) / calls)
+        cpu = min(cpu, (time.process_time() - start_cpu) / calls)
+    return 1e3 * wall, 1e3 * cpu
 
 
 def fused_update_ms(method: str, features, actions, scenario: str, args: argparse.Namespace) -> dict:
@@ -129,8 +131,9 @@ def fused_update_ms(method: str, features, actions, scenario: str, args: argpars
 
     (reference,) = agents(1)
     calls = max(10, args.updates // 4)
-    result = {"torch_ms": round(_best_ms(reference.learn, calls, args.repeats), 4), "fused": {}}
-    print(f"fused   {method:<16} torch Agent.learn {result['torch_ms']:8.3f} ms per update")
+    torch_wall, torch_cpu = _best_ms(reference.learn, calls, args.repeats)
+    result = {"torch_ms": round(torch_wall, 4), "torch_cpu_ms": round(torch_cpu, 4), "fused": {}}
+    print(f"fused   {method:<16} torch Agent.learn {torch_wall:7.3f} ms per update ({torch_cpu:6.3f} CPU ms)")
     for threads in args.numba_threads:
         numba.set_num_threads(threads)
         for n_seeds in args.seeds:
@@ -142,18 +145,22 @@ def fused_update_ms(method: str, features, actions, scenario: str, args: argpars
 
             stacked = fused.stack([a.replay.gather(a.replay.draw(a.config.batch_size)) for a in seeds])
             per_call = max(3, calls // n_seeds)
-            with_sampling = _best_ms(sampled, per_call, args.repeats) / n_seeds
-            kernel = _best_ms(lambda fused=fused, stacked=stacked: fused.update(stacked), per_call, args.repeats)
-            kernel /= n_seeds
-            key = f"S={n_seeds},threads={threads}"
-            result["fused"][key] = {
-                "ms_per_seed_update": round(with_sampling, 4),
-                "kernel_ms_per_seed_update": round(kernel, 4),
-                "speedup_vs_torch": round(result["torch_ms"] / with_sampling, 2),
+            wall, cpu = (t / n_seeds for t in _best_ms(sampled, per_call, args.repeats))
+            kernel_wall, kernel_cpu = (
+                t / n_seeds for t in _best_ms(lambda f=fused, b=stacked: f.update(b), per_call, args.repeats)
+            )
+            result["fused"][f"S={n_seeds},threads={threads}"] = {
+                "ms_per_seed_update": round(wall, 4),
+                "cpu_ms_per_seed_update": round(cpu, 4),
+                "kernel_ms_per_seed_update": round(kernel_wall, 4),
+                "kernel_cpu_ms_per_seed_update": round(kernel_cpu, 4),
+                "speedup_vs_torch": round(torch_wall / wall, 2),
+                "cpu_speedup_vs_torch": round(torch_cpu / cpu, 2),
             }
             print(
-                f"fused   {method:<16} S={n_seeds:<3} numba threads {threads}: {with_sampling:7.3f} ms per seed-update "
-                f"({kernel:6.3f} kernel alone), {result['torch_ms'] / with_sampling:5.1f}x torch"
+                f"fused   {method:<16} S={n_seeds:<3} numba threads {threads}: {wall:6.3f} ms per seed-update "
+                f"({cpu:6.3f} CPU ms; kernel alone {kernel_wall:6.3f} / {kernel_cpu:6.3f} CPU ms), "
+                f"{torch_wall / wall:4.1f}x torch ({torch_cpu / cpu:4.1f}x in CPU time)"
             )
     return result
 
