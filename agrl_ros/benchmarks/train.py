@@ -266,6 +266,8 @@ def main_seeds(args: argparse.Namespace) -> int:
     }
     rate = matmul_flops_per_s()
     result["matmul_gflops"] = round(rate / 1e9, 2)
+    for method in BATCHED_METHODS:  # compile (or load) the jit engine and the fused step before any clock
+        run_batched(method, args.scenario, 300, 2, args.batch_engine)
     for method in BATCHED_METHODS:
         single = run_single(method, args.scenario, args.decisions, args.seed)
         batched = run_batched(method, args.scenario, args.decisions, args.seeds, args.batch_engine)
