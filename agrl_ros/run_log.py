@@ -203,4 +203,5 @@ class RunLog:
                 self.writer.add_hparams(hparams, metrics, run_name=".", global_step=int(last["total_steps"]))
             self.writer.close()
         if self.bar is not None:
+            self.bar.total = self.bar.n  # a run that spent its decision budget ends before its episode count
             self.bar.close()
