@@ -18,7 +18,9 @@ import numpy as np
 from highway_env.road.lane import AbstractLane
 from highway_env.vehicle.behavior import IDMVehicle
 from highway_env.vehicle.kinematics import Vehicle
-from numba import njit
+from numba import njit, types
+from numba.core import cgutils
+from numba.extending import intrinsic
 
 from sim_bridge.jit_state import (
     ACC,
@@ -165,6 +167,21 @@ QUARTER_PI = math.pi / 4
 
 
 # ---------------------------------------------------------------------------------------------- utils, lanes
+@intrinsic
+def _borrowed(typingctx, arr):
+    """``arr`` with a null meminfo: numba then skips its reference counting (an atomic add per binding, which
+    the hot loops would otherwise pay on every inlined call). Valid only while the caller holds ``arr``."""
+    if not isinstance(arr, types.Array):
+        return None
+
+    def codegen(context, builder, signature, args):
+        ary = context.make_array(arr)(context, builder, value=args[0])
+        ary.meminfo = cgutils.get_null_value(ary.meminfo.type)
+        return ary._getvalue()
+
+    return arr(arr), codegen
+
+
 @njit(cache=True, inline="always")
 def _not_zero(x):
     """utils.not_zero"""
@@ -408,7 +425,7 @@ def follow_road(tables, f, iv, fz, i):
         iv[TARGET_LANE, i] = next_lane(tables, target, f[X, i], f[Y, i])
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def mobil(tables, f, iv, fz, n_ent, i, lane):
     """IDMVehicle.mobil (no route)"""
     new_pre, new_fol = neighbours(tables, fz, n_ent, i, lane)
@@ -425,7 +442,7 @@ def mobil(tables, f, iv, fz, n_ent, i, lane):
     return not (jerk < MIN_ACC_GAIN)
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def change_lane_policy(tables, f, iv, fz, n_veh, n_ent, i):
     """IDMVehicle.change_lane_policy"""
     lf, li, road_lanes, road_n = tables[0], tables[1], tables[5], tables[6]
@@ -456,7 +473,7 @@ def change_lane_policy(tables, f, iv, fz, n_veh, n_ent, i):
             iv[TARGET_LANE, i] = candidate
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def act_traffic(tables, f, iv, fz, n_veh, n_ent, i):
     """IDMVehicle.act"""
     if iv[CRASHED, i]:
@@ -476,7 +493,7 @@ def act_traffic(tables, f, iv, fz, n_veh, n_ent, i):
     f[STEER, i] = steer
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def act_ego(tables, f, iv, fz, n_ent, i, ego_idm):
     """EgoVehicle.act"""
     if iv[CRASHED, i]:
@@ -517,13 +534,11 @@ def visible_leader(tables, f, iv, fz, n_ent, i):
     return best
 
 
-@njit(cache=True)
-def act_ramp(tables, f, iv, fz, n_veh, n_ent, i):
-    """RampVehicle.act (merge_policy, gap_acceptable)"""
+@njit(cache=True, inline="always")
+def act_ramp(tables, f, iv, fz, n_ent, i):
+    """RampVehicle.act on the ramp and the acceleration lane (merge_policy, gap_acceptable); elsewhere it is an
+    IDMVehicle (act_traffic)."""
     lf, li, road_lanes, road_n = tables[0], tables[1], tables[5], tables[6]
-    if not li[iv[LANE, i], L_RAMP]:
-        act_traffic(tables, f, iv, fz, n_veh, n_ent, i)
-        return
     if iv[CRASHED, i]:
         return
     follow_road(tables, f, iv, fz, i)
@@ -549,7 +564,7 @@ def act_ramp(tables, f, iv, fz, n_veh, n_ent, i):
     f[STEER, i] = steer
 
 
-@njit(cache=True)
+@njit(cache=True, inline="always")
 def move(tables, f, iv, i, dt):
     """IDMVehicle.step + Vehicle.step (clip_actions, kinematics, impact, lane lookup); RampVehicle's standstill."""
     if iv[KIND, i] == RAMP:
@@ -672,20 +687,34 @@ def handle_collision(f, iv, a, b, dt, pa, pb):
 
 # ---------------------------------------------------------------------------------------------- the road
 @njit(cache=True)
-def road_substep(tables, f, iv, fz, n_veh, n_obj, dt, ego_idm, pa, pb):
-    """Road.act then Road.step: every vehicle decides (in order), moves, then collisions in stock's pair order."""
-    n_ent = n_veh + n_obj
-    freeze(tables[0], tables[1], f, n_ent, fz)  # nothing moves until every vehicle has decided
+def act_all(tables, f, iv, fz, n_veh, n_ent, ego_idm):
+    """Road.act: every vehicle decides, in order. The per-kind methods are inlined here, once each: a call per
+    vehicle would pay the arrays' reference counts on every call."""
+    li = tables[1]
     for i in range(n_veh):
         kind = iv[KIND, i]
         if kind == EGO:
             act_ego(tables, f, iv, fz, n_ent, i, ego_idm)
-        elif kind == RAMP:
-            act_ramp(tables, f, iv, fz, n_veh, n_ent, i)
+        elif kind == RAMP and li[iv[LANE, i], L_RAMP]:
+            act_ramp(tables, f, iv, fz, n_ent, i)
         else:
             act_traffic(tables, f, iv, fz, n_veh, n_ent, i)
+
+
+@njit(cache=True)
+def move_all(tables, f, iv, n_veh, dt):
+    """The vehicles' step(dt), in order."""
     for i in range(n_veh):
         move(tables, f, iv, i, dt)
+
+
+@njit(cache=True)
+def road_substep(tables, f, iv, fz, n_veh, n_obj, dt, ego_idm, pa, pb):
+    """Road.act then Road.step: every vehicle decides (in order), moves, then collisions in stock's pair order."""
+    n_ent = n_veh + n_obj
+    freeze(tables[0], tables[1], f, n_ent, fz)  # nothing moves until every vehicle has decided
+    act_all(tables, f, iv, fz, n_veh, n_ent, ego_idm)
+    move_all(tables, f, iv, n_veh, dt)
     for i in range(n_veh):
         for j in range(i + 1, n_ent):  # the later vehicles, then the objects
             # handle_collisions' early exits, here so that the (rare) full check is the only call
@@ -976,13 +1005,27 @@ def env_step(tables, params, bands, f, iv, env_f, env_i, rng, action, obs, info,
 @njit(cache=True)
 def step_batch(tables, params, bands, f, iv, env_f, env_i, rngs, actions, active, obs, rewards, info):
     """env_step for every k with active[k]."""
-    pa = np.empty((5, 2))
-    pb = np.empty((5, 2))
-    fz = np.empty((3 * tables[0].shape[0] + 2, f.shape[2]))
+    pa_owner, pb_owner = np.empty((5, 2)), np.empty((5, 2))
+    fz_owner = np.empty((3 * tables[0].shape[0] + 2, f.shape[2]))
+    # Every array is borrowed for the loop (see _borrowed): this call holds them all until it returns.
+    pa, pb, fz = _borrowed(pa_owner), _borrowed(pb_owner), _borrowed(fz_owner)
+    t = (
+        _borrowed(tables[0]),
+        _borrowed(tables[1]),
+        _borrowed(tables[2]),
+        _borrowed(tables[3]),
+        _borrowed(tables[4]),
+        _borrowed(tables[5]),
+        _borrowed(tables[6]),
+        _borrowed(tables[7]),
+        _borrowed(tables[8]),
+    )
+    p, bd, fb, ib = _borrowed(params), _borrowed(bands), _borrowed(f), _borrowed(iv)
+    efb, eib, ob, inf = _borrowed(env_f), _borrowed(env_i), _borrowed(obs), _borrowed(info)
     for k in range(f.shape[0]):
         if active[k]:
             rewards[k] = env_step(
-                tables, params, bands, f[k], iv[k], env_f[k], env_i[k], rngs[k], actions[k], obs[k], info[k], fz, pa, pb
+                t, p, bd, fb[k], ib[k], efb[k], eib[k], rngs[k], actions[k], ob[k], inf[k], fz, pa, pb
             )
 
 
