@@ -217,6 +217,16 @@ TRAINER_STATUS = Topic(
     f'"lost", "last_checkpoint_step"}}: republished within {STATUS_PERIOD_S} s of a change (lost: never arrived, '
     "a gap in an actor's steps; rejected: arrived, not learned from)",
 )
+RECORDER_STATUS = Topic(
+    "recorder_status",
+    "recorder/status",
+    "std_msgs/msg/String",
+    LATCHED,
+    "recorder_node",
+    'JSON: {"id", "ready", "topics"}: a recorder is ready once every topic it records is subscribed and a '
+    "decision node's publishers have matched it (its latched policy arrived); a bridge steps only when every "
+    "recorder in its namespace is ready",
+)
 CLOCK = Topic(
     "clock",
     "clock",
@@ -263,6 +273,7 @@ TOPICS: dict[str, Topic] = {
         POLICY,
         STATUS,
         TRAINER_STATUS,
+        RECORDER_STATUS,
         CLOCK,
         IMAGE,
         MARKERS,

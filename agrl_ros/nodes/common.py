@@ -20,9 +20,6 @@ from rclpy.signals import SignalHandlerGuardCondition, uninstall_signal_handlers
 
 from msg_spec import STATUS_PERIOD_S, TOPICS, encode_json, message_class, qos_profile
 
-RECORDER_NODE = "recorder_node"  # the node name `agrl record` runs under; the bridge looks for it in the graph
-
-
 DRAIN_S = 0.3  # see drain
 
 

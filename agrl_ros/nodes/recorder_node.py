@@ -3,23 +3,31 @@
 Subscriptions are ``raw``: the CDR bytes from DDS go into the bag untouched (what rosbag2 itself stores).
 Every message is flushed before the next is taken (agrl_ros.recording.BagWriter), so a killed recorder
 leaves a truncated bag that ``read_bag`` and the offline trainer still read. Run by ``agrl record``.
+
+Readiness, with no timeout: a volatile topic drops what is published before its reader is matched, and each
+side of a match discovers it on its own, so the recorder says on its latched ``recorder/status`` when it can
+miss nothing: every topic subscribed and, when it records a decision node's topics, that node's latched
+``policy`` received. The probe for ``policy`` is made after the other subscriptions and a node's participant
+learns of them in that order (one reliable discovery stream), so the sample proves that node's publishers
+have matched them all. A bridge (``RecorderWatch``) steps only once every recorder in its namespace says so.
 """
 
 from __future__ import annotations
 
 import contextlib
+import os
+import socket
 import time
 from typing import Any
 
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-from agrl_ros.nodes.common import LockstepWait, ParameterError, StartupError, declare, run_node
-from agrl_ros.recording import BagWriter
-from msg_spec import TOPICS, SpecError, decode_json, message_class, qos_profile
+from agrl_ros.nodes.common import ParameterError, StartupError, declare, publisher, run_node, subscription
+from msg_spec import TOPICS, SpecError, decode_json, encode_json, message_class, qos_profile
 
+RECORDER_NODE = "recorder_node"  # the node name `agrl record` runs under; bridges count it in the graph
 DEFAULT_TOPICS = ("observation", "maneuver", "step", "replay", "episode", "spec", "checkpoint", "clock")
-MATCH_WAIT_S = 3.0  # at most this long at start for the publishers already in the graph to match
 DRAIN_QUIET_S, DRAIN_MAX_S = 0.3, 2.0  # after "done": record until nothing arrived for this long (at most that)
 
 
@@ -39,56 +47,36 @@ class RecorderNode(Node):
             )
         # the topics of this node's namespace (`agrl record --namespace`, or `-r __ns:=`), by their full names
         topics = {self.resolve_topic_name(TOPICS[k].relative): TOPICS[k].msg_type for k in keys}
+        from agrl_ros.recording import BagWriter  # rosbags: only a recorder needs it, not a bridge importing this
+
         try:
             self.writer = BagWriter(self.output, topics)
         except Exception as err:  # noqa: BLE001 - existing directory, no permission: say so and stop
             raise StartupError(f"recorder_node: cannot create {self.output}: {err}") from None
         self.done = False
         self.episode_topic = self.resolve_topic_name(TOPICS["episode"].relative)
-        # A bridge waits for this recorder's subscriptions to its own topics before its first step. Those are
-        # made last, once the others (the decision node's maneuver, say) have matched every publisher already
-        # in the graph, so that the bridge's wait covers them too and the bag misses no step.
-        others = [self._subscribe(k) for k in keys if TOPICS[k].publisher != "sim_bridge_node"]
-        deadline = time.monotonic() + MATCH_WAIT_S
-        while time.monotonic() < deadline and any(
-            sub.get_publisher_count() < self.count_publishers(sub.topic_name) for sub in others
-        ):
-            time.sleep(0.01)
-        if any(TOPICS[k].publisher == "decision_node" for k in keys):
-            self._confirm_decision_node_sees_us()
+        self.recorded = sorted(topics)
+        self.id = f"{socket.gethostname()}:{os.getpid()}:{self.output}"
         for key in keys:
-            if TOPICS[key].publisher == "sim_bridge_node":
-                self._subscribe(key)
-        self.get_logger().info(f"recording {sorted(topics)} to {self.output}")
+            self._subscribe(key)
+        self.status_pub = publisher(self, "recorder_status")
+        self.ready = not any(TOPICS[k].publisher == "decision_node" for k in keys)
+        if not self.ready:  # last: see the module docstring
+            self.policy_probe = subscription(self, "policy", self._on_policy)
+        self._publish_status()
+        self.get_logger().info(
+            f"recording {self.recorded} to {self.output}"
+            + ("" if self.ready else "; ready once a decision node has matched this recorder")
+        )
 
-    def _confirm_decision_node_sees_us(self) -> None:
-        """Wait until the decision node's side has matched our subscriptions, not only ours its publishers.
+    def _on_policy(self, _msg: Any) -> None:
+        if not self.ready:
+            self.ready = True
+            self._publish_status()
+            self.get_logger().info("a decision node has matched this recorder: ready")
 
-        A fresh process sees the graph fill up over a second or more (on a busy 2-core VM), so "match every
-        publisher already in the graph" can be no wait at all, and matching is discovered on each side
-        separately: the bridge then stepped while the decision node's publishers had not yet heard of this
-        recorder, and a short run left the bag without a single maneuver (1 run in 4). The decision node's
-        latched ``policy`` reaches a subscription only once its side has matched it, and it learns of our
-        subscriptions in the order we made them (one reliable discovery stream), so one ``policy`` sample, asked
-        for after the others, says they are matched on its side too. Without a decision node this waits
-        MATCH_WAIT_S.
-        """
-        topic = TOPICS["policy"]
-        name = self.resolve_topic_name(topic.relative)
-        got: list[Any] = []
-        probe = self.create_subscription(message_class(topic.msg_type), name, got.append, qos_profile(topic.qos))
-        wait = LockstepWait(self, probe)
-        deadline = time.monotonic() + MATCH_WAIT_S
-        while not got and time.monotonic() < deadline:
-            wait.spin_once(deadline - time.monotonic())
-        wait.destroy()
-        self.destroy_subscription(probe)
-
-        if not got:  # none running yet (a recorder started first), or discovery is slow: say so
-            self.get_logger().warning(
-                f"no decision node has matched this recorder within {MATCH_WAIT_S} s: if one "
-                "is running, its first messages may be missing"
-            )
+    def _publish_status(self) -> None:
+        self.status_pub.publish(encode_json({"id": self.id, "ready": self.ready, "topics": self.recorded}))
 
     def _subscribe(self, key: str) -> Any:
         topic = TOPICS[key]
@@ -124,6 +112,41 @@ class RecorderNode(Node):
     def close(self) -> None:
         self.writer.close()
         self.get_logger().info(f"wrote {self.writer.count} messages to {self.output}")
+
+
+class RecorderWatch:
+    """A bridge's view of the recorders in its namespace: ``ready`` when every one of them has said so on
+    ``recorder/status`` and every reader the graph knows of the bridge's topics is matched."""
+
+    def __init__(self, node: Node) -> None:
+        self.node = node
+        self.ready_ids: set[str] = set()
+        self.sub = subscription(node, "recorder_status", self._on_status)
+
+    def _on_status(self, msg: Any) -> None:
+        try:
+            status = decode_json(msg, ("id", "ready"))
+        except SpecError:
+            return
+        (self.ready_ids.add if status["ready"] is True else self.ready_ids.discard)(str(status["id"]))
+
+    def running(self) -> int:
+        """Recorders in the bridge's namespace, by the graph."""
+        ns = self.node.get_namespace()
+        return sum(
+            1
+            for name, namespace in self.node.get_node_names_and_namespaces()
+            if (name, namespace) == (RECORDER_NODE, ns)
+        )
+
+    def ready(self, publishers: Any, required: bool) -> bool:
+        """True when no recorder runs (and none is ``required``), or when every one is ready and matched."""
+        running = self.running()
+        if running == 0:
+            return not required
+        if len(self.ready_ids) < running:
+            return False
+        return all(pub.get_subscription_count() >= self.node.count_subscribers(pub.topic_name) for pub in publishers)
 
 
 def main(args: list[str] | None = None) -> int:

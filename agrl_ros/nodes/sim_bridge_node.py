@@ -24,7 +24,6 @@ from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
 from agrl_ros.nodes.common import (
-    RECORDER_NODE,
     LockstepWait,
     ParameterError,
     StartupError,
@@ -36,6 +35,7 @@ from agrl_ros.nodes.common import (
     run_node,
     subscription,
 )
+from agrl_ros.nodes.recorder_node import RECORDER_NODE, RecorderWatch
 from msg_spec import (
     SAFE_ACTION,
     SCENARIOS,
@@ -53,8 +53,6 @@ from msg_spec import (
     spec_mismatch,
     spec_payload,
 )
-
-RECORDER_SETTLE_S = 0.3  # a recorder's subscriptions must have stopped appearing for this long
 
 
 class SimBridgeNode(Node):
@@ -101,21 +99,19 @@ class SimBridgeNode(Node):
             'before the first step, also wait for matched subscribers: topic keys, "key" or "key:count" '
             '(e.g. ["episode", "replay:2"]); bounded by wait_for_decider_s',
         )
-        self._recorder_seen: tuple[Any, float] = (None, 0.0)  # (recorder, its subscriptions), since when
         self.wait_for_recorder = declare(
             self,
             "wait_for_recorder",
             False,
-            f"before the first step, wait for a {RECORDER_NODE} (agrl record) to appear, bounded by "
-            "wait_for_decider_s; one already running is always waited for until it subscribes to what it records",
+            f"before the first step, wait for a {RECORDER_NODE} (agrl record) to appear and be ready, bounded by "
+            "wait_for_decider_s; one already running is always waited for until it is ready (recorder/status)",
         )
         self.busy_wait_s = declare(
             self,
             "busy_wait_s",
             0.002,
-            "lock-step mode: poll for the maneuver this long before blocking (0 = block at once). A core that "
-            "idles for the round trip runs the next env.step slower (measured 25 % after a 1 ms sleep on this "
-            "VM); polling keeps it busy for about the round trip, not longer",
+            "lock-step mode: poll for the maneuver this long before blocking (0 = block at once); about one "
+            "round trip keeps the core from idling between env.steps (docs/ros.md, Lock-step timing)",
             minimum=0.0,
         )
         self.publish_replay = declare(self, "publish_replay", True, "publish transitions on the replay topic")
@@ -162,6 +158,7 @@ class SimBridgeNode(Node):
         self.pub_clock = publisher(self, "clock")
         self.sub_maneuver = subscription(self, "maneuver", self.on_maneuver)
         self.maneuver_wait = LockstepWait(self, self.sub_maneuver)
+        self.recorders = RecorderWatch(self)
         self.pub_spec.publish(encode_json(spec_payload(self.scenario, self.feature_names, self.action_names)))
         self.clock_msg = Clock()
         self.episode_start_time = 0.0  # simulation time at this episode's reset
@@ -228,7 +225,7 @@ class SimBridgeNode(Node):
         while time.monotonic() < deadline:
             others = all(pub.get_subscription_count() >= n for pub, n in wanted)
             decider = self.pub_obs.get_subscription_count() > 0 and self.sub_maneuver.get_publisher_count() > 0
-            if others and decider and self.recorder_ready(publishers.values()):
+            if others and decider and self.recorders.ready(publishers.values(), self.wait_for_recorder):
                 executor.spin_once(timeout_sec=0.2)  # let the other side see the match too
                 return
             executor.spin_once(timeout_sec=0.05)
@@ -236,34 +233,6 @@ class SimBridgeNode(Node):
             f"no decision node{' or recorder' if self.wait_for_recorder else ''} (or "
             f"wait_for_subscribers) after {self.wait_for_decider_s} s; starting anyway"
         )
-
-    def recorder_ready(self, publishers: Any) -> bool:
-        """True unless a recorder is expected or running and not yet matched on every topic of ours it
-        records: a volatile topic drops what is published before the match, so a bag would miss the start."""
-        found = False
-        for name, ns in self.get_node_names_and_namespaces():
-            if name != RECORDER_NODE:
-                continue
-            try:
-                recorded = {topic for topic, _ in self.get_subscriber_names_and_types_by_node(name, ns)}
-            except Exception:  # noqa: BLE001 - it left the graph between the two calls
-                return False
-            if not recorded & {pub.topic_name for pub in publishers}:
-                # a recorder subscribes to this bridge's topics last, once it has matched everything else (the
-                # decision node's maneuvers): until then it is not ready, whatever else it already subscribed
-                return False
-            # its subscriptions are discovered one by one: ready once the set has stopped growing for a moment
-            seen = (name, ns, frozenset(recorded))
-            if seen != self._recorder_seen[0]:
-                self._recorder_seen = (seen, time.monotonic())
-                return False
-            if time.monotonic() - self._recorder_seen[1] < RECORDER_SETTLE_S:
-                return False
-            for pub in publishers:
-                if pub.topic_name in recorded and pub.get_subscription_count() < self.count_subscribers(pub.topic_name):
-                    return False
-            found = True
-        return found or not self.wait_for_recorder
 
     def await_answer(self, executor: SingleThreadedExecutor, deadline: float) -> None:
         """Wait for the pending step's maneuver on the lock-step path; the executor (parameter services)
