@@ -29,7 +29,7 @@ from agrl_ros.agents import Agent
 from agrl_ros.hyperparams import method_spec, scenario_config
 from agrl_ros.run_log import RunLog
 from agrl_ros.seeds import episode_seed
-from agrl_ros.training import LAST, _start, episode_row
+from agrl_ros.training import LAST, _start, episode_row, warn_if_no_updates
 
 UPDATE_PATHS = ("auto", "torch", "fused")
 
@@ -299,6 +299,8 @@ def train_seeds(
         envs.close()
         for run in runs:
             run.log.close()
+    for r in runs:
+        warn_if_no_updates(r.agent)
     return [
         {
             "out": str(r.out),

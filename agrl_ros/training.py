@@ -119,12 +119,7 @@ def train(
     finally:
         env.close()
         log.close()
-    if agent.update_count == 0:
-        print(
-            f"training: {method} on {scenario} ended with 0 updates ({agent.step_count} decisions; updates start "
-            f"once the buffer holds {max(agent.config.batch_size, agent.config.learning_starts)})",
-            file=sys.stderr,
-        )
+    warn_if_no_updates(agent)
     return {
         "out": str(out),
         "episodes": len(log.rows),
@@ -133,6 +128,17 @@ def train(
         "steps": agent.step_count,
         "updates": agent.update_count,
     }
+
+
+def warn_if_no_updates(agent: Agent) -> None:
+    """A run that ended before its first update learned nothing: say so, with what the first one needs."""
+    if agent.update_count == 0:
+        print(
+            f"training: {agent.method} on {agent.scenario} (seed {agent.seed}) ended with 0 updates "
+            f"({agent.step_count} decisions; updates start once the buffer holds "
+            f"{max(agent.config.batch_size, agent.config.learning_starts)})",
+            file=sys.stderr,
+        )
 
 
 def _start(

@@ -2,6 +2,8 @@
 
 Example: ``agrl train --scenario lane-change --method kan-idrl --seed 0 --episodes 60 --out runs/kan0``.
 ``--resume`` continues an interrupted run from its last checkpoint, with its replay buffer.
+``--seeds 0-15`` trains 16 seeds in one process (the seed-batched learner, agrl_ros/batched.py): one run
+directory per seed, OUT/METHOD-sSEED, each the run ``--seed`` would make on the same engine and update path.
 """
 
 from __future__ import annotations
@@ -27,6 +29,19 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--method", choices=list(METHODS), default="agrl", metavar="METHOD", help="what to train (listed below)"
     )
     parser.add_argument("--seed", type=int, default=0, help=SEED_HELP)
+    parser.add_argument(
+        "--seeds",
+        type=_seed_list,
+        default=None,
+        metavar="LIST",
+        help="train these seeds together, e.g. 0-15 or 0,3,7 (OUT/METHOD-sSEED each); default: --seed alone",
+    )
+    parser.add_argument(
+        "--update",
+        choices=("auto", "torch", "fused"),
+        default="auto",
+        help="with --seeds: the update path (auto: the fused compiled step for the KAN methods, torch otherwise)",
+    )
     parser.add_argument("--episodes", type=at_least(1), default=None, help="default: Table 2's count for the scenario")
     parser.add_argument("--out", required=True, help="run directory")
     parser.add_argument(
@@ -47,6 +62,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_set_argument(parser)
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     parser.epilog = methods_epilog()
+
+
+def _seed_list(text: str) -> list[int]:
+    """``0-15``, ``0,3,7`` or a mix (``0-3,8``): distinct non-negative seeds in the order given."""
+    seeds: list[int] = []
+    try:
+        for part in text.split(","):
+            first, _, last = part.partition("-")
+            seeds += list(range(int(first), int(last) + 1)) if last else [int(first)]
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected seeds like 0-15 or 0,3,7") from None
+    if not seeds or min(seeds) < 0 or len(set(seeds)) != len(seeds):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected distinct non-negative seeds")
+    return seeds
 
 
 def main(args: argparse.Namespace) -> int:
@@ -71,15 +100,16 @@ def main(args: argparse.Namespace) -> int:
     if prior and not Path(prior).is_file():
         raise UsageError(f"--prior {prior}: no such file")
     out = Path(args.out)
-    if (out / "run.json").exists() and not args.resume:
+    outs = [out] if args.seeds is None else [out / f"{args.method}-s{s}" for s in args.seeds]
+    held = [o for o in outs if (o / "run.json").exists()]
+    if held and not args.resume:
         if not args.force:
-            raise UsageError(f"--out {out} already holds a run: add --resume to continue it or --force to replace it")
-        shutil.rmtree(out)
-    summary = train(
-        args.scenario,
-        args.method,
-        args.seed,
-        args.out,
+            raise UsageError(
+                f"--out {held[0]} already holds a run: add --resume to continue it or --force to replace it"
+            )
+        for o in held:
+            shutil.rmtree(o)
+    common = dict(
         episodes=args.episodes,
         prior=prior,
         resume=args.resume,
@@ -89,5 +119,11 @@ def main(args: argparse.Namespace) -> int:
         progress=not args.no_progress,
         **settings,
     )
-    print(json.dumps(summary))
+    if args.seeds is None:
+        print(json.dumps(train(args.scenario, args.method, args.seed, out, **common)))
+        return 0
+    from agrl_ros.batched import train_seeds
+
+    for summary in train_seeds(args.scenario, args.method, args.seeds, outs, update=args.update, **common):
+        print(json.dumps(summary))
     return 0

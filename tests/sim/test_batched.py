@@ -103,7 +103,7 @@ def test_the_fused_update_gives_each_seed_the_run_it_makes_alone(tmp_path, metho
     for seed, result in zip(SEEDS, batched, strict=True):
         _same(result, _batched(tmp_path, method, "fused", seeds=[seed], tag=f"alone{seed}")[0])
     torch_path = _batched(tmp_path, method, "torch", tag="torch")
-    for (rows_f, w_f), (rows_t, w_t) in zip(batched, torch_path, strict=True):
+    for (rows_f, w_f), (_, w_t) in zip(batched, torch_path, strict=True):
         assert int(rows_f[-1]["updates"]) > 20
         for key in w_t:
             torch.testing.assert_close(w_f[key], w_t[key], rtol=1e-2, atol=1e-3)
@@ -117,3 +117,28 @@ def test_a_resumed_fused_batch_continues_each_seed(tmp_path):
     train_seeds("lane-change", "agrl-uniform-pa", SEEDS, outs, episodes=4, resume=True, **common)
     for out, result in zip(outs, whole, strict=True):
         _same(_result(out), result)
+
+
+def test_agrl_train_seeds_writes_one_run_directory_per_seed(tmp_path):
+    import json
+    import subprocess
+    import sys
+
+    argv = ["train", "--method", "dueling", "--seeds", "0-1,5", "--episodes", "1", "--out", str(tmp_path)]
+    done = subprocess.run(
+        [sys.executable, "-m", "agrl_ros.cli", *argv, "--no-progress", "--env", "duration=5"],
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert done.returncode == 0, done.stderr
+    summaries = [json.loads(line) for line in done.stdout.splitlines()]
+    assert [s["out"] for s in summaries] == [str(tmp_path / f"dueling-s{s}") for s in (0, 1, 5)]
+    assert [json.loads((tmp_path / f"dueling-s{s}" / "run.json").read_text())["seed"] for s in (0, 1, 5)] == [0, 1, 5]
+    bad = subprocess.run(
+        [sys.executable, "-m", "agrl_ros.cli", "train", "--seeds", "3,3", "--out", str(tmp_path)],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert bad.returncode == 2 and "distinct" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
