@@ -20,7 +20,7 @@ from rclpy.signals import SignalHandlerGuardCondition, uninstall_signal_handlers
 
 from msg_spec import STATUS_PERIOD_S, TOPICS, encode_json, message_class, qos_profile
 
-DRAIN_S = 0.3  # see drain
+DRAIN_S = 0.5  # see drain
 
 
 def limit_torch_threads() -> None:
@@ -168,7 +168,7 @@ def one_subscription_wait_set(context: Any) -> Any:
     """rcl's wait set for one subscription and one guard condition: the only private rclpy API in agrl_ros.
 
     rclpy has no public wait set (``rclpy.wait_for_message`` builds this same one from the same internals), and
-    the executor's costs 0.26 ms per round trip (see ``LockstepWait``). tests/ros/test_namespaces.py fails if
+    the executor's rebuilds itself on every wake-up (see ``LockstepWait``). tests/ros/test_namespaces.py fails if
     rclpy changes it.
     """
     from rclpy.impl.implementation_singleton import rclpy_implementation
@@ -184,8 +184,8 @@ class LockstepWait:
     trip has two wake-ups on its critical path (the decision node's on the observation, the bridge's on the
     maneuver), so those two wait here on a wait set of one subscription, as ``rclpy.wait_for_message`` does;
     everything else is served by ``executor.spin_once(timeout_sec=0)`` off that path. The callback is the
-    subscription's own, so a message the executor happens to take is handled the same way. Measured with a
-    bare echo between two processes: p50 0.75 ms through the executor on both ends, 0.49 ms with this.
+    subscription's own, so a message the executor happens to take is handled the same way (docs/ros.md,
+    Lock-step timing, has the figures).
     """
 
     def __init__(self, node: Node, subscription: Any) -> None:
