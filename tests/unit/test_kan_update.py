@@ -202,3 +202,12 @@ def test_the_kernel_is_loaded_from_the_cache_in_a_new_process():
         [sys.executable, "-c", code], capture_output=True, text=True, check=True, timeout=120
     ).stdout.split()
     assert (int(hits), int(misses)) == (1, 0), "this process compiled the kernel; a new one only loads it"
+
+
+def test_a_seed_adopted_again_by_a_smaller_group_continues_where_it_was():
+    reference, fused_agents = _pair(["agrl"] * 3, [0, 1, 2])
+    _run_both(reference, fused_agents, FusedKANUpdate(fused_agents), 4)
+    fewer = FusedKANUpdate(fused_agents[:2])  # seed 2 finished: the group shrinks, the others go on
+    _run_both(reference[:2], fused_agents[:2], fewer, 4)
+    for r, f in zip(reference, fused_agents, strict=True):
+        _assert_same_state(r, f)
