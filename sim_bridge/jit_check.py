@@ -98,8 +98,10 @@ def compare(stock: tuple, jit: tuple, tol: float = TOL) -> tuple[str | None, flo
     return None, worst
 
 
-def one_step_states(scenario: str, n_states: int, first_seed: int, tol: float = TOL) -> dict[str, Any]:
-    """Compare one jit step with one stock step from ``n_states`` states of stock episodes."""
+def one_step_states(
+    scenario: str, n_states: int, first_seed: int, tol: float = TOL, reference: str = "stock"
+) -> dict[str, Any]:
+    """Compare one jit step with one stock (or ``reference``) step from ``n_states`` states of its episodes."""
     import sim_bridge
     from sim_bridge.jit_env import JitEngine
     from sim_bridge.reference import make_policy
@@ -108,7 +110,7 @@ def one_step_states(scenario: str, n_states: int, first_seed: int, tol: float = 
     episode = 0
     while done < n_states:
         seed = first_seed + episode
-        env = sim_bridge.make(scenario, road_engine="stock")
+        env = sim_bridge.make(scenario, road_engine=reference)
         obs, _ = env.reset(seed=seed)
         policy = make_policy("random" if episode % 2 == 0 else "expert", env, seed)
         u = env.unwrapped
@@ -231,18 +233,18 @@ def _warm() -> None:
     env.close()
 
 
-def run(states: int, episodes: int, workers: int, tol: float = TOL) -> dict[str, Any]:
+def run(states: int, episodes: int, workers: int, tol: float = TOL, reference: str = "stock") -> dict[str, Any]:
     _warm()
     jobs: list[tuple] = []
     chunk = 100  # states per job, each from its own episodes
     per_scenario = [states // 3 + (1 if i < states % 3 else 0) for i in range(3)]
     for scenario, n in zip(SCENARIO_NAMES, per_scenario, strict=True):
         for j, start in enumerate(range(0, n, chunk)):
-            jobs.append(("states", scenario, min(chunk, n - start), 10_000 * (j + 1), tol))
+            jobs.append(("states", scenario, min(chunk, n - start), 10_000 * (j + 1), tol, reference))
     for scenario in SCENARIO_NAMES:
         for policy in POLICY_NAMES:
             for e in range(episodes):
-                jobs.append(("episode", scenario, policy, HELD_OUT + e, tol))
+                jobs.append(("episode", scenario, policy, HELD_OUT + e, tol, reference))
     if workers > 1:
         with mp.get_context("fork").Pool(workers) as pool:
             results = pool.map(_task, jobs, chunksize=1)
@@ -267,6 +269,8 @@ def run(states: int, episodes: int, workers: int, tol: float = TOL) -> dict[str,
     agreed = sum(r["agree"] for r in one_step.values())
     whole = {f"{s}/{p}": summarise_episodes(v) for (s, p), v in sorted(pairs.items())}
     return {
+        "reference": reference,
+        "states": states,
         "tolerance": tol,
         "one_step": one_step,
         "one_step_agree_rate": agreed / total if total else None,
@@ -281,12 +285,18 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=20, help="held-out seeds per scenario and policy")
     parser.add_argument("--workers", type=int, default=1)
     parser.add_argument("--tol", type=float, default=TOL)
+    parser.add_argument(
+        "--reference",
+        choices=("stock", "fast"),
+        default="stock",
+        help="engine compared against: stock, or fast (bit-identical to stock: tests/sim/test_fast_road.py)",
+    )
     parser.add_argument("--json", action="store_true", help="print one JSON object")
     args = parser.parse_args(argv)
     if args.states < 0 or args.episodes < 2 or args.workers < 1:
         print("jit_check: --states >= 0, --episodes >= 2 and --workers >= 1", file=sys.stderr)
         return 2
-    result = run(args.states, args.episodes, args.workers, args.tol)
+    result = run(args.states, args.episodes, args.workers, args.tol, args.reference)
     if args.json:
         print(json.dumps(result))
     else:
