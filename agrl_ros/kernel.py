@@ -301,6 +301,34 @@ def _attribution_change(r: np.ndarray, rt: np.ndarray, metric: int, k: int) -> f
     return 1.0 - kept / k
 
 
+@_inline
+def _explore(
+    state: np.ndarray,
+    noise: np.ndarray,
+    sigma: np.ndarray,
+    eps: float,
+    metric: int,
+    k: int,
+    gate: np.ndarray,
+    shared: LayerWeights,
+    heads: LayerWeights,
+    work: Work,
+    s_tilde: np.ndarray,
+    relevance: np.ndarray,
+    relevance_perturbed: np.ndarray,
+    attribution_change: np.ndarray,
+) -> None:
+    """s̃ = clip(s + noise·σ, −1, 1), the paper's relevance at s̃ [A, F], and each action's D_a of ``relevance``
+    (the paper's, at s) against it."""
+    for i in range(s_tilde.size):  # float32 throughout, as exploration.perturb
+        s_tilde[i] = min(max(state[i] + noise[i] * sigma[i], np.float32(-1.0)), np.float32(1.0))
+    _forward(s_tilde, gate, shared, heads, work)
+    _relevance(eps, work)
+    relevance_perturbed[:] = work.relevance
+    for a in range(attribution_change.size):
+        attribution_change[a] = _attribution_change(relevance[a], relevance_perturbed[a], metric, k)
+
+
 # The compiled entry points take ``ModelWeights``' fields flat (see there) and name the layers again.
 @_compiled(_M, *_MODEL, _M)
 def q_kernel(
@@ -401,28 +429,54 @@ def decision_kernel(
     shared = LayerWeights(shared_base, shared_coef, shared_scale, shared_poly, shared_grid)
     heads = LayerWeights(heads_base, heads_coef, heads_scale, heads_poly, heads_grid)
     gate, work = _gate(gate_logits, gate_scale, shared_base.shape[1]), _work(shared, heads)
-    base = _baseline(reference, gate, shared, heads, work)
-    paper_relevance = np.empty(relevance_out.shape[1:], np.float32)  # r(s) by the paper's rule, where not returned
     s_tilde = np.empty(states.shape[1], np.float32)
+    if reference.size == 0:  # two loops, not a branch in one: the paper's loop stays as tight as without x₀
+        for b in range(states.shape[0]):
+            _forward(states[b], gate, shared, heads, work)
+            _relevance(eps, work)
+            _store(work, q_out[b], relevance_out[b], residual_out[b])
+            _explore(
+                states[b],
+                noise[b],
+                sigma,
+                eps,
+                metric,
+                k,
+                gate,
+                shared,
+                heads,
+                work,
+                s_tilde,
+                relevance_out[b],
+                relevance_perturbed_out[b],
+                attribution_change_out[b],
+            )
+        return
+    base = _baseline(reference, gate, shared, heads, work)
+    paper_relevance = np.empty(relevance_out.shape[1:], np.float32)  # r(s) by the paper's rule: D_a's
     for b in range(states.shape[0]):
         _forward(states[b], gate, shared, heads, work)
         _relevance(eps, work)
-        if reference.size == 0:
-            _store(work, q_out[b], relevance_out[b], residual_out[b])
-            r = relevance_out[b]
-        else:
-            paper_relevance[:] = work.relevance
-            _less_baseline(work, base)
-            _relevance(eps, work)
-            _store(work, q_out[b], relevance_out[b], residual_out[b])
-            r = paper_relevance
-        for i in range(s_tilde.size):  # float32 throughout, as exploration.perturb
-            s_tilde[i] = min(max(states[b, i] + noise[b, i] * sigma[i], np.float32(-1.0)), np.float32(1.0))
-        _forward(s_tilde, gate, shared, heads, work)
+        paper_relevance[:] = work.relevance
+        _less_baseline(work, base)
         _relevance(eps, work)
-        relevance_perturbed_out[b] = work.relevance
-        for a in range(q_out.shape[1]):
-            attribution_change_out[b, a] = _attribution_change(r[a], relevance_perturbed_out[b, a], metric, k)
+        _store(work, q_out[b], relevance_out[b], residual_out[b])
+        _explore(
+            states[b],
+            noise[b],
+            sigma,
+            eps,
+            metric,
+            k,
+            gate,
+            shared,
+            heads,
+            work,
+            s_tilde,
+            paper_relevance,
+            relevance_perturbed_out[b],
+            attribution_change_out[b],
+        )
 
 
 def _layer_args(layer: KANLayer) -> tuple[np.ndarray, ...]:
