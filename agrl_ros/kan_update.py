@@ -206,6 +206,25 @@ class FusedKANUpdate:
             raise ValueError(f"actions must lie in [0, {n_actions})")
         return StackedBatch(obs, action, reward, next_obs, terminated)
 
+    def gather(self, slots: Sequence[np.ndarray]) -> StackedBatch:
+        """Seed s's batch at ``slots[s]`` of its agent's replay (what ``replay.gather`` takes), copied once into
+        the kernel's arrays: cheaper than S ``replay.gather`` batches (tensors, casts) stacked afterwards."""
+        if len(slots) != self.n_seeds:
+            raise ValueError(f"{len(slots)} slot arrays for {self.n_seeds} seeds")
+        batch = len(slots[0])
+        if batch == 0 or any(len(idx) != batch for idx in slots):
+            raise ValueError("every seed's batch must have the same, non-zero size")
+        n_features = int(self._layout[0])
+        obs, next_obs = (np.empty((self.n_seeds, batch, n_features), np.float32) for _ in range(2))
+        action = np.empty((self.n_seeds, batch), np.int64)
+        reward, terminated = (np.empty((self.n_seeds, batch), np.float32) for _ in range(2))
+        for s, (agent, idx) in enumerate(zip(self.agents, slots, strict=True)):
+            replay = agent.replay
+            np.take(replay.obs, idx, axis=0, out=obs[s])
+            np.take(replay.next_obs, idx, axis=0, out=next_obs[s])
+            action[s], reward[s], terminated[s] = replay.action[idx], replay.reward[idx], replay.terminated[idx]
+        return StackedBatch(obs, action, reward, next_obs, terminated)
+
     def _run(self, batches: Any, apply: bool) -> list[dict[str, float]]:
         v = self._vectors
         update_kernel(

@@ -7,8 +7,9 @@ exploratory attribution pass runs on about a third of the decisions.
 
 ``--fused``: instead, ms per seed-update of the fused KAN training step (``agrl_ros.kan_update``) for S seeds
 per call (``--seeds``, numba threads ``--numba-threads``) against ``Agent.learn`` in the same run, each
-method's update drawing its batch from replay as ``Agent.learn`` does; also the kernel alone on a batch
-already stacked. Times are the best of ``--repeats`` rounds (the machine is shared: the least disturbed).
+update drawing its batch from replay as ``Agent.learn`` does (``FusedKANUpdate.gather`` for the fused one);
+also the kernel alone on a batch already stacked. Times are the best of ``--repeats`` rounds (the machine is
+shared: the least disturbed), as wall and as process CPU time.
 """
 
 from __future__ import annotations
@@ -141,7 +142,7 @@ def fused_update_ms(method: str, features, actions, scenario: str, args: argpars
             fused = FusedKANUpdate(seeds)
 
             def sampled(seeds=seeds, fused=fused) -> None:  # as Agent.learn: draw and gather, then the step
-                fused.update([a.replay.gather(a.replay.draw(a.config.batch_size)) for a in seeds])
+                fused.update(fused.gather([a.replay.draw(a.config.batch_size) for a in seeds]))
 
             stacked = fused.stack([a.replay.gather(a.replay.draw(a.config.batch_size)) for a in seeds])
             per_call = max(3, calls // n_seeds)

@@ -211,3 +211,13 @@ def test_a_seed_adopted_again_by_a_smaller_group_continues_where_it_was():
     _run_both(reference[:2], fused_agents[:2], fewer, 4)
     for r, f in zip(reference, fused_agents, strict=True):
         _assert_same_state(r, f)
+
+
+def test_gather_takes_what_stacked_replay_batches_hold():
+    agents = [_agent("kan-idrl", s) for s in (0, 1)]
+    fused = FusedKANUpdate(agents)
+    slots = _slots(0, 2)
+    direct, stacked = fused.gather(slots), fused.stack([a.replay.gather(i) for a, i in zip(agents, slots, strict=True)])
+    for a, b in zip(direct.arrays(), stacked.arrays(), strict=True):
+        assert a.dtype == b.dtype
+        np.testing.assert_array_equal(a, b)
