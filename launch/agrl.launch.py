@@ -3,6 +3,7 @@
     ros2 launch agrl_ros agrl.launch.py                                   # bridge + decision node in /agrl
     ros2 launch agrl_ros agrl.launch.py scenario:=merging episodes:=5 trainer:=true method:=dueling
     ros2 launch agrl_ros agrl.launch.py actors:=4 steps:=5000 method:=agrl seed:=1   # /agrl/actor0..3 + trainer
+    ros2 launch agrl_ros agrl.launch.py bridge:=false params_file:=config/agrl_params.yaml  # beside your simulator
 
 The nodes, their namespaces, parameters and remaps come from ``agrl_ros.nodes.fleet.plan``, the same plan
 ``agrl fleet`` starts as processes. Namespaces are ``Node(namespace=...)`` (every topic name is relative);
@@ -10,6 +11,9 @@ The nodes, their namespaces, parameters and remaps come from ``agrl_ros.nodes.fl
 ``<ns>/clock``), except a fleet's trainer, which hears N clocks and keeps wall time. The whole launch shuts
 down when the run is over, so no node is left running: when the trainer exits (once every bridge is done, all
 their transitions are in and its final checkpoint is announced), or without a trainer when the bridge exits.
+With ``bridge:=false`` no bridge is started (the decision node, and the trainer if asked, beside a simulator of
+one's own; docs/own_simulator.md): the launch then runs until it is stopped, unless a trainer ends it.
+``params_file:=`` adds a ROS parameters YAML to every node; its values win over the launch arguments.
 
 Needs ``launch`` and ``launch_ros`` (part of every ROS 2 install; not on PyPI, so the pip set-up uses
 ``agrl demo`` and ``agrl fleet`` instead).
@@ -43,6 +47,8 @@ ARGUMENTS = {
     "prior": ("", "the trainer's global prior for the gated methods (empty = the scenario's shipped one)"),
     "checkpoint_dir": ("agrl_checkpoints", "where the trainer writes checkpoints"),
     "use_sim_time": ("true", "nodes follow their bridge's simulation clock"),
+    "bridge": ("true", "start the sim bridge(s); false = the decision node (and trainer) beside your own simulator"),
+    "params_file": ("", "a ROS parameters YAML for every node (e.g. config/agrl_params.yaml); wins over arguments"),
 }
 
 
@@ -73,13 +79,16 @@ def _nodes(context: Any) -> list[Any]:
         decision=decision,
         learner=learner,
     )
+    if not _truthy(value("bridge")):
+        specs = [s for s in specs if s.executable != "sim_bridge_node"]
+    params_file = value("params_file")
     nodes = [
         Node(
             package="agrl_ros",
             executable=s.executable,
             name=s.executable,
             namespace=s.namespace,
-            parameters=[s.params],
+            parameters=[s.params, *([params_file] if params_file else [])],
             remappings=list(s.remap.items()),
             output="screen",
         )

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import contextlib
+import difflib
 import json
 import signal
 import sys
@@ -95,20 +96,59 @@ def drain(executor: SingleThreadedExecutor, seconds: float = DRAIN_S) -> None:
         executor.spin_once(timeout_sec=min(0.05, max(0.0, end - time.monotonic())))
 
 
+# The topics a simulator of one's own talks to: their QoS can be changed at start with ROS's standard
+# ``qos_overrides.<topic>.<publisher|subscription>.<policy>`` parameters (e.g. a best-effort sensor-data
+# publisher of observations needs ``qos_overrides./agrl/observation.subscription.reliability: best_effort``).
+QOS_OVERRIDABLE = ("observation", "maneuver")
+
+
+def _create(node: Node, key: str, make: Callable[..., Any], *args: Any, **kwargs: Any) -> Any:
+    if key in QOS_OVERRIDABLE:
+        from rclpy.qos_overriding_options import QoSOverridingOptions
+
+        kwargs["qos_overriding_options"] = QoSOverridingOptions.with_default_policies()
+    try:
+        return make(*args, **kwargs)
+    except (ValueError, TypeError, KeyError) as err:  # a qos_overrides value rclpy cannot use
+        raise ParameterError(f"{node.get_name()}: qos_overrides for {key}: {err}") from None
+
+
 def publisher(node: Node, key: str, under: str = "") -> Any:
     """A publisher of topic ``key`` with the contract's type and QoS. Its name is relative, so rcl resolves it
     in the node's namespace and ``--ros-args -r maneuver:=...`` remaps it; ``under`` puts it under another
     namespace first (a relative one is resolved in the node's: "car1" in "/" is "/car1/...")."""
     topic = TOPICS[key]
-    return node.create_publisher(message_class(topic.msg_type), topic_name(key, under), qos_profile(topic.qos))
+    return _create(
+        node, key, node.create_publisher, message_class(topic.msg_type), topic_name(key, under), qos_profile(topic.qos)
+    )
 
 
 def subscription(node: Node, key: str, callback: Callable[[Any], None], raw: bool = False, under: str = "") -> Any:
     """A subscription to topic ``key``; names as in :func:`publisher`."""
     topic = TOPICS[key]
-    return node.create_subscription(
-        message_class(topic.msg_type), topic_name(key, under), callback, qos_profile(topic.qos), raw=raw
+    return _create(
+        node,
+        key,
+        node.create_subscription,
+        message_class(topic.msg_type),
+        topic_name(key, under),
+        callback,
+        qos_profile(topic.qos),
+        raw=raw,
     )
+
+
+def warn_unknown_parameters(node: Node) -> list[str]:
+    """Log one warning per parameter given to this node (``-p``, a params file) that it does not declare: rclpy
+    ignores them silently, so ``-p metirc:=cosine`` would leave the metric at its default. The names warned."""
+    overrides = getattr(node, "_parameter_overrides", {})  # rclpy keeps what rcl parsed for this node here
+    declared = node.list_parameters([], 0).names
+    unknown = sorted(name for name in overrides if not node.has_parameter(name))
+    for name in unknown:
+        close = difflib.get_close_matches(name, declared, n=1)
+        hint = f"; did you mean {close[0]}?" if close else f" (it declares: {', '.join(sorted(declared))})"
+        node.get_logger().warning(f"unknown parameter {name!r} is ignored{hint}")
+    return unknown
 
 
 class LatchedStatus:
@@ -276,6 +316,7 @@ def run_node(
     signalled = False
     try:
         node = make()
+        warn_unknown_parameters(node)
         executor.add_node(node)
         if body is None:
             executor.spin()

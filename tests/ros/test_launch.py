@@ -24,7 +24,7 @@ BUILTIN = {"use_sim_time"}  # declared by rclpy itself
 
 def _declared(executable: str) -> set[str]:
     source = (REPO / "agrl_ros" / "nodes" / f"{executable}.py").read_text()
-    return set(re.findall(r'declare\(\s*self,\s*"([a-z_]+)"', source))
+    return set(re.findall(r'declare(?:_json_object)?\(\s*self,\s*"([a-z_]+)"', source))
 
 
 def test_every_planned_parameter_is_declared_by_its_node():
@@ -53,6 +53,18 @@ def test_launch_arguments_all_reach_the_plan():
     assert {"namespace", "actors", "method", "seed", "prior", "use_sim_time"} <= set(arguments)
 
 
+def test_the_example_params_file_names_only_declared_parameters():
+    """config/agrl_params.yaml (launch's params_file:=): a typo there would only be warned about at run time."""
+    import yaml
+
+    params = yaml.safe_load((REPO / "config" / "agrl_params.yaml").read_text())
+    assert {key.rsplit("/", 1)[-1] for key in params} == {"decision_node", "sim_bridge_node", "trainer_node"}
+    for key, body in params.items():
+        executable = key.rsplit("/", 1)[-1]
+        unknown = set(body["ros__parameters"]) - _declared(executable) - BUILTIN
+        assert not unknown, (executable, unknown)
+
+
 def test_package_xml_declares_what_launch_and_nodes_import():
     text = (REPO / "package.xml").read_text()
     for dep in ("launch", "launch_ros", "rcl_interfaces", "sensor_msgs", "visualization_msgs", "rclpy", "std_msgs"):
@@ -71,12 +83,13 @@ def test_launch_file_builds_a_loop_and_a_fleet():
     module = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(module)
     description = module.generate_launch_description()
-    for actors, expected in (("0", 2), ("2", 5)):
+    for actors, bridge, expected in (("0", "true", 2), ("2", "true", 5), ("0", "false", 1)):
         context = LaunchContext()
         for entity in description.entities:
             if not isinstance(entity, OpaqueFunction):
                 entity.visit(context)
         context.launch_configurations["actors"] = actors
+        context.launch_configurations["bridge"] = bridge
         opaque = next(e for e in description.entities if isinstance(e, OpaqueFunction))
         nodes = [a for a in opaque.execute(context) if isinstance(a, Node)]
         assert len(nodes) == expected
