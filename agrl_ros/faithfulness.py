@@ -212,10 +212,10 @@ def exploration_under_each_rule(
         reference = rule_reference(rule, feature_names)
         r = lrp(model, states, reference=reference).numpy()
         r_tilde = lrp(model, torch.from_numpy(perturbed), reference=reference).numpy()
-        change = attribution_change(r.astype(np.float64), r_tilde.astype(np.float64))  # [N, A]
-        picks[rule] = change.argmax(1)
+        d_a = attribution_change(r.astype(np.float64), r_tilde.astype(np.float64))  # [N, A]
+        picks[rule] = d_a.argmax(1)
         out[rule] = {
-            "median_max_attribution_change": float(np.median(change.max(1))),
+            "median_max_attribution_change": float(np.median(d_a.max(1))),
             "pick_is_greedy": float((picks[rule] == target.numpy()).mean()),
         }
     out["same_pick"] = float((picks["lrp"] == picks["lrp-ref"]).mean())
