@@ -17,10 +17,12 @@ d_out_j·basis and d_out_j·SiLU into batch sums, and the gradients of coef (sca
 base follow once per call, since the spline is linear in its basis. The gate's gradient needs dL/dx per
 sample, which is formed only for gated models. All of it is contiguous loops that compile to vector code.
 
-Precision: the forward and backward run in float64 (the weights read as float32; SiLU's e^x by ``_exp``,
-within 2 ulp), the gradient is rounded to float32 as torch's is, and the clip, Adam and the soft update
-follow torch's float32 operations in torch's order. What differs from torch is the summation order (and
-width) of the forward and backward, so results agree to float32 rounding, not bit for bit. Seeds never mix:
+Precision: the long sums over the basis (weff·basis per output, the batch sums of d_out·basis, and
+Σ_j d_out_j·weff_j for the gate's dL/dx) run in float32, as torch's do (half the memory traffic and twice the
+vector width of float64: ~25 % of the step's time); the rest of the forward and backward in float64 (SiLU's
+e^x by ``_exp``, within 2 ulp). The gradient is rounded to float32 as torch's is, and the clip, Adam and the
+soft update follow torch's float32 operations in torch's order. What differs from torch is the summation
+order of the forward and backward, so results agree to float32 rounding, not bit for bit. Seeds never mix:
 the same seed gives the same bits whether it is updated alone or beside others.
 """
 
@@ -131,10 +133,10 @@ def _forward(base, weff, silu, dense, out) -> None:
         a = 0.0
         for i in range(silu.size):
             a += bj[i] * silu[i]
-        s = 0.0
+        s = np.float32(0.0)
         for k in range(dense.size):
             s += wj[k] * dense[k]
-        out[j] = a + s
+        out[j] = a + np.float64(s)
 
 
 @_inline
@@ -145,19 +147,21 @@ def _backward(d_out, base, weff, silu, dsilu, dense, cell, dw, n_basis, m_base, 
     n_in = silu.size
     for j in range(d_out.size):
         g = d_out[j]
+        g32 = np.float32(g)
         mb, md = m_base[j], m_dense[j]
         for i in range(n_in):
             mb[i] += g * silu[i]
         for k in range(dense.size):
-            md[k] += g * dense[k]
+            md[k] += g32 * dense[k]
     if need_d_in:
         v[:] = 0.0
         u[:] = 0.0
         for j in range(d_out.size):
             g = d_out[j]
+            g32 = np.float32(g)
             bj, wj = base[j], weff[j]
             for k in range(v.size):
-                v[k] += g * wj[k]
+                v[k] += g32 * wj[k]
             for i in range(n_in):
                 u[i] += g * bj[i]
         for i in range(n_in):
@@ -168,8 +172,8 @@ def _backward(d_out, base, weff, silu, dsilu, dense, cell, dw, n_basis, m_base, 
 
 @_inline
 def _pack(p, base, coef, scale, n_in, n_out, n_basis, base_out, weff_out) -> None:
-    """A layer's base [out, in] and weff = scale·coef [out, in·n_basis] in float64 from the flat vector p (torch's
-    row-major tensors at their offsets); a product of two float32 is exact in float64."""
+    """A layer's base [out, in] (float64) and weff = scale·coef [out, in·n_basis] (float32, the one rounding of
+    an exact product) from the flat vector p (torch's row-major tensors at their offsets)."""
     for j in range(n_out):
         for i in range(n_in):
             e = j * n_in + i
@@ -215,25 +219,25 @@ def _gradient(p, tp, obs, action, reward, next_obs, terminated, layout, grid, po
     g1, g2 = grid[0], grid[1]
     batch = obs.shape[0]
     shared, shared_t = (
-        (np.empty((n_hidden, n_features)), np.empty((n_hidden, n_features * n_basis))),
+        (np.empty((n_hidden, n_features)), np.empty((n_hidden, n_features * n_basis), np.float32)),
         (
             np.empty((n_hidden, n_features)),
-            np.empty((n_hidden, n_features * n_basis)),
+            np.empty((n_hidden, n_features * n_basis), np.float32),
         ),
     )
     heads, heads_t = (
-        (np.empty((n_out, n_hidden)), np.empty((n_out, n_hidden * n_basis))),
+        (np.empty((n_out, n_hidden)), np.empty((n_out, n_hidden * n_basis), np.float32)),
         (
             np.empty((n_out, n_hidden)),
-            np.empty((n_out, n_hidden * n_basis)),
+            np.empty((n_out, n_hidden * n_basis), np.float32),
         ),
     )
     _pack(p, b1, c1, s1, n_features, n_hidden, n_basis, shared[0], shared[1])
     _pack(tp, b1, c1, s1, n_features, n_hidden, n_basis, shared_t[0], shared_t[1])
     _pack(p, b2, c2, s2, n_hidden, n_out, n_basis, heads[0], heads[1])
     _pack(tp, b2, c2, s2, n_hidden, n_out, n_basis, heads_t[0], heads_t[1])
-    m_base1, m_dense1 = np.zeros((n_hidden, n_features)), np.zeros((n_hidden, n_features * n_basis))
-    m_base2, m_dense2 = np.zeros((n_out, n_hidden)), np.zeros((n_out, n_hidden * n_basis))
+    m_base1, m_dense1 = np.zeros((n_hidden, n_features)), np.zeros((n_hidden, n_features * n_basis), np.float32)
+    m_base2, m_dense2 = np.zeros((n_out, n_hidden)), np.zeros((n_out, n_hidden * n_basis), np.float32)
     gate, gate_slope, target_gate = np.ones(n_features), np.zeros(n_features), np.ones(n_features)
     if has_gate:  # g = λ·σ(z) (eq. 6) and dg/dz, for the online and the target net
         for i in range(n_features):
@@ -241,7 +245,7 @@ def _gradient(p, tp, obs, action, reward, next_obs, terminated, layout, grid, po
             gate[i], gate_slope[i] = gate_scale * sig, gate_scale * sig * (1.0 - sig)
             target_gate[i] = gate_scale / (1.0 + np.exp(-np.float64(tp[i])))
     # per-sample scratch: layer 1 (inputs x), layer 2 (inputs: the hidden nodes)
-    x, dense1, cell1 = np.empty(n_features), np.empty(n_features * n_basis), np.empty(n_features, np.int64)
+    x, dense1, cell1 = np.empty(n_features), np.empty(n_features * n_basis, np.float32), np.empty(n_features, np.int64)
     w1, dw1, silu1, dsilu1 = (
         np.empty((4, n_features)),
         np.empty((4, n_features)),
@@ -251,15 +255,15 @@ def _gradient(p, tp, obs, action, reward, next_obs, terminated, layout, grid, po
     hidden, d_hidden, dense2, cell2 = (
         np.empty(n_hidden),
         np.empty(n_hidden),
-        np.empty(n_hidden * n_basis),
+        np.empty(n_hidden * n_basis, np.float32),
         np.empty(n_hidden, np.int64),
     )
     w2, dw2, silu2, dsilu2 = np.empty((4, n_hidden)), np.empty((4, n_hidden)), np.empty(n_hidden), np.empty(n_hidden)
     out, d_out, d_x, gate_grad = np.empty(n_out), np.empty(n_out), np.empty(n_features), np.zeros(n_features)
     v1, u1, v2, u2 = (
-        np.empty(n_features * n_basis),
+        np.empty(n_features * n_basis, np.float32),
         np.empty(n_features),
-        np.empty(n_hidden * n_basis),
+        np.empty(n_hidden * n_basis, np.float32),
         np.empty(n_hidden),
     )
 

@@ -1,6 +1,6 @@
 """The fused KAN training step (agrl_ros.kan_update) against the torch path (Agent.learn on the same batches).
 
-Tolerances: the fused step sums the forward and backward in float64 in its own order, torch in float32 in
+Tolerances: the fused step sums the forward and backward in its own order (partly in float64), torch in
 another, so the two agree to float32 rounding, not bit for bit. Loss and gradient norm: 1e-6 relative; mean
 Q (whose terms may cancel): 1e-6 absolute. Gradients: 1e-5 of the tensor's largest entry (torch's float32
 sums over the 256-sample batch carry ~1e-6 of it). After 20 Adam steps: parameters and the target to 2e-5
