@@ -275,8 +275,12 @@ def evaluate(
             deletion_curve=[float(v) for v in deletion.mean(0)],
             insertion_curve=[float(v) for v in insertion.mean(0)],
         )
+    x0 = rule_reference("lrp-ref", feature_names)
+    with torch.no_grad():
+        reference_q = [float(v) for v in model(torch.from_numpy(x0)[None])[0]]
     return {
         "states": len(states),
+        "reference_q": reference_q,  # Q(x₀) per action: what lrp-ref's rows are measured from
         "zero_input_share": float((x == 0).double().mean()),
         "deletion_steps": min(steps, x.shape[1]),
         "methods": {method: vars(s) for method, s in scores.items()},

@@ -83,6 +83,8 @@ def markdown(report: dict[str, Any], command: str) -> str:
             )
             + ".",
             "",
+            "Q(x₀) of the empty road, per action: " + ", ".join(f"{q:.3f}" for q in report["reference_q"]) + ".",
+            "",
             "Exploration under each rule (D_a, eq. 21, at Table 1's perturbation; exploration keeps `lrp`): "
             + "; ".join(
                 f"`{rule}` median max_a D_a {e['median_max_attribution_change']:.3g}, its pick the greedy action in "

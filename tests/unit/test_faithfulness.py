@@ -115,6 +115,9 @@ def test_evaluate_reports_every_method_and_the_table_names_them():
         assert {feature for feature, _ in s["top_features"]} <= set(NAMES)
     assert report["methods"]["lrp-ref"]["zero_abs_share"] == 0.0
     assert report["residual"]["lrp-ref"]["max"] < 1e-4
+    x0 = torch.zeros(1, 36)
+    x0[0, 0] = 1.0
+    np.testing.assert_allclose(report["reference_q"], model(x0)[0].detach().numpy(), rtol=1e-6)
     exploration = report["exploration"]
     assert 0 <= exploration["same_pick"] <= 1 and exploration["lrp"]["median_max_attribution_change"] > 0
     table = markdown_table(report)
