@@ -12,6 +12,8 @@ A prior (paper eq. 15) is the global feature importance u of a trained policy, s
 
 from __future__ import annotations
 
+import hashlib
+import io
 import math
 import os
 import tempfile
@@ -100,13 +102,27 @@ def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
     return path
 
 
-def safe_torch_load(path: str | os.PathLike, what: str = "checkpoint") -> Any:
-    """``torch.load(weights_only=True)`` with every failure turned into a ``CheckpointError``."""
+def file_sha256(path: str | os.PathLike) -> str:
+    """The SHA-256 of a file's bytes, hex: what a checkpoint announcement carries for the reader to verify."""
+    return hashlib.sha256(Path(path).read_bytes()).hexdigest()
+
+
+def safe_torch_load(path: str | os.PathLike, what: str = "checkpoint", sha256: str | None = None) -> Any:
+    """``torch.load(weights_only=True)`` with every failure turned into a ``CheckpointError``. With ``sha256``
+    the bytes are read once, checked against it, and those same bytes are loaded (no swap in between)."""
     path = Path(path)
     if not path.is_file():
         raise CheckpointError(f"{path}: no such {what} file")
     try:
-        return torch.load(path, map_location="cpu", weights_only=True)
+        data = path.read_bytes()
+    except OSError as err:
+        raise CheckpointError(f"{path}: cannot read the {what}: {err}") from None
+    if sha256 is not None and hashlib.sha256(data).hexdigest() != sha256.lower():
+        raise CheckpointError(
+            f"{path}: content hash mismatch (sha256 {hashlib.sha256(data).hexdigest()}, announced {sha256})"
+        )
+    try:
+        return torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as err:  # noqa: BLE001 - zip, pickle and EOF errors all mean the same thing here
         reason = str(err).strip().splitlines()[0] if str(err).strip() else type(err).__name__
         raise CheckpointError(
@@ -164,10 +180,11 @@ def save_checkpoint(
     return atomic_torch_save(data, path)
 
 
-def load_checkpoint(path: str | os.PathLike) -> Checkpoint:
-    """Read and validate a checkpoint; the model comes back in eval mode. Raises ``CheckpointError``."""
+def load_checkpoint(path: str | os.PathLike, sha256: str | None = None) -> Checkpoint:
+    """Read and validate a checkpoint (against ``sha256`` first, if given); the model comes back in eval mode.
+    Raises ``CheckpointError``."""
     path = Path(path)
-    data = safe_torch_load(path, "checkpoint")
+    data = safe_torch_load(path, "checkpoint", sha256)
     keys = ("config", "state_dict", "scenario", "feature_names", "action_names", "method")
     _check_header(data, CHECKPOINT_FORMAT, path, keys)
     config, state = data["config"], data["state_dict"]

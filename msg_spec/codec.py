@@ -410,14 +410,45 @@ def spec_mismatch(
     return ", ".join(diffs) or None
 
 
-def checkpoint_payload(path: str, step: int, scenario: str, method: str) -> dict[str, Any]:
-    return {"path": str(path), "step": int(step), "scenario": scenario, "method": method}
+def checkpoint_payload(
+    path: str, step: int, scenario: str, method: str, sha256: str | None = None, key: bytes | None = None
+) -> dict[str, Any]:
+    """A checkpoint announcement; ``sha256`` (the file's content hash) lets a reader verify the bytes it loads,
+    ``key`` (a fleet's shared secret) adds an HMAC-SHA256 of the rest (``announcement_hmac``)."""
+    payload: dict[str, Any] = {"path": str(path), "step": int(step), "scenario": scenario, "method": method}
+    if sha256 is not None:
+        payload["sha256"] = sha256
+    if key is not None:
+        payload["hmac"] = announcement_hmac(payload, key)
+    return payload
 
 
-def decode_checkpoint(msg: Any) -> dict[str, Any]:
+def announcement_hmac(payload: dict[str, Any], key: bytes) -> str:
+    """HMAC-SHA256 (hex) of an announcement's canonical JSON (sorted keys, no spaces), its "hmac" left out."""
+    import hashlib
+    import hmac
+
+    body = json.dumps({k: v for k, v in payload.items() if k != "hmac"}, sort_keys=True, separators=(",", ":"))
+    return hmac.new(key, body.encode(), hashlib.sha256).hexdigest()
+
+
+def decode_checkpoint(msg: Any, key: bytes | None = None) -> dict[str, Any]:
+    """A checkpoint announcement: a non-empty path, an optional 64-hex-digit ``sha256``; with ``key``, a valid
+    ``hmac`` is required (SpecError "signature" otherwise)."""
+    import hmac
+
     payload = decode_json(msg, ("path",))
     if not isinstance(payload["path"], str) or not payload["path"]:
         raise SpecError(f"checkpoint path {payload['path']!r} is not a non-empty string")
+    digest = payload.get("sha256")
+    if digest is not None and not (
+        isinstance(digest, str) and len(digest) == 64 and all(c in "0123456789abcdefABCDEF" for c in digest)
+    ):
+        raise SpecError(f"checkpoint sha256 {digest!r} is not 64 hex digits")
+    if key is not None:
+        signature = payload.get("hmac")
+        if not isinstance(signature, str) or not hmac.compare_digest(signature, announcement_hmac(payload, key)):
+            raise SpecError(f"checkpoint announcement for {payload['path']} has a missing or wrong signature (hmac)")
     return payload
 
 

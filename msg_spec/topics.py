@@ -188,7 +188,8 @@ CHECKPOINT = Topic(
     "std_msgs/msg/String",
     LATCHED,
     "trainer_node",
-    'JSON: {"path", "step", "scenario", "method"}: a checkpoint file written completely (atomic rename)',
+    'JSON: {"path", "step", "scenario", "method", "sha256", "hmac"}: a checkpoint file written completely (atomic '
+    "rename); sha256 of its bytes, verified before it is installed; hmac only with a fleet key",
 )
 POLICY = Topic(
     "policy",
@@ -204,7 +205,8 @@ STATUS = Topic(
     "std_msgs/msg/String",
     LATCHED,
     "decision_node",
-    'JSON: {"observations", "decisions", "fallbacks", "dropped", "reasons", "last_fallback"}: counts since '
+    'JSON: {"observations", "decisions", "fallbacks", "dropped", "reasons", "last_fallback", '
+    '"refused_checkpoints", "last_refusal"}: counts since '
     f"start, republished within {STATUS_PERIOD_S} s of a change (fallback = answered with lane keep)",
 )
 TRAINER_STATUS = Topic(

@@ -10,6 +10,7 @@ import sys
 import threading
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import rclpy
@@ -86,6 +87,27 @@ def declare_json_object(node: Node, name: str, description: str) -> dict[str, An
     if not isinstance(value, dict):
         raise ParameterError(f"{node.get_name()}: parameter {name}={text!r}: not a JSON object")
     return value
+
+
+def declare_fleet_key(node: Node) -> bytes | None:
+    """The ``fleet_key_file`` parameter: a file holding a fleet's shared secret for signed checkpoint
+    announcements (a file, not the value: parameters can be read by anyone on the graph). None when empty."""
+    path = declare(
+        node,
+        "fleet_key_file",
+        "",
+        "file with the fleet's shared key: checkpoint announcements are signed (HMAC-SHA256) and unsigned or "
+        "wrongly signed ones refused; empty = no signatures",
+    )
+    if not path:
+        return None
+    try:
+        key = Path(path).read_bytes().strip()
+    except OSError as err:
+        raise ParameterError(f"{node.get_name()}: parameter fleet_key_file={path!r}: {err}") from None
+    if len(key) < 16:
+        raise ParameterError(f"{node.get_name()}: parameter fleet_key_file={path!r}: the key needs 16 bytes or more")
+    return key
 
 
 def drain(executor: SingleThreadedExecutor, seconds: float = DRAIN_S) -> None:

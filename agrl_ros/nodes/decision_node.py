@@ -20,13 +20,14 @@ from typing import Any
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
-from agrl_ros.checkpoint import CheckpointError, load_checkpoint, shipped_policy_path
+from agrl_ros.checkpoint import POLICY_DIR, CheckpointError, load_checkpoint, shipped_policy_path
 from agrl_ros.exploration import METRICS, AttributionGuidedPolicy, EpsilonSchedule
 from agrl_ros.nodes.common import (
     LatchedStatus,
     ParameterError,
     StartupError,
     declare,
+    declare_fleet_key,
     limit_torch_threads,
     publisher,
     run_node,
@@ -88,6 +89,16 @@ class DecisionNode(Node):
             True,
             "publish attribution/image and scene/markers (best effort) after the attribution arrays",
         )
+        dirs = declare(
+            self,
+            "checkpoint_dirs",
+            [str(POLICY_DIR), "agrl_checkpoints"],
+            "directories an announced checkpoint may come from (relative ones resolved at start); any other "
+            "path is refused, counted and logged. Default: the shipped policies and the trainer's default "
+            "checkpoint_dir",
+        )
+        self.checkpoint_dirs = tuple(Path(d).resolve() for d in dirs if d)
+        self.fleet_key = declare_fleet_key(self)
         self.add_post_set_parameters_callback(self._on_parameters)  # `ros2 param set ... exploration` takes effect
         limit_torch_threads()
         self.decisions = 0
@@ -96,6 +107,8 @@ class DecisionNode(Node):
         self.last_fallback = ""
         self.gaps = GapCounter()
         self.reloads = 0
+        self.refused_checkpoints = 0
+        self.last_refusal = ""
         self.spec_mismatch: str | None = None  # set while the bridge's latched spec disagrees with the policy
         if self.scenario and self.scenario not in SCENARIOS:
             raise ParameterError(
@@ -183,6 +196,8 @@ class DecisionNode(Node):
             "dropped": self.gaps.lost,
             "reasons": dict(self.reasons),
             "last_fallback": self.last_fallback,
+            "refused_checkpoints": self.refused_checkpoints,
+            "last_refusal": self.last_refusal,
         }
 
     def _answer_safe(self, key: Any, kind: str, reason: str) -> None:
@@ -260,28 +275,43 @@ class DecisionNode(Node):
             )
 
     def on_checkpoint(self, msg: Any) -> None:
+        """An announced checkpoint: installed only if its signature (with a fleet key), directory
+        (``checkpoint_dirs``), content hash (when announced), format and spec all pass; otherwise the old
+        policy stays and the refusal is logged with its path and counted on ``decision/status``."""
         try:
-            path = decode_checkpoint(msg)["path"]
+            payload = decode_checkpoint(msg, self.fleet_key)
         except SpecError as err:
-            self.get_logger().error(f"ignoring checkpoint announcement: {err}")
+            self._refuse(f"ignoring checkpoint announcement: {err}")
             return
+        path = payload["path"]
         if self.checkpoint.path is not None and Path(path) == Path(self.checkpoint.path):
+            return
+        resolved = Path(path).resolve()
+        if not any(resolved.is_relative_to(d) for d in self.checkpoint_dirs):
+            dirs = ", ".join(map(str, self.checkpoint_dirs))
+            self._refuse(f"keeping the current policy: {path} is outside checkpoint_dirs ({dirs})")
             return
         started = time.perf_counter()
         try:
-            checkpoint = load_checkpoint(path)
+            checkpoint = load_checkpoint(resolved, payload.get("sha256"))
         except CheckpointError as err:
-            self.get_logger().error(f"keeping the current policy: {err}")
+            self._refuse(f"keeping the current policy: {err}")
             return
         old = self.checkpoint
         problem = spec_mismatch(self._spec_of(checkpoint), old.scenario, old.feature_names, old.action_names)
         if problem:
-            self.get_logger().error(f"keeping the current policy: {path} does not fit it (new vs running: {problem})")
+            self._refuse(f"keeping the current policy: {path} does not fit it (new vs running: {problem})")
             return
         self.reloads += 1
         self._install(checkpoint)
         self._announce_policy()
         self.get_logger().info(f"reloaded policy {path} in {1e3 * (time.perf_counter() - started):.1f} ms")
+
+    def _refuse(self, reason: str) -> None:
+        self.refused_checkpoints += 1
+        self.last_refusal = reason
+        self.status_out.changed()
+        self.get_logger().error(reason)
 
     def on_spec(self, msg: Any) -> None:
         """The bridge's latched contract: until it names the policy's scenario, features and actions, every

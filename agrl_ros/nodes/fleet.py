@@ -19,9 +19,11 @@ decision node's perturbations from seed + i. ``actors = 0`` is the single loop d
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any
 
 APEX_EPSILON, APEX_ALPHA = 0.4, 7.0
+SHIPPED_POLICIES = Path(__file__).resolve().parents[1] / "policies"  # agrl_ros.checkpoint.POLICY_DIR, without torch
 ACTOR_SEED_STRIDE = 10_000  # bridge seeds of two actors never overlap within 10 000 episodes
 
 
@@ -70,6 +72,9 @@ def plan(
     the clock of its own namespace); a fleet's trainer hears N clocks at N paces, so it keeps wall time.
     """
     namespace = "/" + namespace.strip("/")
+    if trainer or actors:  # decision nodes accept what this run's trainer writes, and the shipped policies
+        written = (learner or {}).get("checkpoint_dir", "agrl_checkpoints")
+        decision = {"checkpoint_dirs": [str(SHIPPED_POLICIES), str(written)], **(decision or {})}
     # with a learner, a bridge waits for its replay and episode subscriptions: a reliable, volatile topic drops
     # what is published before the match, and the trainer needs every transition and every "end" and "done"
     waits = {"wait_for_subscribers": ["replay", "episode"]} if trainer or actors else {}

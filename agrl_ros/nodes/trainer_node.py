@@ -26,11 +26,12 @@ from typing import Any
 from rclpy.executors import SingleThreadedExecutor
 from rclpy.node import Node
 
-from agrl_ros.checkpoint import shipped_prior_path
+from agrl_ros.checkpoint import file_sha256, shipped_prior_path
 from agrl_ros.nodes.common import (
     LatchedStatus,
     ParameterError,
     declare,
+    declare_fleet_key,
     declare_json_object,
     drain,
     limit_torch_threads,
@@ -99,6 +100,7 @@ class TrainerNode(Node):
             "agent_overrides",
             'JSON object of TrainConfig overrides (e.g. {"buffer_size": 100000, "learning_starts": 512})',
         )
+        self.fleet_key = declare_fleet_key(self)
         limit_torch_threads()
         from agrl_ros.agents import build_agent
         from agrl_ros.hyperparams import method_spec
@@ -200,7 +202,11 @@ class TrainerNode(Node):
         self.last_saved_step = step
         try:
             self.pub_checkpoint.publish(
-                encode_json(checkpoint_payload(str(path.resolve()), step, self.scenario, self.method))
+                encode_json(
+                    checkpoint_payload(
+                        str(path.resolve()), step, self.scenario, self.method, file_sha256(path), self.fleet_key
+                    )
+                )
             )
         except Exception as err:  # noqa: BLE001 - after shutdown the file is written but nobody can be told
             self.get_logger().warning(f"checkpoint {path} written but not announced: {err}")

@@ -8,6 +8,7 @@ import json
 import signal
 import subprocess
 import sys
+import tempfile
 import time
 from types import SimpleNamespace
 
@@ -56,7 +57,8 @@ def _spec(scenario):
 def decider():
     with AgrlClient(NS, name="t_hard_client") as client, NodeProcesses() as procs:
         maneuvers, statuses = client.collect("maneuver"), client.collect("status")
-        proc = procs.start("decision_node", namespace=NS)
+        # announced checkpoints are accepted from the test's temporary directories (checkpoint_dirs)
+        proc = procs.start("decision_node", {"checkpoint_dirs": [tempfile.gettempdir()]}, namespace=NS)
         assert client.wait_for_publishers(["maneuver", "status"], 60.0), procs.log("decision_node")[-3000:]
         pub = publisher(client.node, "observation")
         client.spin_until(lambda: pub.get_subscription_count() > 0, 10.0)

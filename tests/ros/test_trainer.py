@@ -31,7 +31,7 @@ def online(tmp_path_factory):
     with AgrlClient(NS, name="t_train_client") as client, NodeProcesses() as procs:
         policy = client.collect("policy")
         announced = client.collect("checkpoint")
-        decider = procs.start("decision_node", namespace=NS)
+        decider = procs.start("decision_node", {"checkpoint_dirs": [str(ckdir)]}, namespace=NS)
         trainer = procs.start(
             "trainer_node",
             {"checkpoint_dir": str(ckdir), "checkpoint_every": 10, "agent_overrides": json.dumps(SMALL)},

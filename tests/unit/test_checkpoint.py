@@ -154,3 +154,38 @@ def test_shipped_policy_and_prior_load():
     assert ckpt.scenario == "lane-change" and ckpt.feature_names == FEATURES and ckpt.action_names == ACTIONS
     prior = load_prior(shipped_prior_path())
     assert prior.feature_names == FEATURES
+
+
+def test_fleet_plan_names_the_same_shipped_directory():
+    from agrl_ros.checkpoint import POLICY_DIR
+    from agrl_ros.nodes.fleet import SHIPPED_POLICIES
+
+    assert SHIPPED_POLICIES == POLICY_DIR
+
+
+def test_a_content_hash_is_checked_before_anything_is_unpickled(tmp_path):
+    import hashlib
+
+    from agrl_ros.checkpoint import CheckpointError, file_sha256, load_checkpoint, shipped_policy_path
+
+    shipped = shipped_policy_path()
+    good = file_sha256(shipped)
+    assert good == hashlib.sha256(shipped.read_bytes()).hexdigest()
+    assert load_checkpoint(shipped, good).scenario == "lane-change"
+    with pytest.raises(CheckpointError, match="content hash mismatch"):
+        load_checkpoint(shipped, "0" * 64)
+
+
+def test_announcements_are_signed_and_checked():
+    from msg_spec import SpecError, checkpoint_payload, decode_checkpoint, encode_json
+
+    key = b"a fleet key of enough bytes"
+    signed = checkpoint_payload("/x/a.pt", 3, "lane-change", "agrl", "ab" * 32, key)
+    assert decode_checkpoint(encode_json(signed), key)["sha256"] == "ab" * 32
+    for bad in ({**signed, "path": "/x/b.pt"}, {k: v for k, v in signed.items() if k != "hmac"}):
+        with pytest.raises(SpecError, match="signature"):
+            decode_checkpoint(encode_json(bad), key)
+    with pytest.raises(SpecError, match="signature"):
+        decode_checkpoint(encode_json(signed), b"another key of enough bytes")
+    with pytest.raises(SpecError, match="64 hex digits"):
+        decode_checkpoint(encode_json({"path": "/x/a.pt", "sha256": "xyz"}))
