@@ -92,12 +92,17 @@ class FusedKANUpdate:
     build any other engine after this object.
     """
 
-    def __init__(self, agents: Sequence[Agent]) -> None:
+    def __init__(self, agents: Sequence[Agent], threads: int = 1) -> None:
         agents = list(agents)
         if not agents:
             raise ValueError("the fused KAN update needs at least one agent")
+        if not 1 <= threads <= numba.config.NUMBA_NUM_THREADS:
+            raise ValueError(f"threads must lie in [1, {numba.config.NUMBA_NUM_THREADS}], got {threads}")
         _check_same(agents)
         self.agents = agents
+        # Seeds run in parallel over this many numba threads. One by default: numba's OpenMP workers spin
+        # between calls, taking the core that the envs or other runs need on a small shared machine.
+        self.threads = threads
         model = agents[0].model
         named = list(model.named_parameters())
         self.names = [name for name, _ in named]
@@ -226,6 +231,16 @@ class FusedKANUpdate:
         return StackedBatch(obs, action, reward, next_obs, terminated)
 
     def _run(self, batches: Any, apply: bool) -> list[dict[str, float]]:
+        arrays = (batches if isinstance(batches, StackedBatch) else self.stack(batches)).arrays()
+        caller_threads = numba.get_num_threads()  # a per-thread setting: restored for the caller's other code
+        numba.set_num_threads(self.threads)
+        try:
+            self._call(arrays, apply)
+        finally:
+            numba.set_num_threads(caller_threads)
+        return [{"loss": float(s[0]), "q": float(s[1]), "grad_norm": float(s[2])} for s in self._stats]
+
+    def _call(self, arrays: tuple[np.ndarray, ...], apply: bool) -> None:
         v = self._vectors
         update_kernel(
             v["p"],
@@ -233,7 +248,7 @@ class FusedKANUpdate:
             v["m"],
             v["v"],
             v["step"],
-            *(batches if isinstance(batches, StackedBatch) else self.stack(batches)).arrays(),
+            *arrays,
             self._layout,
             self._grid,
             self._poly,
@@ -242,7 +257,6 @@ class FusedKANUpdate:
             self._grads,
             self._stats,
         )
-        return [{"loss": float(s[0]), "q": float(s[1]), "grad_norm": float(s[2])} for s in self._stats]
 
     def update(self, batches: Any) -> list[dict[str, float]]:
         """One TD step per seed on its batch (``Agent.learn`` with these batches); per seed loss, mean Q(s, a)

@@ -115,8 +115,6 @@ def _best_ms(run, calls: int, repeats: int) -> tuple[float, float]:
 
 def fused_update_ms(method: str, features, actions, scenario: str, args: argparse.Namespace) -> dict:
     """Per seed-update ms of Agent.learn and of FusedKANUpdate for each S and numba thread count."""
-    import numba
-
     from agrl_ros.agents import build_agent
     from agrl_ros.kan_update import FusedKANUpdate
 
@@ -136,10 +134,9 @@ def fused_update_ms(method: str, features, actions, scenario: str, args: argpars
     result = {"torch_ms": round(torch_wall, 4), "torch_cpu_ms": round(torch_cpu, 4), "fused": {}}
     print(f"fused   {method:<16} torch Agent.learn {torch_wall:7.3f} ms per update ({torch_cpu:6.3f} CPU ms)")
     for threads in args.numba_threads:
-        numba.set_num_threads(threads)
         for n_seeds in args.seeds:
             seeds = agents(n_seeds)
-            fused = FusedKANUpdate(seeds)
+            fused = FusedKANUpdate(seeds, threads=threads)
 
             def sampled(seeds=seeds, fused=fused) -> None:  # as Agent.learn: draw and gather, then the step
                 fused.update(fused.gather([a.replay.draw(a.config.batch_size) for a in seeds]))

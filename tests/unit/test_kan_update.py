@@ -12,6 +12,7 @@ Adam moments: 1e-5 of the tensor's largest entry.
 import subprocess
 import sys
 
+import numba
 import numpy as np
 import pytest
 import torch
@@ -125,7 +126,8 @@ def test_three_seeds_with_different_weights_follow_their_own_agent_learn():
 def test_a_seed_gets_the_same_bits_alone_as_beside_others():
     together = [_agent("agrl-uniform-pa", s) for s in (0, 1, 2)]
     alone = [_agent("agrl-uniform-pa", s) for s in (0, 1, 2)]
-    fused_together, fused_alone = FusedKANUpdate(together), [FusedKANUpdate([a]) for a in alone]
+    threads = min(2, numba.config.NUMBA_NUM_THREADS)  # seeds in parallel where the machine allows
+    fused_together, fused_alone = FusedKANUpdate(together, threads), [FusedKANUpdate([a]) for a in alone]
     for step in range(3):
         slots = _slots(step, 3)
         out = fused_together.update([a.replay.gather(s) for a, s in zip(together, slots, strict=True)])
