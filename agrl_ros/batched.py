@@ -187,8 +187,8 @@ class SeedUpdates:
             stats = {id(a): a.learn() for a in due}
         else:
             fused = self._fused_for(due)
-            batches = [a.replay.gather(a.replay.draw(a.config.batch_size)) for a in due]  # Agent.learn's draw
-            stats = dict(zip((id(a) for a in due), fused.update(batches), strict=True))
+            slots = [a.replay.draw(a.config.batch_size) for a in due]  # Agent.learn's draw
+            stats = dict(zip((id(a) for a in due), fused.update(fused.gather(slots)), strict=True))
         return [stats.get(id(a)) for a in agents]
 
     def _fused_for(self, due: list[Agent]) -> Any:
