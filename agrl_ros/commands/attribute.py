@@ -3,11 +3,12 @@
 ``agrl attribute runs/bag1 --out runs/bag1_relevance.npz`` reads ``<namespace>/observation`` from a bag
 (``agrl record``), runs a PAE-KAN policy over all its states in batches (``inference.make_engine``: the fused
 kernel, else the NumPy path), and writes an ``.npz``: ``states [N, F]``, ``q [N, A]``, ``relevance [N, A, F]``
-(eq. 12–13 for every action), each state's ``episode`` / ``step`` / ``stamp_ns``, and the feature and action
-names. The policy is ``--policy`` or the one shipped for the bag's scenario (its ``spec`` topic names it).
-Observations that do not decode (malformed, out of range, the wrong width) are counted, not attributed. Prints
-one JSON line: states, rejected, states/s, and the features with the largest mean |relevance| of the greedy
-action.
+(eq. 12–13 for every action, or with ``--attribution lrp-ref`` the reference-point rule against the empty road),
+``residual [N, A]`` (relevance + residual = Q), the rule and its reference, each state's ``episode`` / ``step`` /
+``stamp_ns``, and the feature and action names. The policy is ``--policy`` or the one shipped for the bag's
+scenario (its ``spec`` topic names it). Observations that do not decode (malformed, out of range, the wrong
+width) are counted, not attributed. Prints one JSON line: states, rejected, states/s, the rule, and the
+features with the largest mean |relevance| of the greedy action.
 """
 
 from __future__ import annotations
@@ -31,6 +32,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--namespace", type=ros_namespace, default="/agrl", help="namespace of the recorded loop (default /agrl)"
     )
     parser.add_argument("--batch", type=at_least(1), default=4096, help="states per kernel call (default 4096)")
+    parser.add_argument(
+        "--attribution",
+        choices=("lrp", "lrp-ref"),
+        default="lrp",
+        help="relevance rule: lrp (the paper's eq. 12-13) or lrp-ref (against the empty road; docs/attribution.md)",
+    )
 
 
 def read_bag_once(bag: str | Path, obs_topic: str, spec_topic: str) -> tuple[dict[str, Any] | None, list[Any]]:
@@ -69,6 +76,7 @@ def decode_observations(messages: list[Any], n_features: int) -> tuple[list[Any]
 
 
 def main(args: argparse.Namespace) -> int:
+    from agrl_ros.attribution import rule_reference
     from agrl_ros.checkpoint import load_checkpoint, shipped_policy_path
     from agrl_ros.inference import make_engine
     from agrl_ros.models import PAEKAN
@@ -97,8 +105,9 @@ def main(args: argparse.Namespace) -> int:
         raise UsageError(f"cannot read the recording: {err}") from None
 
     engine = make_engine(ckpt.model)
+    reference = rule_reference(args.attribution, ckpt.feature_names)
     started = time.perf_counter()
-    traces = [engine(states[i : i + args.batch]) for i in range(0, len(states), args.batch)]
+    traces = [engine(states[i : i + args.batch], reference) for i in range(0, len(states), args.batch)]
     elapsed = time.perf_counter() - started
     q = np.concatenate([t.q for t in traces])
     relevance = np.concatenate([t.relevance for t in traces])
@@ -110,6 +119,9 @@ def main(args: argparse.Namespace) -> int:
         states=states,
         q=q,
         relevance=relevance,
+        residual=np.concatenate([t.residual for t in traces]),
+        attribution=np.array(args.attribution),
+        reference=np.zeros(0, np.float32) if reference is None else reference,
         episode=np.array([k.episode for k, _ in keys], np.int64),
         step=np.array([k.step for k, _ in keys], np.int64),
         stamp_ns=np.array([k.sec * 1_000_000_000 + k.nanosec for k, _ in keys], np.int64),
@@ -129,6 +141,7 @@ def main(args: argparse.Namespace) -> int:
                 "engine": type(engine).__name__,
                 "states_per_s": round(len(states) / elapsed) if elapsed > 0 else None,
                 "policy": str(args.policy or "shipped"),
+                "attribution": args.attribution,
                 "top_features": [[ckpt.feature_names[i], round(float(mean_abs[i]), 5)] for i in top],
             }
         )
