@@ -27,6 +27,16 @@ CAPACITY, BATCH, STEPS = 1_000, 256, 20
 PRIOR = torch.rand(len(FEATURES), generator=torch.Generator().manual_seed(7))
 
 
+@pytest.fixture(autouse=True)
+def one_torch_thread():
+    """The torch reference on one thread: batch-256 KAN updates gain nothing from two, and on a loaded
+    two-core machine two threads mostly wait on each other."""
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
 def _agent(method: str, seed: int, reward_scale: float = 3.0) -> Agent:
     """A fresh agent whose replay holds CAPACITY random transitions (inputs also beyond the grid's ±1)."""
     prior = PRIOR if method == "agrl" else None
