@@ -100,6 +100,13 @@ class TrainerNode(Node):
             "agent_overrides",
             'JSON object of TrainConfig overrides (e.g. {"buffer_size": 100000, "learning_starts": 512})',
         )
+        self.resume = declare(
+            self,
+            "resume",
+            False,
+            "online mode: continue from the newest complete checkpoint in checkpoint_dir (policy, agent state "
+            "and replay), and save the replay with every checkpoint, so a killed trainer loses nothing it saved",
+        )
         self.fleet_key = declare_fleet_key(self)
         limit_torch_threads()
         from agrl_ros.agents import build_agent
@@ -116,6 +123,9 @@ class TrainerNode(Node):
             raise ParameterError(
                 f"trainer_node: cannot build a {self.method} agent (method, prior, agent_overrides): {err}"
             ) from None
+        self.last_saved_step = 0
+        if self.resume and self.mode == "online":
+            self._resume()
         self.pub_checkpoint = publisher(self, "checkpoint")
         streams = {}
         for name in dict.fromkeys(actors):
@@ -132,7 +142,6 @@ class TrainerNode(Node):
         self.actors = streams
         self.status_out = LatchedStatus(self, "trainer_status", self.status)
         self.finished = False  # every actor done and received (announce_final_if_done)
-        self.last_saved_step = 0
         if self.mode == "online":
             for actor in self.actors.values():
                 subscription(self, "replay", lambda msg, a=actor: self.on_transition(a, msg), under=actor.name)
@@ -145,6 +154,25 @@ class TrainerNode(Node):
         )
 
     # ------------------------------------------------------------------------------------------------
+    def _resume(self) -> None:
+        """Load the newest checkpoint whose state and replay files are both there (each is written atomically,
+        the replay last, so such a set is complete)."""
+        from agrl_ros.agents import Agent
+
+        for path in sorted(self.checkpoint_dir.glob(f"{self.method}_{self.scenario}_*.pt"), reverse=True):
+            agent = self.agent
+            if path.name.endswith(".state.pt") or not (
+                agent.state_path(path).is_file() and agent.replay_path(path).is_file()
+            ):
+                continue
+            self.agent = Agent.load(path)
+            self.last_saved_step = self.agent.step_count
+            self.get_logger().info(
+                f"resumed from {path}: step {self.agent.step_count}, replay {len(self.agent.replay)} transitions"
+            )
+            return
+        self.get_logger().info(f"resume: no complete checkpoint in {self.checkpoint_dir}; starting fresh")
+
     def on_spec(self, actor: ActorStream, msg: Any) -> None:
         try:
             actor.spec_problem = self.intake.check_spec(decode_spec(msg))
@@ -198,7 +226,7 @@ class TrainerNode(Node):
         """Atomic write (agent.save → save_checkpoint: temp file + rename), then the announcement."""
         step = self.agent.step_count
         path = self.checkpoint_dir / f"{self.method}_{self.scenario}_{step:08d}.pt"
-        self.agent.save(path, replay=False, extra={"trained_by": f"trainer_node ({self.mode})"})
+        self.agent.save(path, replay=self.resume, extra={"trained_by": f"trainer_node ({self.mode})"})
         self.last_saved_step = step
         try:
             self.pub_checkpoint.publish(
