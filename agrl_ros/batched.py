@@ -15,7 +15,6 @@ its single run's bit for bit (``tests/sim/test_batched.py``).
 from __future__ import annotations
 
 import os
-import sys
 import time
 from dataclasses import dataclass, field
 from functools import partial
@@ -29,7 +28,7 @@ from agrl_ros.agents import Agent
 from agrl_ros.hyperparams import method_spec, scenario_config
 from agrl_ros.run_log import RunLog
 from agrl_ros.seeds import episode_seed
-from agrl_ros.training import LAST, _start, episode_row, warn_if_no_updates
+from agrl_ros.training import LAST, episode_row, start_agent, warn_if_no_updates
 
 UPDATE_PATHS = ("auto", "torch", "fused")
 
@@ -141,12 +140,9 @@ class SeedEnvs:
 
 def child_process_wanted(n: int) -> bool:
     """A child process for half the envs when there are two cores and fork (``AGRL_ENV_PROCESS=0``: never)."""
-    import multiprocessing as mp
+    from sim_bridge.env_process import can_fork_a_child, cores
 
-    if n < 2 or os.environ.get("AGRL_ENV_PROCESS", "auto") == "0":
-        return False
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    return sys.platform.startswith("linux") and not mp.current_process().daemon and cores >= 2
+    return n >= 2 and os.environ.get("AGRL_ENV_PROCESS", "auto") != "0" and can_fork_a_child() and cores() >= 2
 
 
 # ---- the updates of all seeds ---------------------------------------------------------------------------------
@@ -283,7 +279,7 @@ def train_seeds(
                 "batched_seeds": list(seeds),
             }
             last = out / LAST
-            agent, done, wall = _start(last if resume else None, scenario, method, seed, prior, envs, overrides)
+            agent, done, wall = start_agent(last if resume else None, scenario, method, seed, prior, envs, overrides)
             log = RunLog(out, meta, done, episodes, progress=False, tensorboard=tensorboard)
             runs.append(SeedRun(i, seed, out, agent, log, done, episodes, max_steps, wall))
         if progress:

@@ -14,7 +14,6 @@ computes — same random draws, same arithmetic, same bits (``tests/sim/test_tra
 
 from __future__ import annotations
 
-import multiprocessing as mp
 import os
 import sys
 import time
@@ -25,7 +24,7 @@ import numpy as np
 from torch import Tensor
 
 from agrl_ros.agents import Agent
-from sim_bridge.env_process import EnvProcess
+from sim_bridge.env_process import EnvProcess, can_fork_a_child, cores
 
 
 def _make_env(scenario: str, **config: Any):  # -> gym.Env
@@ -158,9 +157,7 @@ def loop_env(scenario: str, env_config: dict[str, Any] | None = None) -> Episode
     (it may not have children) or where fork is missing.
     """
     setting = os.environ.get("AGRL_ENV_PROCESS", "auto")
-    cores = len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-    can_fork = sys.platform.startswith("linux") and not mp.current_process().daemon
-    child = can_fork and (setting == "1" or (setting == "auto" and cores >= 2))
+    child = can_fork_a_child() and (setting == "1" or (setting == "auto" and cores() >= 2))
     try:
         return EpisodeEnvs(scenario, env_config or {}, local=not (child and setting == "1"), apart=child)
     except (OSError, RuntimeError) as exc:  # e.g. no process left to fork: the in-process env does the same

@@ -89,7 +89,7 @@ def train(
         "overrides": overrides,
     }
     envs = loop_env(scenario, env_config)
-    agent, done, wall_offset = _start(last if resume else None, scenario, method, seed, prior, envs, overrides)
+    agent, done, wall_offset = start_agent(last if resume else None, scenario, method, seed, prior, envs, overrides)
     env = LearnerEnv(envs, agent)
     log = RunLog(out, meta, done, episodes, progress, tensorboard, desc=f"{method} {scenario} s{seed}")
     start = time.perf_counter()
@@ -141,7 +141,7 @@ def warn_if_no_updates(agent: Agent) -> None:
         )
 
 
-def _start(
+def start_agent(
     last: Path | None, scenario: str, method: str, seed: int, prior: Any, env: Any, overrides: dict[str, Any]
 ) -> tuple[Agent, int, float]:
     """(agent, episodes done, wall seconds spent): resumed from ``last`` if it exists, else a fresh agent."""

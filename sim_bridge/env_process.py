@@ -97,6 +97,20 @@ class EnvProcess:
         self._pipe.close()
 
 
+def can_fork_a_child() -> bool:
+    """Whether an ``EnvProcess`` can start here: fork exists (Linux) and this process may have children (a
+    daemonic one, e.g. a pool worker of some libraries, may not)."""
+    import multiprocessing as mp
+    import sys
+
+    return sys.platform.startswith("linux") and not mp.current_process().daemon
+
+
+def cores() -> int:
+    """The cores this process may run on."""
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
 SPIN_S = 0.005  # how long a side of EnvProcess polls before it blocks (a step is ~4 ms, the caller's turn less)
 
 
