@@ -686,6 +686,17 @@ def handle_collision(f, iv, a, b, dt, pa, pb):
 
 
 # ---------------------------------------------------------------------------------------------- the road
+@njit(cache=True, inline="always")
+def _collide_pair(f, iv, i, j, dt, pa, pb):
+    """handle_collisions(i, j) with its early exits here, so that the (rare) full check is the only call"""
+    if not (iv[CHECK_COLLISIONS, i] or iv[CHECK_COLLISIONS, j]) or not (iv[COLLIDABLE, i] and iv[COLLIDABLE, j]):
+        return
+    dx, dy = f[X, j] - f[X, i], f[Y, j] - f[Y, i]
+    if math.sqrt(dx * dx + dy * dy) > (f[DIAGONAL, i] + f[DIAGONAL, j]) / 2 + f[SPEED, i] * dt:
+        return
+    handle_collision(f, iv, i, j, dt, pa, pb)
+
+
 @njit(cache=True)
 def act_all(tables, f, iv, fz, n_veh, n_ent, ego_idm):
     """Road.act: every vehicle decides, in order. The per-kind methods are inlined here, once each: a call per
@@ -709,23 +720,27 @@ def move_all(tables, f, iv, n_veh, dt):
 
 
 @njit(cache=True)
-def road_substep(tables, f, iv, fz, n_veh, n_obj, dt, ego_idm, pa, pb):
+def road_substep(tables, f, iv, fz, n_veh, n_obj, dt, ego_idm, pa, pb, checkers):
     """Road.act then Road.step: every vehicle decides (in order), moves, then collisions in stock's pair order."""
     n_ent = n_veh + n_obj
     freeze(tables[0], tables[1], f, n_ent, fz)  # nothing moves until every vehicle has decided
     act_all(tables, f, iv, fz, n_veh, n_ent, ego_idm)
     move_all(tables, f, iv, n_veh, dt)
+    # Stock's pairs (i, j > i: the later vehicles, then the objects), in its order; a pair where neither checks
+    # collisions does nothing, so a vehicle that does not check only meets the (few) entities that do.
+    n_check = 0
+    for e in range(n_ent):
+        if iv[CHECK_COLLISIONS, e]:
+            checkers[n_check] = e
+            n_check += 1
     for i in range(n_veh):
-        for j in range(i + 1, n_ent):  # the later vehicles, then the objects
-            # handle_collisions' early exits, here so that the (rare) full check is the only call
-            if not (iv[CHECK_COLLISIONS, i] or iv[CHECK_COLLISIONS, j]) or not (
-                iv[COLLIDABLE, i] and iv[COLLIDABLE, j]
-            ):
-                continue
-            dx, dy = f[X, j] - f[X, i], f[Y, j] - f[Y, i]
-            if math.sqrt(dx * dx + dy * dy) > (f[DIAGONAL, i] + f[DIAGONAL, j]) / 2 + f[SPEED, i] * dt:
-                continue
-            handle_collision(f, iv, i, j, dt, pa, pb)
+        if iv[CHECK_COLLISIONS, i]:
+            for j in range(i + 1, n_ent):
+                _collide_pair(f, iv, i, j, dt, pa, pb)
+        else:
+            for c in range(n_check):
+                if checkers[c] > i:
+                    _collide_pair(f, iv, i, checkers[c], dt, pa, pb)
 
 
 @njit(cache=True)
@@ -949,7 +964,7 @@ def _reward(params, f, iv, env_f, ego, leader, acc, lane_changed, failed, info):
 
 
 @njit(cache=True)
-def env_step(tables, params, bands, f, iv, env_f, env_i, rng, action, obs, info, fz, pa, pb):
+def env_step(tables, params, bands, f, iv, env_f, env_i, rng, action, obs, info, fz, pa, pb, checkers):
     """AgrlEnv.step for one environment (the rows given); returns the reward."""
     li = tables[1]
     ego = 0
@@ -961,7 +976,7 @@ def env_step(tables, params, bands, f, iv, env_f, env_i, rng, action, obs, info,
     acc_sum, n_acc = 0.0, 0
     failed = False
     for _ in range(frames):
-        road_substep(tables, f, iv, fz, env_i[N_VEH], env_i[N_OBJ], dt, ego_idm, pa, pb)
+        road_substep(tables, f, iv, fz, env_i[N_VEH], env_i[N_OBJ], dt, ego_idm, pa, pb, checkers)
         env_i[STEPS] += 1
         acc_sum += abs(f[ACC, ego])
         n_acc += 1
@@ -1008,7 +1023,8 @@ def step_batch(tables, params, bands, f, iv, env_f, env_i, rngs, actions, active
     pa_owner, pb_owner = np.empty((5, 2)), np.empty((5, 2))
     fz_owner = np.empty((3 * tables[0].shape[0] + 2, f.shape[2]))
     # Every array is borrowed for the loop (see _borrowed): this call holds them all until it returns.
-    pa, pb, fz = _borrowed(pa_owner), _borrowed(pb_owner), _borrowed(fz_owner)
+    checkers_owner = np.empty(f.shape[2], dtype=np.int64)
+    pa, pb, fz, checkers = _borrowed(pa_owner), _borrowed(pb_owner), _borrowed(fz_owner), _borrowed(checkers_owner)
     t = (
         _borrowed(tables[0]),
         _borrowed(tables[1]),
@@ -1025,7 +1041,7 @@ def step_batch(tables, params, bands, f, iv, env_f, env_i, rngs, actions, active
     for k in range(f.shape[0]):
         if active[k]:
             rewards[k] = env_step(
-                t, p, bd, fb[k], ib[k], efb[k], eib[k], rngs[k], actions[k], ob[k], inf[k], fz, pa, pb
+                t, p, bd, fb[k], ib[k], efb[k], eib[k], rngs[k], actions[k], ob[k], inf[k], fz, pa, pb, checkers
             )
 
 
