@@ -181,32 +181,36 @@ class JitVectorEnv(gym.vector.VectorEnv):
     def step(self, actions: Any) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, dict]:
         actions = np.asarray(actions).astype(np.int64).reshape(self.num_envs)
         n = self.single_action_space.n
-        if ((actions < 0) | (actions >= n)).any():
+        if actions.min() < 0 or actions.max() >= n:
             raise ValueError(f"actions {actions.tolist()} outside Discrete({n})")
-        resetting = self._needs_reset.copy()
+        resetting = self._needs_reset
         active = ~resetting
         b = self.engine.batch
         self.engine.step(actions, active)
         obs, rewards, info = b.obs.copy(), b.reward.copy(), b.info.copy()
-        start = time.perf_counter()
-        for k in np.flatnonzero(resetting):
-            obs[k], reset_info = self.envs[k].reset()
-            rewards[k] = 0.0
-            info[k] = 0.0
-            info[k, I_TIME] = reset_info["time"]
-            info[k, I_SPEED] = reset_info["speed"]
-        self.autoreset_seconds += time.perf_counter() - start
-        terminated = (info[:, I_TERMINATED] != 0) & active
-        truncated = (info[:, I_TRUNCATED] != 0) & active
-        self._needs_reset = terminated | truncated
-        infos: dict[str, Any] = {}
-        for key, i in (*INFO_FLOATS, ("collision", I_COLLISION), ("lane_change", I_LANE_CHANGE)):
-            values = info[:, i] if key not in ("collision", "lane_change") else info[:, i] != 0
-            infos[key], infos[f"_{key}"] = values, (active if key not in ("speed",) else np.ones_like(active))
-        infos["time"], infos["_time"] = info[:, I_TIME], np.ones_like(active)
-        done = self._needs_reset
-        infos["success"], infos["_success"] = info[:, I_SUCCESS] != 0, done.copy()
-        infos["failure"], infos["_failure"] = info[:, I_FAILURE] != 0, done.copy()
+        if resetting.any():
+            start = time.perf_counter()
+            for k in np.flatnonzero(resetting):
+                obs[k], reset_info = self.envs[k].reset()
+                rewards[k] = 0.0
+                info[k] = 0.0
+                info[k, I_TIME] = reset_info["time"]
+                info[k, I_SPEED] = reset_info["speed"]
+            self.autoreset_seconds += time.perf_counter() - start
+        columns = info.T  # views into this step's own copy
+        terminated = (columns[I_TERMINATED] != 0) & active
+        truncated = (columns[I_TRUNCATED] != 0) & active
+        done = terminated | truncated
+        self._needs_reset = done.copy()  # the infos hand out done as masks
+        every = np.ones(self.num_envs, dtype=np.bool_)
+        infos: dict[str, Any] = {"speed": columns[I_SPEED], "_speed": every}
+        for key, i in INFO_FLOATS[1:]:
+            infos[key], infos[f"_{key}"] = columns[i], active
+        infos["collision"], infos["_collision"] = columns[I_COLLISION] != 0, active
+        infos["lane_change"], infos["_lane_change"] = columns[I_LANE_CHANGE] != 0, active
+        infos["time"], infos["_time"] = columns[I_TIME], every
+        infos["success"], infos["_success"] = columns[I_SUCCESS] != 0, done
+        infos["failure"], infos["_failure"] = columns[I_FAILURE] != 0, done
         return obs, rewards, terminated, truncated, infos
 
     def vehicles(self) -> np.ndarray:
