@@ -15,7 +15,8 @@ setup(
         ("share/ament_index/resource_index/packages", [f"resource/{PACKAGE}"]),
         (f"share/{PACKAGE}", ["package.xml"]),
         (f"share/{PACKAGE}/launch", glob("launch/*.launch.py")),
-        (f"share/{PACKAGE}/config", glob("config/*.json") + glob("config/*.rviz")),  # viewer layouts (README)
+        # viewer layouts (docs/ros.md) and the example parameters file (launch params_file:=)
+        (f"share/{PACKAGE}/config", glob("config/*.json") + glob("config/*.rviz") + glob("config/*.yaml")),
     ],
     # ROS, torch and highway-env are declared in package.xml (rosdep) and pinned in requirements.txt
     # (pip set-up); listing them here would let pip shadow a system ROS install.
