@@ -234,7 +234,7 @@ def run_batched(method: str, scenario: str, decisions: int, seeds: int, engine: 
                 outs,
                 episodes=10**6,
                 prior=_prior(method, scenario),
-                env_config=_env_config(),
+                env_config={"road_engine": engine},
                 checkpoint_every=10**6,
                 max_steps=decisions,
                 progress=False,
