@@ -17,6 +17,7 @@ checkpoints written and how many do not load, bag messages vs published, every p
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import random
 import signal
@@ -122,12 +123,19 @@ class Soak:
         from agrl_ros.nodes.client import AgrlClient
         from agrl_ros.nodes.common import publisher, subscription
         from agrl_ros.nodes.processes import NodeProcesses
-        from msg_spec import TOPICS, decode_header
+        from msg_spec import TOPICS, ObservationCodec, SpecError, decode_header
 
         with AgrlClient(NS, name="agrl_soak") as client, NodeProcesses(self.root / "logs") as procs:
             self.procs = procs
             steps = client.collect("step")
-            observations = client.collect("observation")
+            bridge_obs: list[Any] = []  # the bridge's latest observation (this client also publishes on the topic)
+            codec = ObservationCodec(36)
+
+            def on_observation(msg: Any) -> None:
+                with contextlib.suppress(SpecError):
+                    codec.decode(msg)
+                    bridge_obs[:] = [msg]
+
             statuses, trainer_statuses = client.collect("status"), client.collect("trainer_status")
             self.trainer_statuses, self.trainer_down_at = trainer_statuses, None
             for name in VICTIMS:
@@ -157,6 +165,7 @@ class Soak:
                 without_trainer += self.trainer_down_at is not None
 
             subscription(client.node, "step", on_step)
+            subscription(client.node, "observation", on_observation)
             end = time.monotonic() + seconds
             next_kill = time.monotonic() + self.rng.expovariate(1.0 / kill_every)
             next_perturb = time.monotonic() + 0.5
@@ -166,8 +175,8 @@ class Soak:
                 while seen_trainer_status < len(trainer_statuses):
                     per_trainer[self.label("trainer_node")] = json.loads(trainer_statuses[seen_trainer_status].data)
                     seen_trainer_status += 1
-                if now >= next_perturb and observations:
-                    perturb.publish(self.perturbed(observations[-1]))
+                if now >= next_perturb and bridge_obs:
+                    perturb.publish(self.perturbed(bridge_obs[0]))
                     next_perturb = now + 0.5
                 if now >= next_kill:
                     self.fault(self.rng.choice(VICTIMS), client)
