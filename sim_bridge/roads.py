@@ -34,14 +34,6 @@ class Layout:
     merge_end: float = np.inf
     success_x: float = np.inf  # the ego has completed the task past this x
 
-    def main_lane_at(self, x: float, lane: int) -> LaneIndex:
-        """Main-road lane index of column ``lane`` at world x."""
-        road = self.segments[0][1]
-        for x0, candidate in self.segments:
-            if x >= x0:
-                road = candidate
-        return (road[0], road[1], lane)
-
     def right_edge(self, x: float, column: int) -> float:
         """World y of the right boundary of the carriageway (with the acceleration lane where it exists)."""
         main = (self.lanes_count - 0.5) * WIDTH
