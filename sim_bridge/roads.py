@@ -7,7 +7,7 @@ right of the main road.
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from highway_env.road.lane import AbstractLane, LineType, SineLane, StraightLane
@@ -29,7 +29,6 @@ class Layout:
     columns: dict[LaneIndex, int]  # lane index -> column
     ramp_lanes: frozenset[LaneIndex] = frozenset()  # ramp + acceleration lane
     blind_roads: frozenset[tuple[str, str]] = frozenset()  # roads from which main-road traffic is hidden
-    segments: list[tuple[float, tuple[str, str]]] = field(default_factory=list)  # (x where it starts, road)
     merge_start: float = np.inf  # x of the acceleration lane
     merge_end: float = np.inf
     success_x: float = np.inf  # the ego has completed the task past this x
@@ -50,7 +49,6 @@ def highway(lanes: int, length: float = 10_000.0) -> Layout:
         x_start=0.0,
         x_end=length,
         columns={("0", "1", i): i for i in range(lanes)},
-        segments=[(0.0, ("0", "1"))],
     )
 
 
@@ -95,7 +93,6 @@ def merge(lanes: int, before: float, ramp: float, merge_length: float, after: fl
         columns=columns,
         ramp_lanes=frozenset({("k", "b", 0), ("b", "c", lanes)}),
         blind_roads=frozenset({("k", "b")}),
-        segments=[(0.0, ("a", "b")), (x1, ("b", "c")), (x2, ("c", "d"))],
         merge_start=x1,
         merge_end=x2,
         success_x=x2 + after,
