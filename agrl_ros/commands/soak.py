@@ -239,8 +239,10 @@ class Soak:
         for check in self.resume_checks:
             before = check["persisted"]
             old = ReplayBuffer.load(before.with_suffix(".replay.npz"))
-            log = self.procs.log(check["label"])
-            resumed = [line for line in log.splitlines() if "resumed from" in line]
+            # the first incarnation from this one on that finished starting (one killed while starting did not)
+            name, first = check["label"].rsplit(".", 1)
+            logs = [self.procs.log(f"{name}.{i}") for i in range(int(first), self.incarnation[name] + 1)]
+            resumed = [line for log in logs for line in log.splitlines() if "resumed from" in line][:1]
             after = self.newest_complete()
             check["resumed"] = resumed[0].split("resumed from ", 1)[1] if resumed else None
             if not resumed or after is None:
