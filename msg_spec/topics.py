@@ -130,7 +130,8 @@ RELEVANCE = Topic(
     "std_msgs/msg/Float64MultiArray",
     LOCKSTEP,
     "decision_node",
-    f"{HDR}; dims [action: A, feature: F], row-major: LRP-KAN relevance r_a(s) of each feature for Q_a",
+    f"{HDR}; dims [action: A, feature: F], row-major: relevance r_a(s) of each feature for Q_a, by the rule the "
+    "latched policy names (attribution: lrp, eq. 12-13, or lrp-ref, against the empty road)",
 )
 SENSITIVITY = Topic(
     "sensitivity",
@@ -139,6 +140,15 @@ SENSITIVITY = Topic(
     LOCKSTEP,
     "decision_node",
     f"{HDR}; dim [action: A]: D_a, the attribution change under perturbation (eq. 21 or the chosen metric)",
+)
+RESIDUAL = Topic(
+    "residual",
+    "attribution/residual",
+    "std_msgs/msg/Float64MultiArray",
+    LOCKSTEP,
+    "decision_node",
+    f"{HDR}; dim [action: A]: Q_a - sum_f relevance[a, f], what the eps stabiliser absorbed, so relevance + "
+    "residual = q_values to float rounding (under lrp-ref: Q_a(x0), see policy's reference_q)",
 )
 Q_VALUES = Topic(
     "q_values",
@@ -197,7 +207,8 @@ POLICY = Topic(
     "std_msgs/msg/String",
     LATCHED,
     "decision_node",
-    'JSON: {"path", "scenario", "method", "n_features", "n_actions", "reloads"}: the checkpoint now in use',
+    'JSON: {"path", "scenario", "method", "n_features", "n_actions", "reloads", "attribution", "reference", '
+    '"reference_q"}: the checkpoint now in use and the relevance rule (reference x0 and Q(x0) under lrp-ref)',
 )
 STATUS = Topic(
     "status",
@@ -266,6 +277,7 @@ TOPICS: dict[str, Topic] = {
         MANEUVER,
         RELEVANCE,
         SENSITIVITY,
+        RESIDUAL,
         Q_VALUES,
         STEP,
         REPLAY_TOPIC,

@@ -20,6 +20,7 @@ from typing import Any
 from rclpy.executors import ExternalShutdownException
 from rclpy.node import Node
 
+from agrl_ros.attribution import RULES
 from agrl_ros.checkpoint import POLICY_DIR, CheckpointError, load_checkpoint, shipped_policy_path
 from agrl_ros.exploration import METRICS, AttributionGuidedPolicy, EpsilonSchedule
 from agrl_ros.nodes.common import (
@@ -79,6 +80,14 @@ class DecisionNode(Node):
             declare(self, "epsilon_decay", 5e-4, "epsilon = end + (start - end) exp(-decay t)", minimum=0.0),
         )
         self.metric = declare(self, "metric", "euclidean", "attribution-change metric for exploration", choices=METRICS)
+        self.attribution = declare(
+            self,
+            "attribution",
+            "lrp",
+            "relevance rule of the attribution topics: lrp (the paper's) or lrp-ref (against the empty road; "
+            "exploration keeps the paper's rule)",
+            choices=RULES,
+        )
         self.seed = declare(self, "seed", 0, "seed of exploration and of the perturbation s~", minimum=0)
         self.publish_attribution = declare(
             self, "publish_attribution", True, "publish relevance, sensitivity and Q-values after each maneuver"
@@ -132,6 +141,7 @@ class DecisionNode(Node):
         self.pub_maneuver = publisher(self, "maneuver")
         self.pub_relevance = publisher(self, "relevance")
         self.pub_sensitivity = publisher(self, "sensitivity")
+        self.pub_residual = publisher(self, "residual")
         self.pub_q = publisher(self, "q_values")
         self.pub_policy = publisher(self, "policy")
         self.viewers = ViewerPublisher(self) if self.publish_viewers else None
@@ -149,7 +159,11 @@ class DecisionNode(Node):
     def _install(self, checkpoint: Any) -> None:
         """Swap in a policy; the codecs follow its sizes (built once here, not per message)."""
         policy = AttributionGuidedPolicy(
-            checkpoint.model, checkpoint.feature_names, self.metric, self.seed + 1000 * self.reloads
+            checkpoint.model,
+            checkpoint.feature_names,
+            self.metric,
+            self.seed + 1000 * self.reloads,
+            attribution=self.attribution,
         )
         n_features, n_actions = len(checkpoint.feature_names), len(checkpoint.action_names)
         self.checkpoint, self.policy = checkpoint, policy
@@ -157,6 +171,7 @@ class DecisionNode(Node):
         self.maneuver_codec = ManeuverCodec(n_actions)
         self.relevance_codec = relevance_codec(n_actions, n_features)
         self.sensitivity_codec = per_action_codec(n_actions)
+        self.residual_codec = per_action_codec(n_actions)
         self.q_codec = per_action_codec(n_actions)
 
     def _on_parameters(self, parameters: list[Any]) -> None:
@@ -166,7 +181,7 @@ class DecisionNode(Node):
                 self.get_logger().info(f"exploration {'on' if self.exploration else 'off (greedy)'}")
 
     def _announce_policy(self) -> None:
-        ck = self.checkpoint
+        ck, reference = self.checkpoint, self.policy.reference
         self.pub_policy.publish(
             encode_json(
                 {
@@ -176,6 +191,9 @@ class DecisionNode(Node):
                     "n_features": len(ck.feature_names),
                     "n_actions": len(ck.action_names),
                     "reloads": self.reloads,
+                    "attribution": self.attribution,
+                    "reference": None if reference is None else reference.tolist(),
+                    "reference_q": None if reference is None else self.policy.q_values(reference).tolist(),
                 }
             )
         )
@@ -255,7 +273,8 @@ class DecisionNode(Node):
         self.status_out.changed()
         if self.publish_attribution:
             self.pub_relevance.publish(self.relevance_codec.encode(key, decision.relevance))
-            self.pub_sensitivity.publish(self.sensitivity_codec.encode(key, decision.sensitivity))
+            self.pub_sensitivity.publish(self.sensitivity_codec.encode(key, decision.attribution_change))
+            self.pub_residual.publish(self.residual_codec.encode(key, decision.residual))
             self.pub_q.publish(self.q_codec.encode(key, decision.q))
         if self.viewers is not None:  # last: what a person watches must not delay what the loop needs
             self.viewers.publish(key, state, decision, self.checkpoint.action_names)

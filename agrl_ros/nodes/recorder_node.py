@@ -27,7 +27,7 @@ from agrl_ros.nodes.common import ParameterError, StartupError, declare, publish
 from msg_spec import TOPICS, SpecError, decode_json, encode_json, message_class, qos_profile
 
 RECORDER_NODE = "recorder_node"  # the node name `agrl record` runs under; bridges count it in the graph
-DEFAULT_TOPICS = ("observation", "maneuver", "step", "replay", "episode", "spec", "checkpoint", "clock")
+DEFAULT_TOPICS = ("observation", "maneuver", "step", "replay", "episode", "spec", "checkpoint", "policy", "clock")
 DRAIN_QUIET_S, DRAIN_MAX_S = 0.3, 2.0  # after "done": record until nothing arrived for this long (at most that)
 
 
