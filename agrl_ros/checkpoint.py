@@ -16,7 +16,6 @@ import hashlib
 import io
 import math
 import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -25,6 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from agrl_ros.files import atomic_write
 from agrl_ros.models import build_model
 
 FORMAT_VERSION = 1
@@ -78,28 +78,9 @@ def shipped_prior_path(scenario: str = "lane-change") -> Path:
     return _shipped(scenario, "prior", "prior")
 
 
-def _umask() -> int:
-    mask = os.umask(0)
-    os.umask(mask)
-    return mask
-
-
 def atomic_torch_save(obj: Any, path: str | os.PathLike) -> Path:
-    """``torch.save`` to a temporary file beside ``path``, fsync, then rename over it."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            torch.save(obj, f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; a policy should be as readable as any file
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    """``torch.save`` through ``files.atomic_write``: a reader sees the old file or the new one, never half."""
+    return atomic_write(path, lambda f: torch.save(obj, f))
 
 
 def file_sha256(path: str | os.PathLike) -> str:
