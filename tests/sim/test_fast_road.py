@@ -102,6 +102,7 @@ def _exact_trace(make_env, seed: int, decisions: int, actions) -> list[tuple]:
     return trace
 
 
+@pytest.mark.slow  # dense traffic on both engines: not in scripts/test --quick
 @pytest.mark.parametrize(("vehicles", "seeds", "decisions"), [(50, 2, 40), (100, 1, 20)])
 def test_bench_traffic_is_bit_identical(vehicles: int, seeds: int, decisions: int) -> None:
     """The benchmark's lane change at 50 and 100 vehicles, long episodes (MOBIL lane changes): same bits."""
@@ -338,6 +339,7 @@ def _assert_same_tree(a, b) -> None:
         np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
+@pytest.mark.slow  # runs the benchmark command's figures: not in scripts/test --quick
 def test_bench_sim_json(capsys: pytest.CaptureFixture[str]) -> None:
     from agrl_ros.benchmarks import sim
 

@@ -74,6 +74,7 @@ def test_ramp_vehicle_merges_when_it_can_and_never_reverses() -> None:
     assert merged >= episodes - 1
 
 
+@pytest.mark.slow  # whole expert episodes: not in scripts/test --quick
 def test_expert_keeps_its_gaps_and_changes_lanes() -> None:
     """Lane change: the expert overtakes (changes lanes, drives faster than keep) and does not crash."""
     from agrl_ros.evaluation import run_episodes
@@ -84,6 +85,7 @@ def test_expert_keeps_its_gaps_and_changes_lanes() -> None:
     assert np.mean([r["avg_speed"] for r in expert]) > np.mean([r["avg_speed"] for r in keep]) + 1.0
 
 
+@pytest.mark.slow  # the headroom table's episodes: not in scripts/test --quick
 def test_headroom_inequalities_hold_on_held_out_seeds(capsys: pytest.CaptureFixture[str]) -> None:
     args = argparse.Namespace(scenario=list(headroom.SCENARIOS), episodes=8, seed=0, workers=2, out=None, json=True)
     code = headroom.main(args)
