@@ -28,7 +28,7 @@ from agrl_ros.agents import Agent
 from agrl_ros.hyperparams import method_spec, scenario_config
 from agrl_ros.run_log import RunLog
 from agrl_ros.seeds import episode_seed
-from agrl_ros.training import LAST, episode_row, start_agent, warn_if_no_updates
+from agrl_ros.training import LAST, episode_row, run_meta, run_summary, start_agent, warn_if_no_updates
 
 UPDATE_PATHS = ("auto", "torch", "fused")
 
@@ -266,18 +266,8 @@ def train_seeds(
         for i, (seed, out) in enumerate(zip(seeds, outs, strict=True)):
             out = Path(out)
             out.mkdir(parents=True, exist_ok=True)
-            meta = {
-                "scenario": scenario,
-                "method": method,
-                "seed": seed,
-                "episodes": episodes,
-                "max_steps": max_steps,
-                "prior": str(prior) if prior else None,
-                "env_config": env_config,
-                "overrides": overrides,
-                "update": path,
-                "batched_seeds": list(seeds),
-            }
+            meta = run_meta(scenario, method, seed, episodes, max_steps, prior, env_config, overrides)
+            meta.update(update=path, batched_seeds=list(seeds))
             last = out / LAST
             agent, done, wall = start_agent(last if resume else None, scenario, method, seed, prior, envs, overrides)
             log = RunLog(out, meta, done, episodes, progress=False, tensorboard=tensorboard)
@@ -297,17 +287,7 @@ def train_seeds(
             run.log.close()
     for r in runs:
         warn_if_no_updates(r.agent)
-    return [
-        {
-            "out": str(r.out),
-            "episodes": len(r.log.rows),
-            "collisions": r.log.collisions,
-            "checkpoint": str(r.out / LAST),
-            "steps": r.agent.step_count,
-            "updates": r.agent.update_count,
-        }
-        for r in runs
-    ]
+    return [run_summary(r.out, r.log, r.agent) for r in runs]
 
 
 def _loop(

@@ -78,16 +78,7 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     episodes = int(episodes if episodes is not None else scenario_config(scenario).episodes)
     last = out / LAST
-    meta = {
-        "scenario": scenario,
-        "method": method,
-        "seed": seed,
-        "episodes": episodes,
-        "max_steps": max_steps,
-        "prior": str(prior) if prior else None,
-        "env_config": env_config or {},
-        "overrides": overrides,
-    }
+    meta = run_meta(scenario, method, seed, episodes, max_steps, prior, env_config, overrides)
     envs = loop_env(scenario, env_config)
     agent, done, wall_offset = start_agent(last if resume else None, scenario, method, seed, prior, envs, overrides)
     env = LearnerEnv(envs, agent)
@@ -120,11 +111,39 @@ def train(
         env.close()
         log.close()
     warn_if_no_updates(agent)
+    return run_summary(out, log, agent)
+
+
+def run_meta(
+    scenario: str,
+    method: str,
+    seed: int,
+    episodes: int,
+    max_steps: int | None,
+    prior: Any,
+    env_config: dict[str, Any] | None,
+    overrides: dict[str, Any],
+) -> dict[str, Any]:
+    """What ``run.json`` says was run (``agrl report`` and ``agrl sweep`` read it)."""
+    return {
+        "scenario": scenario,
+        "method": method,
+        "seed": seed,
+        "episodes": episodes,
+        "max_steps": max_steps,
+        "prior": str(prior) if prior else None,
+        "env_config": env_config or {},
+        "overrides": overrides,
+    }
+
+
+def run_summary(out: Path, log: RunLog, agent: Agent) -> dict[str, Any]:
+    """What a finished (or stopped) run returns, and ``agrl train`` prints."""
     return {
         "out": str(out),
         "episodes": len(log.rows),
         "collisions": log.collisions,
-        "checkpoint": str(last),
+        "checkpoint": str(out / LAST),
         "steps": agent.step_count,
         "updates": agent.update_count,
     }
