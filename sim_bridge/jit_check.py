@@ -305,11 +305,14 @@ def main(argv: list[str] | None = None) -> int:
             print(f"  {scenario}: {row['agree']}/{row['states']}; disagreements: {row['disagreements']}")
         for key, row in result["episodes"].items():
             print(
-                f"  {key}: " + ", ".join(f"{k} stock {row[k]['stock']:.3f} jit {row[k]['jit']:.3f}"
-                                          f" {'in' if row[k]['within'] else 'OUT of'} CI"
-                                          for k in ("return", "success", "collision"))
+                f"  {key}: "
+                + ", ".join(
+                    f"{k} stock {row[k]['stock']:.3f} jit {row[k]['jit']:.3f}"
+                    f" {'in' if row[k]['within'] else 'OUT of'} CI"
+                    for k in ("return", "success", "collision")
+                )
                 + f"; diverged {row['diverged']}/{row['episodes']} (median first {row['first_divergence_median']})"
-            )  # fmt: skip
+            )
     return 0
 
 

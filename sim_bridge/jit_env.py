@@ -69,15 +69,35 @@ class JitEngine:
             raise ValueError("the envs of one jit engine must share their scenario and config")
         import_road(self.batch, k, env.road, self.tables, float(env.time), int(env.steps))
         self.rngs[k] = env.np_random  # a seeded reset makes a new Generator
-        observe_batch(self.tables.as_tuple(), self.params, self.batch.f, self.batch.iv, self.batch.env_i,
-                      np.array([k], dtype=np.int64), self.batch.obs)  # fmt: skip
+        observe_batch(
+            self.tables.as_tuple(),
+            self.params,
+            self.batch.f,
+            self.batch.iv,
+            self.batch.env_i,
+            np.array([k], dtype=np.int64),
+            self.batch.obs,
+        )
         return self.batch.obs[k]
 
     def step(self, actions: np.ndarray, active: np.ndarray) -> None:
         """Step every env with ``active[k]``; results in ``batch.obs``, ``batch.reward``, ``batch.info``."""
         b = self.batch
-        step_batch(self.tables.as_tuple(), self.params, self.bands, b.f, b.iv, b.env_f, b.env_i, self.rngs,
-                   actions, active, b.obs, b.reward, b.info)  # fmt: skip
+        step_batch(
+            self.tables.as_tuple(),
+            self.params,
+            self.bands,
+            b.f,
+            b.iv,
+            b.env_f,
+            b.env_i,
+            self.rngs,
+            actions,
+            active,
+            b.obs,
+            b.reward,
+            b.info,
+        )
 
     def info(self, k: int) -> dict[str, Any]:
         """Env k's last step info, as ``AgrlEnv.step`` gives it."""

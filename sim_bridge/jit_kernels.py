@@ -669,9 +669,13 @@ def handle_collision(f, iv, a, b, dt, pa, pb):
     _polygon(f, b, pb)
     ha, hb = f[HEADING, a], f[HEADING, b]
     intersecting, will, tx, ty = polygons_intersecting(
-        pa, pb, f[SPEED, a] * _cos(ha) * dt, f[SPEED, a] * _sin(ha) * dt,
-        f[SPEED, b] * _cos(hb) * dt, f[SPEED, b] * _sin(hb) * dt,
-    )  # fmt: skip
+        pa,
+        pb,
+        f[SPEED, a] * _cos(ha) * dt,
+        f[SPEED, a] * _sin(ha) * dt,
+        f[SPEED, b] * _cos(hb) * dt,
+        f[SPEED, b] * _sin(hb) * dt,
+    )
     if will:
         if iv[KIND, b] == OBSTACLE:
             f[IMPACT_X, a], f[IMPACT_Y, a], iv[HAS_IMPACT, a] = tx, ty, 1

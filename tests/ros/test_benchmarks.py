@@ -62,9 +62,20 @@ def test_bench_train_json():
 def test_bench_sim_json():
     """Every scenario, the engines at one traffic size, and the vector env against plain processes, shrunk."""
     result = run_json(
-        "sim", "--decisions", "2", "--repeats", "1", "--vehicles", "50", "--vector-decisions", "4",
-        "--jit-decisions", "3", "--batch", "16",
-    )  # fmt: skip
+        "sim",
+        "--decisions",
+        "2",
+        "--repeats",
+        "1",
+        "--vehicles",
+        "50",
+        "--vector-decisions",
+        "4",
+        "--jit-decisions",
+        "3",
+        "--batch",
+        "16",
+    )
     for key in (
         "lane-change",
         "yielding",
