@@ -161,9 +161,11 @@ def scene(
     action_names: Sequence[str],
     explored: bool = False,
     ranges: Mapping[str, float] = OBSERVATION_SCALE,
+    rule: str = "lrp",
 ) -> tuple[list[Box], list[Label]]:
     """The ego and every present vehicle as boxes coloured by their summed relevance for ``action``, the two
-    road boundaries, and one label per action's Q-value (the chosen one highlighted) plus the maneuver's name.
+    road boundaries, and one label per action's Q-value (the chosen one highlighted) plus the maneuver's name
+    and the relevance rule (``lrp`` or ``lrp-ref``: what the colours mean differs).
 
     The observation's lateral offsets are highway-env's (y grows to the right); the ego frame's y grows to
     the left, so a left-lane vehicle has y > 0. The ego's own x, y features are its distances to the left
@@ -198,4 +200,5 @@ def scene(
     ]
     maneuver = action_names[action] + (" (explored)" if explored else "")
     labels.append(Label("maneuver", 0.0, 0.0, height + 1.5, maneuver, CHOSEN_RGBA))
+    labels.append(Label("rule", 0.0, 0.0, height + 1.5 + 1.5 * TEXT_HEIGHT, f"relevance: {rule}", TEXT_RGBA))
     return boxes, labels

@@ -144,7 +144,7 @@ class DecisionNode(Node):
         self.pub_residual = publisher(self, "residual")
         self.pub_q = publisher(self, "q_values")
         self.pub_policy = publisher(self, "policy")
-        self.viewers = ViewerPublisher(self) if self.publish_viewers else None
+        self.viewers = ViewerPublisher(self, self.attribution) if self.publish_viewers else None
         self._announce_policy()
         self.status_out = LatchedStatus(self, "status", self.status)
         self.sub_observation = subscription(self, "observation", self.on_observation)

@@ -81,8 +81,8 @@ class ViewerPublisher:
     written by ``viewer_cdr``: the same messages as ``image_message`` and ``marker_array`` build, for a
     fraction of rclpy's cost (docs/ros.md gives the figures)."""
 
-    def __init__(self, node: Node) -> None:
-        self.frame = frame_id(node.get_namespace())
+    def __init__(self, node: Node, rule: str = "lrp") -> None:
+        self.frame, self.rule = frame_id(node.get_namespace()), rule
         self.pub_image = _publisher(node, "image")
         self.pub_markers = _publisher(node, "markers")
 
@@ -99,7 +99,7 @@ class ViewerPublisher:
             self.pub_image.publish(image_cdr(pixels, stamp, self.frame))
         if markers:
             boxes, labels = scene(
-                state, decision.relevance, decision.q, decision.action, action_names, decision.explored
+                state, decision.relevance, decision.q, decision.action, action_names, decision.explored, rule=self.rule
             )
             self.pub_markers.publish(marker_array_cdr(boxes, labels, stamp, self.frame))
         return image or markers

@@ -134,7 +134,9 @@ def test_scene_geometry_on_real_observations():
         assert by_name["left_edge"].y == pytest.approx(rows[0, 1])
         assert by_name["right_edge"].y == pytest.approx(-rows[0, 2])
         texts = ["lane_left  Q +0.100", "lane_keep  Q -0.200", "> lane_right  Q +0.300", "lane_right"]
-        assert [lb.text for lb in labels] == texts
+        assert [lb.text for lb in labels] == [*texts, "relevance: lrp"]
+        _, labels = scene(obs, relevance, np.array([0.1, -0.2, 0.3]), 2, ACTIONS, rule="lrp-ref")
+        assert labels[-1].text == "relevance: lrp-ref"  # the viewer says which rule the colours follow
     assert {"leader", "left_leader", "left_follower"} <= seen
 
 
