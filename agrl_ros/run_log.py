@@ -46,18 +46,9 @@ CSV_COLUMNS = (
     "explored_greedy",
     "collision_explored",
 )
-SCALARS = (
-    "return",
-    "success",
-    "collision",
-    "avg_speed",
-    "safety_cost",
-    "comfort_cost",
-    "merge_cost",
-    "steps",
-    "epsilon",
-    "explored",
-)
+# TensorBoard's episode/* scalars: the episode's metrics, ε and its exploratory count (not the bookkeeping)
+BOOKKEEPING = {"episode", "wall_s", "total_steps", "updates", "loss", "lane_changes"}
+SCALARS = tuple(k for k in CSV_COLUMNS[: CSV_COLUMNS.index("explored") + 1] if k not in BOOKKEEPING)
 
 
 def read_rows(path: Path) -> list[dict[str, str]]:
