@@ -73,13 +73,14 @@ def test_batched_seeds_equal_single_runs_on_the_torch_path(tmp_path, method):
     assert batched[0][0] != batched[1][0]  # the seeds are different runs
 
 
-def test_a_resumed_batch_continues_each_seed(tmp_path):
+@pytest.mark.parametrize(("method", "update"), [("dueling", "torch"), ("agrl-uniform-pa", "fused")])
+def test_a_resumed_batch_continues_each_seed(tmp_path, method, update):
     """Stopped after 2 episodes and resumed to 4: every seed's rows and weights are the uninterrupted batch's."""
-    whole = _batched(tmp_path, "dueling", "torch", tag="whole")
-    outs = [tmp_path / "parts" / f"dueling-s{s}" for s in SEEDS]
-    common = dict(env_config=ENV, max_steps=90, progress=False, tensorboard=False, update="torch", **SMALL)
-    train_seeds("lane-change", "dueling", SEEDS, outs, episodes=2, checkpoint_every=1, **common)
-    train_seeds("lane-change", "dueling", SEEDS, outs, episodes=4, resume=True, **common)
+    whole = _batched(tmp_path, method, update, tag="whole")
+    outs = [tmp_path / "parts" / f"{method}-s{s}" for s in SEEDS]
+    common = dict(env_config=ENV, max_steps=90, progress=False, tensorboard=False, update=update, **SMALL)
+    train_seeds("lane-change", method, SEEDS, outs, episodes=2, checkpoint_every=1, **common)
+    train_seeds("lane-change", method, SEEDS, outs, episodes=4, resume=True, **common)
     for out, result in zip(outs, whole, strict=True):
         _same(_result(out), result)
 
@@ -107,16 +108,6 @@ def test_the_fused_update_gives_each_seed_the_run_it_makes_alone(tmp_path, metho
         assert int(rows_f[-1]["updates"]) > 20
         for key in w_t:
             torch.testing.assert_close(w_f[key], w_t[key], rtol=1e-2, atol=1e-3)
-
-
-def test_a_resumed_fused_batch_continues_each_seed(tmp_path):
-    whole = _batched(tmp_path, "agrl-uniform-pa", "fused", tag="whole")
-    outs = [tmp_path / "parts" / f"s{s}" for s in SEEDS]
-    common = dict(env_config=ENV, max_steps=90, progress=False, tensorboard=False, update="fused", **SMALL)
-    train_seeds("lane-change", "agrl-uniform-pa", SEEDS, outs, episodes=2, checkpoint_every=1, **common)
-    train_seeds("lane-change", "agrl-uniform-pa", SEEDS, outs, episodes=4, resume=True, **common)
-    for out, result in zip(outs, whole, strict=True):
-        _same(_result(out), result)
 
 
 def test_agrl_train_seeds_writes_one_run_directory_per_seed(tmp_path):
