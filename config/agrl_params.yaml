@@ -14,10 +14,11 @@
     scenario: lane-change
     episodes: 3
     decision_timeout_s: 1.0
-    scenario_config: '{"road_engine": "fast"}'
+    env: '{"road_engine": "fast"}'   # scenario config overrides, as agrl's --env
 /**/trainer_node:
   ros__parameters:
     scenario: lane-change
     method: agrl
     checkpoint_dir: agrl_checkpoints
     checkpoint_every: 1000
+    settings: '{}'                   # training settings (TrainConfig fields), as agrl's --set

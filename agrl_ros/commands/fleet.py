@@ -70,7 +70,7 @@ def run_fleet(
     out: str | Path = "runs/fleet",
     checkpoint_every: int = 500,
     prior: str = "",
-    agent: dict[str, Any] | None = None,
+    settings: dict[str, Any] | None = None,
     env: dict[str, Any] | None = None,
     timeout: float = 3600.0,
     progress: bool = True,
@@ -91,11 +91,11 @@ def run_fleet(
     learner = {
         "checkpoint_dir": str(Path(out).resolve()),
         "checkpoint_every": checkpoint_every,
-        "agent_overrides": json.dumps(agent or {}),
+        "settings": json.dumps(settings or {}),
         **({"prior": prior} if prior else {}),
     }
     bridge = {
-        "scenario_config": json.dumps({"road_engine": "fast", **(env or {})}),
+        "env": json.dumps({"road_engine": "fast", **(env or {})}),
         # the trainer and this process both count each actor's episodes; 300 s: 2 cores, N torch imports
         "wait_for_subscribers": ["episode:2", "replay"],
         "wait_for_decider_s": 300.0,

@@ -85,7 +85,7 @@ class Soak:
                 "checkpoint_dir": str(self.checkpoints),
                 "checkpoint_every": 200,
                 "resume": True,
-                "agent_overrides": json.dumps(SMALL),
+                "settings": json.dumps(SMALL),
             }
         elif name == "recorder_node":
             params = {"output": str(self.root / f"bag{self.bags}"), "topics": ["replay", "maneuver", "step"]}
@@ -145,7 +145,7 @@ class Soak:
             bridge_params = {
                 "episodes": 0,
                 "decision_timeout_s": TIMEOUT_S,
-                "scenario_config": json.dumps({"road_engine": "fast", "duration": 40}),
+                "env": json.dumps({"road_engine": "fast", "duration": 40}),
                 "wait_for_subscribers": ["replay:2", "step:2"],
             }
             procs.start("sim_bridge_node", bridge_params, label="sim_bridge_node", namespace=NS)

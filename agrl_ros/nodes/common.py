@@ -76,16 +76,38 @@ def declare(
     return value
 
 
-def declare_json_object(node: Node, name: str, description: str) -> dict[str, Any]:
+def given_parameters(node: Node) -> dict[str, Any]:
+    """The parameters given to this node (``-p``, a params file, ``parameter_overrides``), by name: what rcl
+    parsed for it, kept by rclpy in a private field (no public API tells a given value from a default)."""
+    return getattr(node, "_parameter_overrides", {})
+
+
+def declare_json_object(
+    node: Node, name: str, description: str, *, deprecated_name: str | None = None
+) -> dict[str, Any]:
     """Declare a string parameter holding a JSON object (default ``{}``) and return it parsed; a value that is
-    not a JSON object is a ``ParameterError`` naming it."""
-    text = declare(node, name, "{}", description)
+    not a JSON object is a ``ParameterError`` naming it.
+
+    ``deprecated_name`` is the parameter's old name, still accepted for one release: declared too (so it is
+    not an unknown parameter, and ``ros2 param describe`` names its successor), its value used with one
+    warning, and a ``ParameterError`` when both names are given (which one was meant cannot be known)."""
+    text, shown = declare(node, name, "{}", description), name
+    if deprecated_name is not None:
+        old = declare(node, deprecated_name, "{}", f"deprecated: use {name} (the same JSON object)")
+        if deprecated_name in given_parameters(node):
+            if name in given_parameters(node):
+                raise ParameterError(
+                    f"{node.get_name()}: parameters {deprecated_name} and {name} are both given: {deprecated_name} "
+                    f"is the old name of {name}; give only {name}"
+                )
+            node.get_logger().warning(f"parameter {deprecated_name} is deprecated: use {name} (the same JSON object)")
+            text, shown = old, deprecated_name
     try:
         value = json.loads(text)
     except ValueError as err:
-        raise ParameterError(f"{node.get_name()}: parameter {name}={text!r}: {err}") from None
+        raise ParameterError(f"{node.get_name()}: parameter {shown}={text!r}: {err}") from None
     if not isinstance(value, dict):
-        raise ParameterError(f"{node.get_name()}: parameter {name}={text!r}: not a JSON object")
+        raise ParameterError(f"{node.get_name()}: parameter {shown}={text!r}: not a JSON object")
     return value
 
 
@@ -163,7 +185,7 @@ def subscription(node: Node, key: str, callback: Callable[[Any], None], raw: boo
 def warn_unknown_parameters(node: Node) -> list[str]:
     """Log one warning per parameter given to this node (``-p``, a params file) that it does not declare: rclpy
     ignores them silently, so ``-p metirc:=cosine`` would leave the metric at its default. The names warned."""
-    overrides = getattr(node, "_parameter_overrides", {})  # rclpy keeps what rcl parsed for this node here
+    overrides = given_parameters(node)
     declared = node.list_parameters([], 0).names
     unknown = sorted(name for name in overrides if not node.has_parameter(name))
     for name in unknown:

@@ -66,7 +66,7 @@ def plan(
     learner: dict[str, Any] | None = None,
 ) -> list[NodeSpec]:
     """The nodes of a single loop (``actors=0``) or of an N-actor fleet; ``bridge``, ``decision`` and
-    ``learner`` add parameters to every node of that kind (e.g. ``scenario_config``, ``checkpoint``, ``prior``).
+    ``learner`` add parameters to every node of that kind (e.g. ``env``, ``checkpoint``, ``prior``).
 
     ``use_sim_time`` sets it on every node that follows one bridge's clock (``-r /clock:=clock`` resolves to
     the clock of its own namespace); a fleet's trainer hears N clocks at N paces, so it keeps wall time.

@@ -10,7 +10,8 @@ simulation time, the spec of its layout (latched), and transitions on the replay
 under the node's namespace. Simulation time runs on over the whole run: an episode starts one decision period
 after the last one ended, so a ``use_sim_time`` node never sees time go back (the headers name the episode).
 
-    ros2 run agrl_ros sim_bridge_node --ros-args -r __ns:=/agrl -p scenario:=lane-change -p episodes:=3
+    ros2 run agrl_ros sim_bridge_node --ros-args -r __ns:=/agrl -p scenario:=lane-change -p episodes:=3 \
+        -p env:='"{\"duration\": 30}"'
 """
 
 from __future__ import annotations
@@ -62,8 +63,10 @@ class SimBridgeNode(Node):
         self.scenario = declare(self, "scenario", "lane-change", "scenario to run", choices=SCENARIOS)
         overrides = declare_json_object(
             self,
-            "scenario_config",
-            'JSON object of scenario config overrides (e.g. {"duration": 30, "road_engine": "fast"})',
+            "env",
+            "JSON object of scenario config overrides, as agrl's --env K=V "
+            '(e.g. {"duration": 30, "road_engine": "fast"})',
+            deprecated_name="scenario_config",
         )
         self.seed = declare(self, "seed", 0, "seed of the first episode; episode i uses seed + i", minimum=0)
         self.episodes = declare(self, "episodes", 0, "episodes to run, then exit (0 = run until stopped)", minimum=0)
@@ -122,14 +125,14 @@ class SimBridgeNode(Node):
         unknown = sorted(set(overrides) - set(default_config(self.scenario)))
         if unknown:  # a typo would otherwise be ignored silently
             raise ParameterError(
-                f"sim_bridge_node: parameter scenario_config: {', '.join(unknown)} are not "
+                f"sim_bridge_node: parameter env: {', '.join(unknown)} are not "
                 f"{self.scenario} config keys (docs/scenarios.md lists them)"
             )
         try:
             self.env = sim_bridge.make(self.scenario, **overrides)
         except Exception as err:  # noqa: BLE001 - a bad override is a start-up error, not a traceback
             raise ParameterError(
-                f"sim_bridge_node: parameter scenario_config: cannot build {self.scenario} with {overrides}: {err}"
+                f"sim_bridge_node: parameter env: cannot build {self.scenario} with {overrides}: {err}"
             ) from None
         from sim_bridge.metrics import EpisodeMetrics
 

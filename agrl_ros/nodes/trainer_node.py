@@ -97,8 +97,10 @@ class TrainerNode(Node):
         )
         self.overrides = declare_json_object(
             self,
-            "agent_overrides",
-            'JSON object of TrainConfig overrides (e.g. {"buffer_size": 100000, "learning_starts": 512})',
+            "settings",
+            "JSON object of training settings (TrainConfig fields), as agrl's --set K=V "
+            '(e.g. {"buffer_size": 100000, "learning_starts": 512})',
+            deprecated_name="agent_overrides",
         )
         self.resume = declare(
             self,
@@ -121,7 +123,7 @@ class TrainerNode(Node):
             )
         except Exception as err:  # noqa: BLE001 - unknown method, bad prior or override: explain and stop
             raise ParameterError(
-                f"trainer_node: cannot build a {self.method} agent (method, prior, agent_overrides): {err}"
+                f"trainer_node: cannot build a {self.method} agent (method, prior, settings): {err}"
             ) from None
         self.last_saved_step = 0
         if self.resume and self.mode == "online":

@@ -36,7 +36,7 @@ def test_two_actors_feed_one_trainer_and_both_reload_its_policy(tmp_path: Path):
         80,
         out=tmp_path,
         checkpoint_every=20,
-        agent=SMALL,
+        settings=SMALL,
         env={"duration": 10},
         timeout=300.0,
         progress=False,

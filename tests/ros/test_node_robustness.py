@@ -199,7 +199,7 @@ def offline(tmp_path_factory):
             "mode": "offline",
             "bag": str(bag),
             "checkpoint_dir": str(root / f"out_{name}"),
-            "agent_overrides": json.dumps(SMALL),
+            "settings": json.dumps(SMALL),
             **extra,
         }
         if name == "merging":
@@ -309,7 +309,7 @@ def _record_after_the_bridge(tmp_path):
         assert client.spin_until(lambda: client.node.count_publishers(maneuver) > 0, 60.0), procs.log("decision_node")
         bridge = procs.start(
             "sim_bridge_node",
-            {"episodes": 1, "wait_for_recorder": True, "scenario_config": json.dumps(FAST)},
+            {"episodes": 1, "wait_for_recorder": True, "env": json.dumps(FAST)},
             namespace=ns,
         )
         assert client.wait_for_publishers(["observation"], 60.0), procs.log("sim_bridge_node")[-2000:]
@@ -343,7 +343,7 @@ def test_online_trainer_rejects_another_task_and_announces_no_untrained_policy(t
     ns = "/t_hard_train"
     with AgrlClient(ns, name="t_hard_train_client") as client, NodeProcesses() as procs:
         trainer = procs.start(
-            "trainer_node", {"checkpoint_dir": str(tmp_path), "agent_overrides": json.dumps(SMALL)}, namespace=ns
+            "trainer_node", {"checkpoint_dir": str(tmp_path), "settings": json.dumps(SMALL)}, namespace=ns
         )
         publisher(client.node, "spec").publish(encode_json(_spec("merging")))
         replay = publisher(client.node, "replay")

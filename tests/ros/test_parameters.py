@@ -38,3 +38,31 @@ def test_a_typo_is_warned_and_a_sensor_data_publisher_is_answered():
         log = procs.log("a")
     assert "unknown parameter 'metirc' is ignored; did you mean metric?" in log
     assert "unknown parameter" not in procs.log("b")
+
+
+def test_the_old_parameter_names_warn_and_work_and_both_at_once_are_refused():
+    """sim_bridge_node's env and trainer_node's settings (the CLI's --env and --set) replaced scenario_config and
+    agent_overrides: the old names still work with one warning naming the new one; both at once is one line."""
+    import json
+
+    typo = json.dumps({"durationn": 3})
+    with NodeProcesses() as procs:
+        procs.start("trainer_node", {"agent_overrides": json.dumps({"buffer_sizee": 5})}, label="old_settings")
+        procs.start("sim_bridge_node", {"scenario_config": typo}, label="old_env")
+        procs.start("sim_bridge_node", {"env": typo}, label="new_env")
+        procs.start("sim_bridge_node", {"env": "{}", "scenario_config": "{}"}, label="both")
+        codes = {label: procs.wait(label, 120.0) for label in ("old_settings", "old_env", "new_env", "both")}
+        logs = {label: procs.log(label) for label in codes}
+    assert codes == dict.fromkeys(codes, 2), (codes, logs)
+    # the old names' values were used: their typos are what the nodes refused
+    assert "parameter agent_overrides is deprecated: use settings" in logs["old_settings"]
+    assert "buffer_sizee" in logs["old_settings"]
+    assert "parameter scenario_config is deprecated: use env" in logs["old_env"]
+    assert "durationn are not lane-change config keys" in logs["old_env"]
+    assert "deprecated" not in logs["new_env"] and "parameter env: durationn" in logs["new_env"]
+    both = [line for line in logs["both"].splitlines() if "ERROR" in line]
+    assert both == [
+        "[ERROR] sim_bridge_node: parameters scenario_config and env are both given: scenario_config is the old name "
+        "of env; give only env"
+    ], logs["both"]
+    assert "unknown parameter" not in "".join(logs.values())

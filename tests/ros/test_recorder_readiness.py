@@ -26,7 +26,7 @@ def test_recorder_started_first_holds_every_maneuver(tmp_path):
         procs.start("decision_node", namespace=NS)
         ready = lambda: bool(status) and decode_json(status[-1])["ready"] is True  # noqa: E731
         assert client.spin_until(ready, 60.0), procs.log("recorder_node")
-        params = {"episodes": 1, "scenario_config": json.dumps(FAST), "wait_for_subscribers": ["episode:2"]}
+        params = {"episodes": 1, "env": json.dumps(FAST), "wait_for_subscribers": ["episode:2"]}
         bridge = procs.start("sim_bridge_node", params, namespace=NS)  # episode:2 = the recorder and this client
         ends = client.wait_done(120.0, alive=lambda: bridge.poll() is None)
         assert recorder.wait(30) == 0, procs.log("recorder_node")[-2000:] + procs.log("sim_bridge_node")[-2000:]

@@ -86,7 +86,7 @@ def recorded(tmp_path_factory):
             "sim_bridge_node",
             {
                 "episodes": 2,
-                "scenario_config": json.dumps(FAST),
+                "env": json.dumps(FAST),
                 "wait_for_subscribers": ["episode:2", "replay:2", "observation:2", "step", "clock"],
             },
             namespace=NS,
@@ -116,7 +116,7 @@ def test_offline_training_on_the_killed_recording(recorded):
         "mode": "offline",
         "bag": str(root / "killed"),
         "checkpoint_dir": str(out),
-        "agent_overrides": json.dumps(SMALL),
+        "settings": json.dumps(SMALL),
         "offline_epochs": 2,
     }
     proc = subprocess.run(

@@ -34,7 +34,7 @@ def online(tmp_path_factory):
         decider = procs.start("decision_node", {"checkpoint_dirs": [str(ckdir)]}, namespace=NS)
         trainer = procs.start(
             "trainer_node",
-            {"checkpoint_dir": str(ckdir), "checkpoint_every": 10, "agent_overrides": json.dumps(SMALL)},
+            {"checkpoint_dir": str(ckdir), "checkpoint_every": 10, "settings": json.dumps(SMALL)},
             namespace=NS,
         )
         replay = TOPICS["replay"].name(NS)
@@ -45,7 +45,7 @@ def online(tmp_path_factory):
             {
                 "episodes": 0,
                 "max_steps": 20,
-                "scenario_config": json.dumps(FAST),
+                "env": json.dumps(FAST),
                 "wait_for_subscribers": ["episode:2", "replay"],  # the trainer's and this client's
             },
             namespace=NS,

@@ -24,7 +24,7 @@ def test_a_rejected_last_row_still_ends_the_run_and_nothing_is_lost(tmp_path):
         statuses = client.collect("trainer_status")
         trainer = procs.start(
             "trainer_node",
-            {"checkpoint_dir": str(tmp_path), "agent_overrides": json.dumps(SMALL), "exit_when_done": True},
+            {"checkpoint_dir": str(tmp_path), "settings": json.dumps(SMALL), "exit_when_done": True},
             namespace=NS,
         )
         replay, episode = publisher(client.node, "replay"), publisher(client.node, "episode")
