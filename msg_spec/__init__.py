@@ -25,11 +25,13 @@ from msg_spec.codec import (
     decode_header,
     decode_json,
     decode_spec,
+    decode_supervisor,
     encode_json,
     per_action_codec,
     relevance_codec,
     spec_mismatch,
     spec_payload,
+    supervisor_payload,
 )
 from msg_spec.topics import (
     ACTION_NAMES,
@@ -80,6 +82,7 @@ __all__ = [
     "decode_header",
     "decode_json",
     "decode_spec",
+    "decode_supervisor",
     "encode_json",
     "feature_names",
     "message_class",
@@ -88,5 +91,6 @@ __all__ = [
     "relevance_codec",
     "spec_mismatch",
     "spec_payload",
+    "supervisor_payload",
     "topic_names",
 ]

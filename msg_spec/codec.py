@@ -22,7 +22,14 @@ from typing import Any, NamedTuple
 
 import numpy as np
 
-from msg_spec.topics import HEADER_FIELDS, HEADER_SIZE, SPEC_VERSION, STEP_FIELDS, transition_fields
+from msg_spec.topics import (
+    HEADER_FIELDS,
+    HEADER_SIZE,
+    SPEC_VERSION,
+    STEP_FIELDS,
+    SUPERVISOR_FIELDS,
+    transition_fields,
+)
 
 # Header values must be integers a float64 holds exactly (and an int64 maneuver can echo): 2**53 is both
 # bounds. A header of 1e19 would otherwise pass as an "integer" and overflow the int64 answer.
@@ -450,6 +457,53 @@ def decode_checkpoint(msg: Any, key: bytes | None = None) -> dict[str, Any]:
         if not isinstance(signature, str) or not hmac.compare_digest(signature, announcement_hmac(payload, key)):
             raise SpecError(f"checkpoint announcement for {payload['path']} has a missing or wrong signature (hmac)")
     return payload
+
+
+def supervisor_payload(
+    key: StepKey,
+    mode: str,
+    proposed: int,
+    sent: int,
+    explored: bool,
+    rule: str,
+    margins: dict[str, float],
+    action_names: Sequence[str],
+) -> dict[str, Any]:
+    """One ``decision/supervisor`` message: a vetoed decision at step ``key``. A margin that is not finite
+    (a rule with nothing to measure: no leader, no follower) is written as null, so that the message stays
+    strict JSON (``Infinity`` is not)."""
+    return {
+        **dict(zip(HEADER_FIELDS, key, strict=True)),
+        "mode": mode,
+        "proposed": int(proposed),
+        "proposed_name": action_names[proposed],
+        "sent": int(sent),
+        "sent_name": action_names[sent],
+        "explored": bool(explored),
+        "rule": rule,
+        "margins": {name: (float(m) if math.isfinite(m) else None) for name, m in margins.items()},
+    }
+
+
+def decode_supervisor(msg: Any, n_actions: int) -> tuple[StepKey, dict[str, Any]]:
+    """A ``decision/supervisor`` message: ``(key, payload)``; SpecError if a field is missing or malformed."""
+    payload = decode_json(msg, SUPERVISOR_FIELDS)
+    head = [payload[f] for f in HEADER_FIELDS]
+    if not all(isinstance(v, int) and not isinstance(v, bool) and 0 <= v < HEADER_LIMIT for v in head):
+        raise SpecError(f"supervisor header {head} is not four integers in [0, 2**53)")
+    key = StepKey(*head)
+    for field in ("proposed", "sent"):
+        value = payload[field]
+        if not (isinstance(value, int) and not isinstance(value, bool) and 0 <= value < n_actions):
+            raise SpecError(f"supervisor {field} {value!r} is not an action index below {n_actions}")
+    if not isinstance(payload["rule"], str) or not payload["rule"]:
+        raise SpecError(f"supervisor rule {payload['rule']!r} is not a rule name (a message is a veto)")
+    margins = payload["margins"]
+    if not isinstance(margins, dict) or not all(
+        m is None or (isinstance(m, int | float) and not isinstance(m, bool)) for m in margins.values()
+    ):
+        raise SpecError(f"supervisor margins {margins!r} are not a name -> number (or null) object")
+    return key, payload
 
 
 def check_answer(pending: StepKey | None, answer: StepKey) -> str | None:

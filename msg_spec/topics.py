@@ -208,7 +208,8 @@ POLICY = Topic(
     LATCHED,
     "decision_node",
     'JSON: {"path", "scenario", "method", "n_features", "n_actions", "reloads", "attribution", "reference", '
-    '"reference_q"}: the checkpoint now in use and the relevance rule (reference x0 and Q(x0) under lrp-ref)',
+    '"reference_q", "supervisor"}: the checkpoint now in use, the relevance rule (reference x0 and Q(x0) under '
+    "lrp-ref) and the supervisor's mode (only under enforce can a maneuver differ from the policy's choice)",
 )
 STATUS = Topic(
     "status",
@@ -217,8 +218,34 @@ STATUS = Topic(
     LATCHED,
     "decision_node",
     'JSON: {"observations", "decisions", "fallbacks", "dropped", "reasons", "last_fallback", '
-    '"refused_checkpoints", "last_refusal"}: counts since '
+    '"refused_checkpoints", "last_refusal", "supervisor": {"mode", "checked", "vetoes", "replaced", "by_rule", '
+    '"failures"}}: counts since '
     f"start, republished within {STATUS_PERIOD_S} s of a change (fallback = answered with lane keep)",
+)
+# decision/supervisor: one JSON object per vetoed decision (monitor or enforce). The step's header as the
+# maneuver's, flat under these names, so a subscriber joins it to the maneuver and the attribution arrays.
+SUPERVISOR_FIELDS = (
+    *HEADER_FIELDS,
+    "mode",
+    "proposed",
+    "proposed_name",
+    "sent",
+    "sent_name",
+    "explored",
+    "rule",
+    "margins",
+)
+SUPERVISOR = Topic(
+    "supervisor",
+    "decision/supervisor",
+    "std_msgs/msg/String",
+    LOCKSTEP,
+    "decision_node",
+    "JSON, one per vetoed decision: {"
+    + ", ".join(f'"{f}"' for f in SUPERVISOR_FIELDS)
+    + "}: the step's header (as the maneuver's), the supervisor's mode, the policy's action, the one sent "
+    "(equal under monitor), the rule that fired and every rule's margin (negative = failed; null = nothing to "
+    "measure); nothing is published for a decision that passed, or under supervisor:=off",
 )
 TRAINER_STATUS = Topic(
     "trainer_status",
@@ -286,6 +313,7 @@ TOPICS: dict[str, Topic] = {
         CHECKPOINT,
         POLICY,
         STATUS,
+        SUPERVISOR,
         TRAINER_STATUS,
         RECORDER_STATUS,
         CLOCK,

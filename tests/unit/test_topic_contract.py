@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import json
 import math
 from pathlib import Path
 
@@ -156,3 +157,58 @@ def test_docs_table_lists_every_topic():
     for topic in msg_spec.TOPICS.values():
         assert f"`{topic.name()}`" in text, topic.name()
         assert topic.msg_type.replace("/msg/", "/") in text or topic.msg_type in text
+
+
+def _veto(**overrides):
+    margins = {"ttc_leader": -0.4, "gap_left_follower": math.inf}
+    payload = msg_spec.supervisor_payload(KEY, "enforce", 0, 1, False, "ttc_leader", margins, msg_spec.ACTION_NAMES)
+    return {**payload, **overrides}
+
+
+def test_supervisor_message_roundtrip_and_strict_json():
+    from std_msgs.msg import String
+
+    msg = roundtrip(msg_spec.encode_json(_veto()), String)
+    key, payload = msg_spec.decode_supervisor(msg, 3)
+    assert key == KEY  # the maneuver's header, so a subscriber joins the veto to the maneuver and the arrays
+    assert (payload["proposed"], payload["proposed_name"], payload["sent"], payload["sent_name"]) == (
+        0,
+        "lane_left",
+        1,
+        "lane_keep",
+    )
+    assert payload["rule"] == "ttc_leader" and payload["mode"] == "enforce" and payload["explored"] is False
+    # A rule with nothing to measure has an infinite margin; strict JSON has no Infinity, so it is null.
+    assert payload["margins"] == {"ttc_leader": -0.4, "gap_left_follower": None}
+    json.loads(msg.data, parse_constant=lambda c: pytest.fail(f"non-standard JSON constant {c}"))
+    assert tuple(sorted(payload)) == tuple(sorted(msg_spec.topics.SUPERVISOR_FIELDS))
+
+
+@pytest.mark.parametrize(
+    ("overrides", "reason"),
+    [
+        ({"step": 2.5}, "not four integers"),
+        ({"episode": -1}, "not four integers"),
+        ({"proposed": 3}, "proposed 3 is not an action index below 3"),
+        ({"sent": True}, "sent True is not an action index"),
+        ({"rule": ""}, "not a rule name"),
+        ({"margins": {"ttc_leader": "low"}}, "margins"),
+    ],
+)
+def test_supervisor_malformations_are_named(overrides, reason):
+    with pytest.raises(SpecError, match=reason):
+        msg_spec.decode_supervisor(msg_spec.encode_json(_veto(**overrides)), 3)
+
+
+def test_supervisor_message_without_a_field_is_rejected():
+    missing = {k: v for k, v in _veto().items() if k != "margins"}
+    with pytest.raises(SpecError, match="lacks"):
+        msg_spec.decode_supervisor(msg_spec.encode_json(missing), 3)
+
+
+def test_supervisor_topic_is_the_decision_nodes():
+    topic = msg_spec.TOPICS["supervisor"]
+    assert topic.name() == "/agrl/decision/supervisor" and topic.msg_type == "std_msgs/msg/String"
+    assert topic.publisher == "decision_node" and topic.qos == msg_spec.topics.LOCKSTEP
+    assert all(f'"{field}"' in topic.layout for field in msg_spec.topics.SUPERVISOR_FIELDS)
+    assert '"supervisor"' in msg_spec.TOPICS["status"].layout and '"supervisor"' in msg_spec.TOPICS["policy"].layout
