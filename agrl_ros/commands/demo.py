@@ -109,7 +109,7 @@ def _run(args: argparse.Namespace) -> int:
                 "scenario": args.scenario,
                 "episodes": args.episodes,
                 "seed": args.seed,
-                "scenario_config": json.dumps(env_config),
+                "env": json.dumps(env_config),
                 "decision_timeout_s": args.decision_timeout,
                 "wait_for_subscribers": ["episode"],  # this process prints the episodes: do not start without it
             },
