@@ -26,6 +26,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from msg_spec.observation import OBSERVATION, decode
 from msg_spec.topics import FEATURES_PER_VEHICLE, RAMP_SLOT, VEHICLE_SLOTS
 
 RELEVANCE_FLOOR = 0.01
@@ -37,17 +38,9 @@ GAP_PX = 2  # a grey column between two vehicle slots' features
 MARK_PX = 4  # a strip left of the rows: black on the chosen action's row
 GAP_RGB = (128, 128, 128)
 
-# sim_bridge.config.OBSERVATION's ranges (tests/ros/test_viewers.py holds them equal). Repeated here because
-# importing sim_bridge pulls in highway-env (+1 s at every decision node start) for eight numbers.
-OBSERVATION_SCALE: dict[str, float] = {
-    "x_range": 100.0,
-    "y_range": 20.0,
-    "boundary_range": 24.0,
-    "ego_speed_range": 40.0,
-    "speed_range": 20.0,
-    "vy_range": 5.0,
-    "acc_range": 6.0,
-}
+# The old names of msg_spec.observation's ranges and decode (tests/ros/test_viewers.py reads them).
+OBSERVATION_SCALE: dict[str, float] = {k: v for k, v in OBSERVATION.items() if k != "perception_range"}
+decode_observation = decode
 VEHICLE_SIZE = (5.0, 2.0, 1.5)  # [m] length, width, height: highway-env's Vehicle.LENGTH, WIDTH
 EDGE_SIZE = (200.0, 0.3, 0.05)  # [m] a road boundary drawn as a flat box, ± x_range around the ego
 EDGE_RGBA = (0.6, 0.6, 0.6, 1.0)
@@ -112,22 +105,6 @@ def relevance_image(relevance: np.ndarray, chosen: int | None = None, cell: int 
     return np.repeat(palette[:, _pixel_columns(n_features, cell)], cell, axis=0)
 
 
-def decode_observation(obs: np.ndarray, ranges: Mapping[str, float] = OBSERVATION_SCALE) -> np.ndarray:
-    """``[slot, feature]`` in metres, m/s, m/s²: ``sim_bridge.observation.decode`` without highway-env."""
-    rows = np.asarray(obs, dtype=np.float64).reshape(-1, N_FEATURES)
-    out = rows * np.array(
-        [1.0, ranges["x_range"], ranges["y_range"], ranges["speed_range"], ranges["vy_range"], ranges["acc_range"]]
-    )
-    out[0, 1:] = rows[0, 1:] * (
-        ranges["boundary_range"],
-        ranges["boundary_range"],
-        ranges["ego_speed_range"],
-        ranges["vy_range"],
-        ranges["acc_range"],
-    )
-    return out
-
-
 @dataclass(frozen=True)
 class Box:
     """An axis-aligned box in the ego frame (REP 103: x forward, y left, z up), centre and size in metres."""
@@ -160,7 +137,7 @@ def scene(
     action: int,
     action_names: Sequence[str],
     explored: bool = False,
-    ranges: Mapping[str, float] = OBSERVATION_SCALE,
+    ranges: Mapping[str, float] = OBSERVATION,
     rule: str = "lrp",
 ) -> tuple[list[Box], list[Label]]:
     """The ego and every present vehicle as boxes coloured by their summed relevance for ``action``, the two
@@ -171,7 +148,7 @@ def scene(
     the left, so a left-lane vehicle has y > 0. The ego's own x, y features are its distances to the left
     and right road boundaries.
     """
-    rows = decode_observation(obs, ranges)
+    rows = decode(obs, ranges)
     per_slot = np.asarray(relevance, dtype=np.float64)[action].reshape(-1, N_FEATURES).sum(axis=1)
     rgb = relevance_colour(per_slot).tolist()  # all slots at once: NumPy calls per box would cost ~10 µs each
     height = VEHICLE_SIZE[2]

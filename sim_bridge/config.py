@@ -13,17 +13,8 @@ import numpy as np
 from highway_env.road.road import Road, RoadNetwork
 from highway_env.vehicle.behavior import IDMVehicle
 
-# Observation normalisation (all values end up in [-1, 1] after division and clipping).
-OBSERVATION: dict[str, float] = {
-    "perception_range": 100.0,  # [m] longitudinal reach of the sensors; beyond it a vehicle is absent
-    "x_range": 100.0,  # [m] relative longitudinal position of others
-    "y_range": 20.0,  # [m] relative lateral position of others (ramp vehicle can be ~15 m to the side)
-    "boundary_range": 24.0,  # [m] ego's distances to the left/right road boundaries
-    "ego_speed_range": 40.0,  # [m/s] ego's own vx (highway-env MAX_SPEED)
-    "speed_range": 20.0,  # [m/s] relative vx of others
-    "vy_range": 5.0,  # [m/s] vy (ego's own, others' relative)
-    "acc_range": 6.0,  # [m/s2] longitudinal acceleration (IDM ACC_MAX)
-}
+from msg_spec.driving import LANES  # the observation ranges' and the lane counts' home (no highway-env there)
+from msg_spec.observation import OBSERVATION
 
 # Reward weights of eq. 27-32 (lane-change values; the merge scenarios override a few below). One step's speed
 # term is in [0, alpha1]; alpha1 is sized to each scenario's episode length so that a competent driver (the
@@ -70,7 +61,7 @@ _COMMON: dict[str, Any] = {
 
 SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
     "lane-change": {
-        "lanes_count": 4,
+        "lanes_count": LANES["lane-change"],
         "duration": 200,  # [s] = 200 decisions (paper §4.1)
         # Lanes differ in speed, so that choosing a lane pays; IDM with these gaps settles 3-5 m/s below the band.
         "lane_speeds": [[30.0, 34.0], [25.0, 29.0], [20.0, 24.0], [15.0, 19.0]],
@@ -81,7 +72,7 @@ SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
         "ego_target_speed": 30.0,
     },
     "yielding": {
-        "lanes_count": 2,
+        "lanes_count": LANES["yielding"],
         "before_length": 200.0,  # [m] main road before the ramp joins
         "ramp_length": 80.0,
         "merge_length": 80.0,  # acceleration lane
@@ -100,7 +91,7 @@ SCENARIO_DEFAULTS: dict[str, dict[str, Any]] = {
         "reward": {"alpha1": 0.3, "alpha5": 0.5, "alpha6": 0.3, "v_min": 15.0, "v_max": 30.0},
     },
     "merging": {
-        "lanes_count": 2,
+        "lanes_count": LANES["merging"],
         "before_length": 200.0,
         "ramp_length": 80.0,
         "merge_length": 150.0,

@@ -3,8 +3,9 @@
 Per slot: presence, x, y, vx, vy, ax. The ego's x and y are its distances to the left and right road
 boundaries, its vx, vy its own velocity; for the other slots x, y, vx, vy are relative to the ego and ax is
 that vehicle's own longitudinal acceleration. Each value is divided by its range in ``config["observation"]``
-and clipped to [-1, 1]. One pass over the road's vehicles builds arrays; each slot is then one masked argmin,
-so a step costs O(vehicles), not O(pairs).
+and clipped to [-1, 1]; ``msg_spec.observation`` holds the default ranges and ``decode``, the inverse. One pass
+over the road's vehicles builds arrays; each slot is then one masked argmin, so a step costs O(vehicles), not
+O(pairs).
 """
 
 from __future__ import annotations
@@ -16,6 +17,7 @@ import numpy as np
 from highway_env.vehicle.kinematics import Vehicle
 from highway_env.vehicle.objects import RoadObject
 
+from msg_spec.observation import decode  # noqa: F401  (its home is msg_spec; the name here stays public)
 from msg_spec.topics import FEATURES_PER_VEHICLE as FEATURES  # msg_spec: the names' one home
 from msg_spec.topics import RAMP_SLOT, VEHICLE_SLOTS
 from sim_bridge.roads import WIDTH, Layout
@@ -126,22 +128,3 @@ def observe(
 
     obs = np.clip(out.reshape(-1), -1.0, 1.0).astype(np.float32)
     return Perceived(obs=obs, slots=slots)
-
-
-def decode(obs: np.ndarray, cfg: dict[str, Any]) -> np.ndarray:
-    """The inverse of ``observe``'s scaling: ``[slot, feature]`` in metres, m/s and m/s² (clipped values stay clipped).
-
-    Row 0 is the ego (x, y = distances to the left and right boundary, vx, vy its own velocity), the other rows
-    are relative to the ego, with presence 0 rows all zero. For policies that read only the observation.
-    """
-    rows = np.asarray(obs, dtype=np.float64).reshape(-1, len(FEATURES))
-    scale = np.array([1.0, cfg["x_range"], cfg["y_range"], cfg["speed_range"], cfg["vy_range"], cfg["acc_range"]])
-    out = rows * scale
-    out[0, 1:] = rows[0, 1:] * (
-        cfg["boundary_range"],
-        cfg["boundary_range"],
-        cfg["ego_speed_range"],
-        cfg["vy_range"],
-        cfg["acc_range"],
-    )
-    return out

@@ -14,13 +14,14 @@ from typing import Any
 
 import numpy as np
 
-from sim_bridge.observation import SLOTS, decode
-from sim_bridge.roads import WIDTH
+from msg_spec import driving
+from msg_spec.observation import LANE_WIDTH as WIDTH
+from msg_spec.observation import decode
+from sim_bridge.observation import SLOTS
 from sim_bridge.vehicles import ACCELERATE, DECELERATE, LANE_KEEP, LANE_LEFT, LANE_RIGHT
 
 Policy = Callable[[np.ndarray], int]
 POLICIES = ("keep", "random", "expert")
-LENGTH = 5.0  # [m] highway-env's vehicle length: centre distances minus this are bumper gaps
 ROW = {slot: i for i, slot in enumerate(SLOTS)}
 
 
@@ -46,14 +47,14 @@ class Expert:
         self.cfg = config["observation"]
         self.lanes = int(config["lanes_count"])
         self.v_top = float(config["ego_target_speeds"][1])
-        self.margin = 5.0  # [m] bumper gap at standstill
-        self.headway = 0.5  # [s] time gap to a new leader or follower, on top of the margin
-        self.braking = 3.0  # [m/s2] deceleration the rear car may need to match speeds (IDM's comfortable is 5)
+        self.margin = driving.MARGIN  # [m] bumper gap at standstill
+        self.headway = driving.HEADWAY  # [s] time gap to a new leader or follower, on top of the margin
+        self.braking = driving.BRAKING  # [m/s2] deceleration the rear car may need to match speeds
 
     def __call__(self, obs: np.ndarray) -> int:
         o = decode(obs, self.cfg)
-        changing = abs(o[0, 4]) > 0.5 or abs(self._offset(o)) > 0.6
-        on_ramp = o[0, 1] > WIDTH * (self.lanes + 0.5) + 0.5  # the ramp bends: lateral speed there is no lane change
+        changing = driving.changing_lane(o[0, 4], driving.lane_offset(o[0, 1]))
+        on_ramp = driving.on_ramp(o[0, 1], self.lanes)
         if self.scenario == "merging" and self._lane(o) >= self.lanes and (on_ramp or not changing):
             return self._merge(o)
         if changing:
@@ -64,37 +65,28 @@ class Expert:
 
     # ---- what the observation says
     def _lane(self, o: np.ndarray) -> int:
-        return int(round((o[0, 1] - WIDTH / 2) / WIDTH))
-
-    def _offset(self, o: np.ndarray) -> float:
-        return (o[0, 1] - WIDTH / 2) - WIDTH * self._lane(o)
+        return driving.lane(o[0, 1])
 
     def _present(self, o: np.ndarray, slot: str) -> bool:
-        return bool(o[ROW[slot], 0] > 0.5)
+        return bool(driving.present(o[ROW[slot], 0]))
 
     def _gap_ok(self, o: np.ndarray, leader: str, follower: str, headway: float | None = None) -> bool:
-        """Both gaps of a neighbouring lane are safe: bumper gap ≥ ``gap(v, closing)`` to leader and follower."""
-        v = o[0, 3]
+        """Both gaps of a neighbouring lane are safe: bumper gap ≥ ``safe_gap`` to leader and follower."""
+        headway = self.headway if headway is None else headway
+        v, front, rear = o[0, 3], o[ROW[leader]], o[ROW[follower]]
         if self._present(o, leader) and (
-            self._is_lane_end(o, leader) or o[ROW[leader], 1] - LENGTH < self._gap(v, -o[ROW[leader], 3], headway)
+            self._is_lane_end(o, leader)
+            or driving.leader_gap_margin(front[1], front[3], v, headway, self.margin, self.braking) < 0
         ):
             return False
-        closing = o[ROW[follower], 3]
         return not (
-            self._present(o, follower) and -o[ROW[follower], 1] - LENGTH < self._gap(v + closing, closing, headway)
+            self._present(o, follower)
+            and driving.follower_gap_margin(rear[1], rear[3], v, headway, self.margin, self.braking) < 0
         )
 
-    def _gap(self, v_behind: float, closing: float, headway: float | None = None) -> float:
-        """Gap the rear car needs: a standstill margin, a time gap, and room to shed the closing speed gently."""
-        headway = self.headway if headway is None else headway
-        return self.margin + headway * v_behind + max(closing, 0.0) ** 2 / (2 * self.braking)
-
     def _is_lane_end(self, o: np.ndarray, slot: str) -> bool:
-        """The lane-end marker is seen as a standing object: absolute speed ~0, or relative speed clipped."""
-        if not self._present(o, slot):
-            return False
-        relative = o[ROW[slot], 3]
-        return bool(o[0, 3] + relative < 0.5 or relative <= 0.99 * -self.cfg["speed_range"])
+        row = o[ROW[slot]]
+        return bool(driving.is_lane_end(row[0], o[0, 3], row[3], self.cfg["speed_range"]))
 
     def _lane_speed(self, o: np.ndarray, leader: str) -> float:
         """Speed the lane lets the ego drive: its perceived leader's (within the sensor range), else the top speed."""
@@ -108,8 +100,12 @@ class Expert:
         if self.scenario == "lane-change":
             return LANE_KEEP
         v = o[0, 3]
-        leader = self._present(o, "leader") and not self._is_lane_end(o, "leader")
-        if leader and o[ROW["leader"], 1] - LENGTH < self._gap(v, -o[ROW["leader"], 3]):
+        leader = o[ROW["leader"]]
+        if (
+            self._present(o, "leader")
+            and not self._is_lane_end(o, "leader")
+            and driving.leader_gap_margin(leader[1], leader[3], v, self.headway, self.margin, self.braking) < 0
+        ):
             return DECELERATE
         return ACCELERATE if v < self.v_top - 1.0 else LANE_KEEP
 
@@ -134,8 +130,8 @@ class Expert:
         # A merge takes a shorter time gap than a lane change: the acceleration lane runs out.
         if self._gap_ok(o, "left_leader", "left_follower", headway=0.25):
             return LANE_LEFT
-        ahead = o[ROW["left_leader"], 1] - LENGTH if self._present(o, "left_leader") else np.inf
-        behind = -o[ROW["left_follower"], 1] - LENGTH if self._present(o, "left_follower") else np.inf
+        ahead = driving.front_gap(o[ROW["left_leader"], 1]) if self._present(o, "left_leader") else np.inf
+        behind = driving.rear_gap(o[ROW["left_follower"], 1]) if self._present(o, "left_follower") else np.inf
         if ahead < behind or behind < 15.0:  # the gap behind the vehicle alongside is nearer, or easier: drop back
             return self._track(v, v + o[ROW["left_leader"], 3] - 6.0)
         return self._track(v, self.v_top)  # pull ahead of the follower

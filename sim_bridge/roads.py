@@ -13,7 +13,8 @@ import numpy as np
 from highway_env.road.lane import AbstractLane, LineType, SineLane, StraightLane
 from highway_env.road.road import LaneIndex, RoadNetwork
 
-WIDTH = StraightLane.DEFAULT_WIDTH  # 4 m
+from msg_spec.observation import LANE_WIDTH as WIDTH  # the observation's lane width has its home there
+
 SPEED_LIMIT = 40.0  # [m/s] every lane (highway-env MAX_SPEED): IDM caps target speeds at the lane's limit
 RAMP_AMPLITUDE = 3.25  # [m] the sine ramp rises 2 * amplitude, as in highway-env's merge-v0
 

@@ -1,8 +1,9 @@
 """Greedy test episodes of a policy and the paper's test metrics (Tables 8-10).
 
 The checkpoint defaults to the shipped lane-change policy; ``--policy keep|random|expert --scenario S`` runs a
-reference policy (sim_bridge.reference) instead, with the same metrics. ``--json`` prints one JSON object as the
-last line.
+reference policy (sim_bridge.reference) instead, with the same metrics. ``--supervisor monitor|enforce`` checks
+every maneuver with the safety supervisor (docs/safety.md; enforce sends its replacement) and reports its vetoes.
+``--json`` prints one JSON object as the last line.
 """
 
 from __future__ import annotations
@@ -30,6 +31,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument("--episodes", type=at_least(1), default=20, help="greedy test episodes")
     parser.add_argument("--seed", type=int, default=0, help="picks the test episodes (never the training ones)")
+    parser.add_argument(
+        "--supervisor",
+        choices=("off", "monitor", "enforce"),
+        default="off",
+        help="check each maneuver against the safety rules: monitor counts vetoes, enforce also replaces the "
+        "maneuver (docs/safety.md)",
+    )
     add_env_argument(parser, ["road_engine=fast"])
     parser.add_argument("--out", default=None, help="also write the result (with per-episode rows) to this JSON file")
     parser.add_argument("--json", action="store_true", help="print the result as one JSON object (last line)")
@@ -49,14 +57,16 @@ def main(args: argparse.Namespace) -> int:
         scenario = args.scenario or "lane-change"
         path = args.policy
         env = env_overrides(scenario, args.env)
-        result = evaluate_reference(args.policy, scenario, args.episodes, args.seed, env, progress=True)
+        result = evaluate_reference(
+            args.policy, scenario, args.episodes, args.seed, env, progress=True, supervisor=args.supervisor
+        )
     else:
         path = args.checkpoint or shipped_policy_path(args.scenario or "lane-change")
         ckpt = load_checkpoint(path)  # a CheckpointError is one line at the CLI boundary
         if args.scenario and ckpt.scenario != args.scenario:
             raise UsageError(f"{path} is a {ckpt.scenario} policy, not a {args.scenario} one")
         env = env_overrides(ckpt.scenario, args.env)
-        result = evaluate_checkpoint(path, args.episodes, args.seed, env, progress=True)
+        result = evaluate_checkpoint(path, args.episodes, args.seed, env, progress=True, supervisor=args.supervisor)
     if args.out:
         with open(args.out, "w") as f:
             json.dump(result, f, indent=2)
@@ -83,4 +93,11 @@ def format_metrics(result: dict) -> str:
         ("steps", "decisions", 1, ""),
     ):
         lines.append(f"  {name:<15} {m[key]['mean']:.{digits}f} ± {m[key]['std']:.{digits}f}{unit}")
+    if "supervisor" in result:
+        sup = result["supervisor"]
+        rules = ", ".join(f"{rule} {n}" for rule, n in sup["vetoes_by_rule"].items()) or "none"
+        lines.append(
+            f"  {'supervisor':<15} {sup['mode']}: {sup['vetoes']} vetoes in {sup['decisions']} decisions "
+            f"({sup['vetoes_per_1000']:.1f} per 1,000; {rules}), {sup['collisions']} collisions"
+        )
     return "\n".join(lines)

@@ -1,0 +1,243 @@
+"""A safety supervisor: checks a maneuver against explicit driving rules before it is sent (issue 24).
+
+It reads only the observation, as the reference policies do (``msg_spec.driving`` holds the rules both use),
+so it runs in the decision node without highway-env. In ``enforce`` mode a maneuver that fails a rule is
+replaced by the policy's best-ranked maneuver (by its Q-values) that passes every rule, or, when none passes,
+by the safest one; ``monitor`` only reports; ``off`` evaluates nothing. docs/safety.md lists the rules, their
+margins' units, how the thresholds were tuned, and what the supervisor cannot see.
+
+Each rule's margin is > 0 when it is satisfied and <= 0 when violated. A maneuver is checked only against the
+rules that apply to it (``Verdict.margins`` holds those), and an empty slot or a gap that is not closing
+gives a capped margin, so every margin is finite.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+
+from msg_spec import driving
+from msg_spec.observation import LANE_WIDTH, OBSERVATION
+from msg_spec.topics import ACTION_NAMES, SAFE_ACTION, SCENARIOS, action_names
+
+MODES = ("off", "monitor", "enforce")
+# In the order they are checked; Verdict.rule names the first one a maneuver fails.
+RULES: tuple[str, ...] = (
+    "road_edge",  # [lanes] lanes beyond the current one in the maneuver's direction (0: none to change into)
+    "change_under_way",  # [m] how far past the halfway line a lane change under way is (before it: unobserved)
+    "target_front_gap",  # [m] bumper gap to the target lane's leader minus the safe gap behind it
+    "target_front_ttc",  # [s] time-to-collision with the target lane's leader minus the minimum
+    "target_rear_gap",  # [m] bumper gap to the target lane's follower minus the safe gap it needs
+    "target_rear_ttc",  # [s] time-to-collision of the target lane's follower minus the minimum
+    "front_ttc",  # [s] time-to-collision with the leader minus the minimum (raising the target speed)
+    "front_headway",  # [s] time headway to the leader minus the minimum (raising the target speed)
+    "lane_end",  # [m] distance to the acceleration lane's end minus the room a merge needs (merging)
+)
+LANE_LEFT, LANE_KEEP, LANE_RIGHT, ACCELERATE, DECELERATE = range(len(ACTION_NAMES))
+# The fixed ranking when no Q-values are given: keep, slow down, speed up, then lane changes.
+SAFE_ORDER = (SAFE_ACTION, DECELERATE, ACCELERATE, LANE_LEFT, LANE_RIGHT)
+TTC_CAP = 100.0  # [s] the time-to-collision of a gap that is not closing, or of an empty slot
+GAP_CAP = 100.0  # [m] the gap margin of an empty slot (the sensors' reach)
+# Rules whose failure ends the task rather than risks a collision: a safest maneuver is chosen by the other
+# rules' margins first (a missed merge costs less than a crash).
+TASK_RULES = frozenset({"lane_end"})
+_SLOT = {"leader": 1, "left_leader": 2, "left_follower": 3, "right_leader": 4, "right_follower": 5}
+
+
+@dataclass(frozen=True)
+class Thresholds:
+    """The rules' parameters (tuned on validation episodes, docs/safety.md)."""
+
+    ttc: float = 2.0  # [s] least time-to-collision with a leader or follower
+    headway: float = 0.25  # [s] time gap in a target lane's safe gap (the expert's merge headway)
+    margin: float = 2.0  # [m] standstill bumper gap in the safe gap
+    braking: float = 4.0  # [m/s2] deceleration a rear car may need to shed the closing speed
+    front_headway: float = 0.5  # [s] least time headway to the leader before raising the target speed
+    change_time: float = 2.0  # [s] a merge's lane change: the acceleration lane must last this long at speed
+    moving: float = 0.5  # [m/s] lateral speed above which a lane change is under way (the expert's)
+
+
+@dataclass(frozen=True)
+class Verdict:
+    proposed: int  # the policy's maneuver
+    action: int  # the maneuver to send: == proposed unless mode == "enforce" and proposed failed
+    rule: str  # "" if proposed passed, else the first rule it failed
+    margins: dict[str, float]  # per rule that applies to `proposed`: > 0 satisfied, <= 0 violated
+
+    @property
+    def vetoed(self) -> bool:
+        """The proposed maneuver failed a rule (in monitor mode as well, where it is still sent)."""
+        return bool(self.rule)
+
+
+@dataclass(frozen=True)
+class Scene:
+    """The scalars of one observation the rules read, decoded (m, m/s)."""
+
+    v: float  # ego speed
+    vy: float  # ego lateral speed (> 0: to the right)
+    left: float  # distance to the left road boundary
+    lane: int  # nearest lane, 0 = leftmost
+    slots: tuple[tuple[float, float, float], ...]  # per slot row 1..5: presence, dx, relative vx
+
+
+class Supervisor:
+    def __init__(
+        self,
+        scenario: str,
+        mode: str = "enforce",
+        *,
+        ranges: Mapping[str, float] | None = None,
+        lanes: int | None = None,
+        thresholds: Thresholds | None = None,
+    ) -> None:
+        if scenario not in SCENARIOS:
+            raise ValueError(f"unknown scenario {scenario!r}; choose from {', '.join(SCENARIOS)}")
+        if mode not in MODES:
+            raise ValueError(f"unknown supervisor mode {mode!r}; choose from {', '.join(MODES)}")
+        self.scenario, self.mode = scenario, mode
+        self.ranges = dict(OBSERVATION if ranges is None else ranges)
+        self.lanes = int(driving.LANES[scenario] if lanes is None else lanes)
+        self.t = thresholds or Thresholds()
+        self.n_actions = len(action_names(scenario))
+        self.safe_order = tuple(a for a in SAFE_ORDER if a < self.n_actions)
+        r = self.ranges
+        self._scale = (r["boundary_range"], r["ego_speed_range"], r["vy_range"], r["x_range"], r["speed_range"])
+        self._merging = scenario == "merging"
+
+    @classmethod
+    def from_config(cls, scenario: str, config: Mapping[str, Any], mode: str = "enforce") -> Supervisor:
+        """The supervisor for an env with this config (its observation ranges and number of lanes)."""
+        return cls(
+            scenario, mode, ranges={**OBSERVATION, **config.get("observation", {})}, lanes=config.get("lanes_count")
+        )
+
+    # ---- the observation
+    def scene(self, obs: np.ndarray) -> Scene:
+        values = np.asarray(obs).reshape(-1).tolist()
+        boundary, ego_speed, vy_range, x_range, speed_range = self._scale
+        left = values[1] * boundary
+        slots = tuple(
+            (values[6 * i], values[6 * i + 1] * x_range, values[6 * i + 3] * speed_range) for i in range(1, 6)
+        )
+        return Scene(values[3] * ego_speed, values[4] * vy_range, left, driving.lane(left), slots)
+
+    # ---- the rules
+    def margins(self, s: Scene, action: int) -> dict[str, float]:
+        """Every rule that applies to ``action`` in scene ``s``, with its margin (> 0 satisfied)."""
+        t = self.t
+        if action in (LANE_LEFT, LANE_RIGHT):
+            side = "left" if action == LANE_LEFT else "right"
+            if action == LANE_LEFT:
+                lanes = 0 if self._merging and driving.on_ramp(s.left, self.lanes) else s.lane
+            else:
+                lanes = self.lanes - 1 - s.lane
+            out = {"road_edge": float(lanes)}
+            out["change_under_way"] = self._past_halfway(s)
+            p, dx, rel = s.slots[_SLOT[f"{side}_leader"] - 1]
+            if driving.present(p):
+                out["target_front_gap"] = driving.leader_gap_margin(dx, rel, s.v, t.headway, t.margin, t.braking)
+                out["target_front_ttc"] = min(driving.time_to_collision(driving.front_gap(dx), -rel), TTC_CAP) - t.ttc
+            else:
+                out["target_front_gap"], out["target_front_ttc"] = GAP_CAP, TTC_CAP
+            p, dx, rel = s.slots[_SLOT[f"{side}_follower"] - 1]
+            if driving.present(p):
+                out["target_rear_gap"] = driving.follower_gap_margin(dx, rel, s.v, t.headway, t.margin, t.braking)
+                out["target_rear_ttc"] = min(driving.time_to_collision(driving.rear_gap(dx), rel), TTC_CAP) - t.ttc
+            else:
+                out["target_rear_gap"], out["target_rear_ttc"] = GAP_CAP, TTC_CAP
+            if action == LANE_RIGHT and self._merging:
+                out.update(self._lane_end(s))
+            return out
+        out = self._lane_end(s) if self._merging else {}
+        if action == ACCELERATE:
+            p, dx, rel = s.slots[0]
+            if driving.present(p) and not driving.is_lane_end(p, s.v, rel, self.ranges["speed_range"]):
+                gap = driving.front_gap(dx)
+                out["front_ttc"] = min(driving.time_to_collision(gap, -rel), TTC_CAP) - t.ttc
+                out["front_headway"] = min(driving.time_headway(gap, s.v), TTC_CAP) - t.front_headway
+            else:
+                out["front_ttc"], out["front_headway"] = TTC_CAP, TTC_CAP
+        return out
+
+    def _past_halfway(self, s: Scene) -> float:
+        """A lane change under way that has not passed the halfway line still has the old lane's neighbours in
+        the slots, not those of the lane a further change would enter: negative until it passes."""
+        if abs(s.vy) <= self.t.moving:
+            return LANE_WIDTH / 2
+        offset = driving.lane_offset(s.left)
+        return -offset if s.vy > 0 else offset
+
+    def _lane_end(self, s: Scene) -> dict[str, float]:
+        """On the acceleration lane with its end ahead: the end must be further than a merge takes at speed."""
+        p, dx, rel = s.slots[0]
+        if s.lane < self.lanes or not driving.is_lane_end(p, s.v, rel, self.ranges["speed_range"]):
+            return {}
+        return {"lane_end": driving.front_gap(dx) - (driving.MARGIN + s.v * self.t.change_time)}
+
+    # ---- the verdict
+    def check(self, obs: np.ndarray, q: np.ndarray | None = None, proposed: int | None = None) -> Verdict:
+        """Check ``proposed`` (default: argmax ``q``) in ``obs``; in enforce mode replace it if it fails."""
+        if proposed is None:
+            if q is None:
+                raise ValueError("Supervisor.check needs the policy's Q-values or its proposed maneuver")
+            proposed = int(np.argmax(q))
+        proposed = int(proposed)
+        if self.mode == "off":
+            return Verdict(proposed, proposed, "", {})
+        s = self.scene(obs)
+        margins = self.margins(s, proposed)
+        rule = _first_failed(margins)
+        if not rule or self.mode == "monitor":
+            return Verdict(proposed, proposed, rule, margins)
+        return Verdict(proposed, self._replacement(s, q), rule, margins)
+
+    def allowed(self, obs: np.ndarray) -> np.ndarray:
+        """bool[n_actions]: which maneuvers pass every rule in ``obs`` (whatever the mode)."""
+        s = self.scene(obs)
+        return np.array([not _first_failed(self.margins(s, a)) for a in range(self.n_actions)])
+
+    def _replacement(self, s: Scene, q: np.ndarray | None) -> int:
+        """The best-ranked maneuver that passes every rule, else the safest one that exists."""
+        order = self.safe_order if q is None else tuple(int(a) for a in np.argsort(-np.asarray(q), kind="stable"))
+        every = [(a, self.margins(s, a)) for a in order]
+        for a, m in every:
+            if not _first_failed(m):
+                return a
+        possible = [(a, m) for a, m in every if m.get("road_edge", 1.0) > 0] or every
+        return max(possible, key=lambda am: self._safety(s, am[1]))[0]
+
+    def _safety(self, s: Scene, margins: dict[str, float]) -> tuple[float, float]:
+        """(worst collision margin, worst task margin), metres turned into seconds at the ego's speed: larger is
+        safer, a collision rule first."""
+        per_metre = 1.0 / max(s.v, 1.0)
+        worst = [math.inf, math.inf]
+        for rule, m in margins.items():
+            value = m * per_metre if UNITS[rule] == "m" else m
+            k = int(rule in TASK_RULES)
+            worst[k] = min(worst[k], value)
+        return worst[0], worst[1]
+
+
+def _first_failed(margins: dict[str, float]) -> str:
+    for rule in RULES:
+        if margins.get(rule, 1.0) <= 0.0:
+            return rule
+    return ""
+
+
+UNITS = {
+    "road_edge": "lanes",
+    "change_under_way": "m",
+    "target_front_gap": "m",
+    "target_front_ttc": "s",
+    "target_rear_gap": "m",
+    "target_rear_ttc": "s",
+    "front_ttc": "s",
+    "front_headway": "s",
+    "lane_end": "m",
+}
