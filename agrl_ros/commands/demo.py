@@ -1,9 +1,10 @@
 """Run the closed loop over ROS 2: sim bridge and decision node as separate processes, the shipped policy.
 
 ``agrl demo --episodes 3`` starts ``sim_bridge_node`` (lane change) and ``decision_node`` (the shipped
-PAE-KAN policy, greedy, attribution on) as two processes talking over loopback DDS, prints each episode's
-metrics and the decision latency (observation published → maneuver received, measured by the bridge),
-and with ``--json`` a summary object as the last line. ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE
+PAE-KAN policy, greedy, attribution on, the safety supervisor enforcing its rules) as two processes talking
+over loopback DDS, prints each episode's metrics and the decision latency (observation published → maneuver
+received, measured by the bridge), the supervisor's counts from the decision node's status beside the
+collision rate, and with ``--json`` a summary object as the last line. ROS_DOMAIN_ID and ROS_AUTOMATIC_DISCOVERY_RANGE
 are set for this run (LOCALHOST, a per-run domain) unless already set.
 
 It fails (exit 1) rather than report a success it did not have: a node that exits ends the run with that
@@ -21,6 +22,7 @@ from typing import Any
 
 import numpy as np
 
+from agrl_ros.supervisor import MODES
 from msg_spec import SCENARIOS
 
 DEFAULT_ENV = {"road_engine": "fast"}  # sim_bridge's fast road engine: the same scenario, several times faster
@@ -35,6 +37,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--checkpoint", default="", help="policy checkpoint (default: the scenario's shipped policy)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the bridge's episodes and of exploration")
     parser.add_argument("--explore", action="store_true", help="attribution-guided exploration instead of greedy")
+    parser.add_argument(
+        "--supervisor",
+        default="enforce",
+        choices=MODES,
+        help="the decision node's safety supervisor (default enforce here, so that a first run does not crash: a "
+        "maneuver that fails a rule is replaced by the best-ranked one that passes; monitor only reports vetoes, "
+        "off skips the rules; the decision node's own default is monitor)",
+    )
     add_env_argument(parser, [f"{k}={v}" for k, v in DEFAULT_ENV.items()])
     parser.add_argument("--decision-timeout", type=float, default=1.0, help="bridge's wait per maneuver [s]")
     parser.add_argument("--timeout", type=float, default=900.0, help="give up after this long [s]")
@@ -73,6 +83,19 @@ def summarise(ends: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+def supervisor_line(counts: dict[str, Any]) -> str:
+    """``supervisor enforce: 2 vetoes, 2 replaced (target_front_gap 2)``, from decision/status's ``supervisor``."""
+    if counts.get("mode", "off") == "off" or "vetoes" not in counts:
+        return f"supervisor {counts.get('mode', 'off')}"
+    rules = ", ".join(f"{rule} {n}" for rule, n in sorted(counts.get("by_rule", {}).items()))
+    failures = int(counts.get("failures", 0))
+    return (
+        f"supervisor {counts['mode']}: {counts['vetoes']} vetoes, {counts['replaced']} replaced"
+        + (f" ({rules})" if rules else "")
+        + (f", {failures} checks failed" if failures else "")
+    )
+
+
 def main(args: argparse.Namespace) -> int:
     from rclpy.executors import ExternalShutdownException
 
@@ -101,7 +124,13 @@ def _run(args: argparse.Namespace) -> int:
         statuses = client.collect("status")
         decider = procs.start(
             "decision_node",
-            {"checkpoint": args.checkpoint, "exploration": args.explore, "seed": args.seed, "scenario": args.scenario},
+            {
+                "checkpoint": args.checkpoint,
+                "exploration": args.explore,
+                "seed": args.seed,
+                "scenario": args.scenario,
+                "supervisor": args.supervisor,
+            },
         )
         bridge = procs.start(
             "sim_bridge_node",
@@ -145,10 +174,12 @@ def _run(args: argparse.Namespace) -> int:
     summary["fallbacks"] = int(status.get("fallbacks", 0))
     summary["dropped_observations"] = int(status.get("dropped", 0))
     summary["rejected_maneuvers"] = sum(int(e.get("rejected_maneuvers", 0)) for e in ends)
+    summary["supervisor"] = status.get("supervisor", {"mode": args.supervisor})
     p50 = summary["decision_latency_p50_ms"]
     print(
         f"{summary['episodes']} episodes: success rate {summary['success_rate']:.2f}, collision rate "
-        f"{summary['collision_rate']:.2f}, mean return {summary['mean_return']:.2f}, "
+        f"{summary['collision_rate']:.2f}, {supervisor_line(summary['supervisor'])}, mean return "
+        f"{summary['mean_return']:.2f}, "
         f"{summary['decisions_per_s']:.1f} decisions/s, decision latency p50 "
         f"{p50 if p50 is None else round(p50, 3)} ms, {summary['decision_timeouts']} timeouts, "
         f"{summary['fallbacks']} lane-keep fallbacks, {summary['rejected_maneuvers']} rejected "
@@ -158,6 +189,13 @@ def _run(args: argparse.Namespace) -> int:
         print(json.dumps(summary))
     if not status:
         print("agrl demo: no status from the decision node: its fallbacks are unknown", file=sys.stderr)
+        return 1
+    if int(summary["supervisor"].get("failures", 0)):
+        print(
+            f"agrl demo: {summary['supervisor']['failures']} supervisor checks raised (decision node log: "
+            f"{procs.log_dir})",
+            file=sys.stderr,
+        )
         return 1
     if summary["fallbacks"]:
         print(

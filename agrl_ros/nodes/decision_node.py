@@ -2,7 +2,10 @@
 
 Per observation: decode and validate (msg_spec), one ``AttributionGuidedPolicy.decide`` (Q-values, LRP for
 every action at s and s̃, D_a) that hands over the maneuver as soon as the action is known (on a greedy
-step, before LRP), then relevance, sensitivity and Q-values.
+step, before LRP), then relevance, sensitivity and Q-values. Before the maneuver goes out, the safety
+supervisor (``-p supervisor:=off|monitor|enforce``, ``agrl_ros.supervisor``) checks the policy's action on the
+same observation; a veto is counted and published on ``<ns>/decision/supervisor``, and only under enforce is
+another maneuver sent. The attribution arrays always describe the policy's own decision.
 Anything malformed is answered with lane keep (a fallback) and an error log that says why; the node never
 crashes on input. Fallbacks, decisions and observations lost to a full queue are counted and latched on
 ``<ns>/decision/status``. A checkpoint announced on ``<ns>/checkpoint`` replaces the policy without a
@@ -14,6 +17,7 @@ restart; a bad file, or one for another scenario, is logged and the old policy k
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +40,7 @@ from agrl_ros.nodes.common import (
     subscription,
 )
 from agrl_ros.nodes.viewer_msgs import ViewerPublisher
+from agrl_ros.supervisor import MODES, Supervisor, Verdict
 from msg_spec import (
     NO_KEY,
     SAFE_ACTION,
@@ -53,7 +58,47 @@ from msg_spec import (
     per_action_codec,
     relevance_codec,
     spec_mismatch,
+    supervisor_payload,
 )
+
+
+class SupervisorFailure(RuntimeError):
+    """A supervisor rule raised under enforce: the step is answered with lane keep (a fallback)."""
+
+
+class SupervisedDecisions:
+    """The node's supervisor (``rules``; None when off) and what ``decision/status`` reports of it.
+
+    ``vetoes``: decisions whose proposed maneuver failed a rule (monitor and enforce); ``replaced``: those
+    sent as another maneuver (enforce only); ``by_rule``: vetoes by the rule that fired; ``failures``: checks
+    that raised."""
+
+    def __init__(self, mode: str, scenario: str) -> None:
+        self.mode = mode
+        self.rules = None if mode == "off" else Supervisor(scenario, mode)
+        self.checked = self.vetoes = self.replaced = self.failures = 0
+        self.by_rule: dict[str, int] = {}
+
+    def check(self, state: Any, action: int, q_values: Callable[[Any], Any]) -> Verdict:
+        """The verdict on ``action``; the policy's Q-values (``q_values(state)``) rank the replacements, so only
+        enforce needs them."""
+        verdict = self.rules.check(state, q_values(state) if self.mode == "enforce" else None, action)
+        self.checked += 1
+        if verdict.vetoed:
+            self.vetoes += 1
+            self.by_rule[verdict.rule] = self.by_rule.get(verdict.rule, 0) + 1
+            self.replaced += int(verdict.action != verdict.proposed)
+        return verdict
+
+    def status(self) -> dict[str, Any]:
+        return {
+            "mode": self.mode,
+            "checked": self.checked,
+            "vetoes": self.vetoes,
+            "replaced": self.replaced,
+            "by_rule": dict(self.by_rule),
+            "failures": self.failures,
+        }
 
 
 class DecisionNode(Node):
@@ -89,6 +134,15 @@ class DecisionNode(Node):
             choices=RULES,
         )
         self.seed = declare(self, "seed", 0, "seed of exploration and of the perturbation s~", minimum=0)
+        self.supervisor_mode = declare(
+            self,
+            "supervisor",
+            "monitor",
+            "safety rules checked on every decision before its maneuver is published: off; monitor (publish "
+            "each veto on decision/supervisor, send the policy's maneuver anyway); enforce (send the best-ranked "
+            "maneuver that passes instead)",
+            choices=MODES,
+        )
         self.publish_attribution = declare(
             self, "publish_attribution", True, "publish relevance, sensitivity and Q-values after each maneuver"
         )
@@ -138,7 +192,12 @@ class DecisionNode(Node):
                     f"decision_node: {checkpoint.path} does not fit scenario {scenario} (policy vs scenario: {problem})"
                 )
         self._install(checkpoint)
+        try:  # the rules follow the policy's scenario; a reload must fit it, so they never change
+            self.supervisor = SupervisedDecisions(self.supervisor_mode, self.checkpoint.scenario)
+        except ValueError as err:
+            raise StartupError(f"decision_node: cannot start the supervisor: {err}") from None
         self.pub_maneuver = publisher(self, "maneuver")
+        self.pub_supervisor = publisher(self, "supervisor")
         self.pub_relevance = publisher(self, "relevance")
         self.pub_sensitivity = publisher(self, "sensitivity")
         self.pub_residual = publisher(self, "residual")
@@ -152,7 +211,8 @@ class DecisionNode(Node):
         subscription(self, "spec", self.on_spec)
         self.get_logger().info(
             f"ready: {self.checkpoint.path} ({self.checkpoint.method}, {self.checkpoint.scenario}), exploration "
-            f"{'on, metric ' + self.metric if self.exploration else 'off (greedy)'}, namespace {self.get_namespace()}"
+            f"{'on, metric ' + self.metric if self.exploration else 'off (greedy)'}, supervisor "
+            f"{self.supervisor_mode}, namespace {self.get_namespace()}"
         )
 
     # ------------------------------------------------------------------------------------------------
@@ -194,6 +254,7 @@ class DecisionNode(Node):
                     "attribution": self.attribution,
                     "reference": None if reference is None else reference.tolist(),
                     "reference_q": None if reference is None else self.policy.q_values(reference).tolist(),
+                    "supervisor": self.supervisor_mode,
                 }
             )
         )
@@ -216,6 +277,7 @@ class DecisionNode(Node):
             "last_fallback": self.last_fallback,
             "refused_checkpoints": self.refused_checkpoints,
             "last_refusal": self.last_refusal,
+            "supervisor": self.supervisor.status(),
         }
 
     def _answer_safe(self, key: Any, kind: str, reason: str) -> None:
@@ -252,10 +314,13 @@ class DecisionNode(Node):
             self._answer_safe(key, "spec mismatch", self.spec_mismatch)
             return
         answered = False
+        verdict: Any = None
 
         def publish_maneuver(action: int, explored: bool) -> None:
-            nonlocal answered
-            self.pub_maneuver.publish(self.maneuver_codec.encode_action(key, action, explored))
+            nonlocal answered, verdict
+            verdict = self._supervise(state, action)  # the same observation, greedy and exploratory steps alike
+            sent = action if verdict is None else verdict.action
+            self.pub_maneuver.publish(self.maneuver_codec.encode_action(key, sent, explored))
             answered = True
 
         try:
@@ -266,11 +331,28 @@ class DecisionNode(Node):
         except Exception as err:  # noqa: BLE001 - a policy failure must not take the vehicle's decider down
             if answered:
                 self.get_logger().error(f"attribution failed after the maneuver: {type(err).__name__}: {err}")
+            elif isinstance(err, SupervisorFailure):
+                self._answer_safe(key, "supervisor failure", str(err))
             else:
                 self._answer_safe(key, "policy failure", f"{type(err).__name__}: {err}")
             return
         self.decisions += 1
         self.status_out.changed()
+        if verdict is not None and verdict.vetoed:  # after the maneuver, before the arrays that describe the policy
+            self.pub_supervisor.publish(
+                encode_json(
+                    supervisor_payload(
+                        key,
+                        self.supervisor_mode,
+                        verdict.proposed,
+                        verdict.action,
+                        decision.explored,
+                        verdict.rule,
+                        verdict.margins,
+                        self.checkpoint.action_names,
+                    )
+                )
+            )
         if self.publish_attribution:
             self.pub_relevance.publish(self.relevance_codec.encode(key, decision.relevance))
             self.pub_sensitivity.publish(self.sensitivity_codec.encode(key, decision.attribution_change))
@@ -278,6 +360,24 @@ class DecisionNode(Node):
             self.pub_q.publish(self.q_codec.encode(key, decision.q))
         if self.viewers is not None:  # last: what a person watches must not delay what the loop needs
             self.viewers.publish(key, state, decision, self.checkpoint.action_names)
+
+    def _supervise(self, state: Any, action: int) -> Any:
+        """The supervisor's verdict on the policy's ``action`` (None when off). A rule that raises must not
+        change what monitor sends (logged, counted as a failure); under enforce it raises SupervisorFailure,
+        and the step is answered with lane keep like any policy failure (a fallback of its own kind)."""
+        if self.supervisor.rules is None:
+            return None
+        try:
+            return self.supervisor.check(state, action, self.policy.q_values)
+        except Exception as err:  # noqa: BLE001 - see the docstring
+            self.supervisor.failures += 1
+            if self.supervisor_mode == "enforce":
+                raise SupervisorFailure(f"{type(err).__name__}: {err}") from err
+            self.get_logger().error(
+                f"supervisor failure: {type(err).__name__}: {err}; sending the policy's maneuver",
+                throttle_duration_sec=1.0,
+            )
+            return None
 
     def _count_gap(self, key: Any) -> None:
         if key == NO_KEY:
@@ -352,8 +452,9 @@ class DecisionNode(Node):
         self.status_out.close()
         self.get_logger().info(
             f"{self.decisions} decisions, {self.fallbacks} lane-keep fallbacks {self.reasons}, "
-            f"{self.gaps.lost} observations lost to a full queue, {self.reloads} "
-            "reloads"
+            f"{self.gaps.lost} observations lost to a full queue, {self.reloads} reloads, supervisor "
+            f"{self.supervisor.mode}: {self.supervisor.vetoes} vetoes, {self.supervisor.replaced} replaced "
+            f"{self.supervisor.by_rule}"
         )
 
 

@@ -1,0 +1,229 @@
+"""The safety supervisor in a real decision node (issue 24), across real processes: under enforce a maneuver
+that fails a rule is vetoed on decision/supervisor and another, passing one is sent; under monitor the
+policy's maneuver is sent and the veto still published; under off nothing is published there. The attribution
+arrays describe the policy's own choice in every mode, and decision/status counts the vetoes."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+import numpy as np
+import pytest
+from rclpy.parameter import Parameter
+from rclpy.parameter_client import AsyncParameterClient
+
+from agrl_ros.checkpoint import load_checkpoint, shipped_policy_path
+from agrl_ros.exploration import AttributionGuidedPolicy, EpsilonSchedule
+from agrl_ros.nodes.client import AgrlClient
+from agrl_ros.nodes.common import publisher, subscription
+from agrl_ros.nodes.processes import NodeProcesses
+from agrl_ros.supervisor import Supervisor
+from msg_spec import (
+    TOPICS,
+    ManeuverCodec,
+    ObservationCodec,
+    StepKey,
+    decode_json,
+    decode_supervisor,
+    feature_names,
+    per_action_codec,
+)
+from msg_spec.observation import OBSERVATION
+
+SCENARIO = "lane-change"
+NAMESPACES = {"off": "/t_sup_off", "monitor": "/t_sup_monitor", "enforce": "/t_sup_enforce"}
+UNSAFE, SAFE = StepKey(0, 0, 0, 0), StepKey(0, 1, 1, 0)
+EXPLORED = (StepKey(1, 0, 2, 0), StepKey(1, 1, 3, 0), StepKey(1, 2, 4, 0))  # enforce only, exploration on
+KEYS = ("maneuver", "supervisor", "q_values", "status", "policy")
+
+
+def observation(**values: float) -> np.ndarray:
+    """A lane-change observation in msg_spec's layout from physical values by feature name (metres, m/s),
+    scaled by the default ranges; slots not named are empty (all zeros)."""
+    ego = {"presence": None, "x": "boundary_range", "y": "boundary_range", "vx": "ego_speed_range"}
+    other = {"presence": None, "x": "x_range", "y": "y_range", "vx": "speed_range"}
+    obs = dict.fromkeys(feature_names(SCENARIO), 0.0)
+    for name, value in values.items():
+        slot, feature = name.split("__")
+        scale = {"vy": "vy_range", "ax": "acc_range", **(ego if slot == "ego" else other)}[feature]
+        obs[f"{slot}.{feature}"] = value if scale is None else value / OBSERVATION[scale]
+    return np.clip(np.array(list(obs.values()), dtype=np.float32), -1.0, 1.0)
+
+
+# The ego in the rightmost of four lanes (14 m from the left boundary, 2 m from the right) at 25 m/s; in the
+# lane to its left a car 18 m ahead drives 7 m/s slower: changing left puts the ego right behind it (the demo's
+# seed-2 episode, 6 decisions before its crash, rounded; the shipped policy changes left here).
+UNSAFE_STATE = observation(
+    ego__presence=1,
+    ego__x=14.0,
+    ego__y=2.0,
+    ego__vx=25.0,
+    ego__ax=-0.65,
+    leader__presence=1,
+    leader__x=93.0,
+    leader__vx=-10.0,
+    leader__ax=-1.0,
+    left_leader__presence=1,
+    left_leader__x=18.0,
+    left_leader__y=-4.0,
+    left_leader__vx=-7.0,
+)
+# The same ego on an empty road: nothing to hit.
+SAFE_STATE = observation(ego__presence=1, ego__x=14.0, ego__y=2.0, ego__vx=25.0)
+
+
+@pytest.fixture(scope="module")
+def offline():
+    """What the shipped policy and the supervisor decide here without ROS, in the nodes' order: the greedy
+    UNSAFE and SAFE, then (enforce only) exploration on and UNSAFE twice, with the node's seed and schedule."""
+    checkpoint = load_checkpoint(shipped_policy_path(SCENARIO))
+    policy = AttributionGuidedPolicy(checkpoint.model, checkpoint.feature_names, "euclidean", seed=0)
+    schedule = EpsilonSchedule(1.0, 0.05, 5e-4)  # the node's defaults; t = decisions made
+    supervisor = Supervisor(SCENARIO, "enforce")
+    steps = [(UNSAFE, UNSAFE_STATE, 0.0), (SAFE, SAFE_STATE, 0.0)]
+    steps += [(key, UNSAFE_STATE, schedule(2 + i)) for i, key in enumerate(EXPLORED)]
+    decisions, verdicts = {}, {}
+    for key, state, epsilon in steps:
+        decisions[key] = policy.decide(state, epsilon)
+        verdicts[key] = supervisor.check(state, decisions[key].q, decisions[key].action)
+    assert verdicts[UNSAFE].vetoed and verdicts[UNSAFE].action != verdicts[UNSAFE].proposed, verdicts[UNSAFE]
+    assert not verdicts[SAFE].vetoed, verdicts[SAFE]
+    # the check is on the explored action, not argmax Q: one vetoed exploratory maneuver is not the greedy one
+    greedy = int(np.argmax(decisions[UNSAFE].q))
+    assert any(decisions[k].explored and verdicts[k].vetoed and verdicts[k].proposed != greedy for k in EXPLORED)
+    return {"decisions": decisions, "verdicts": verdicts, "names": checkpoint.action_names}
+
+
+@pytest.fixture(scope="module")
+def nodes():
+    with AgrlClient("/", name="t_sup_client") as client, NodeProcesses() as procs:
+        got = {mode: {k: [] for k in KEYS} for mode in NAMESPACES}
+        for mode, ns in NAMESPACES.items():
+            procs.start("decision_node", {"supervisor": mode}, namespace=ns, label=mode)
+            for key in KEYS:
+                subscription(client.node, key, got[mode][key].append, under=ns)
+        pubs = {mode: publisher(client.node, "observation", under=ns) for mode, ns in NAMESPACES.items()}
+
+        def matched() -> bool:  # the latched policy proves the node's writers know of this client's readers
+            return all(got[m]["policy"] and pubs[m].get_subscription_count() for m in NAMESPACES) and all(
+                client.node.count_publishers(TOPICS["supervisor"].name(ns)) == 1 for ns in NAMESPACES.values()
+            )
+
+        def answered(mode: str, n: int) -> bool:
+            status = got[mode]["status"]
+            return len(got[mode]["q_values"]) == n and bool(status) and decode_json(status[-1])["decisions"] == n
+
+        logs = lambda: {m: procs.log(m)[-2000:] for m in NAMESPACES}  # noqa: E731
+        assert client.spin_until(matched, 60.0), logs()
+        codec = ObservationCodec(len(UNSAFE_STATE))
+        for mode in NAMESPACES:
+            pubs[mode].publish(codec.encode(UNSAFE, UNSAFE_STATE, fresh=True))
+            pubs[mode].publish(codec.encode(SAFE, SAFE_STATE, fresh=True))
+        assert client.spin_until(lambda: all(answered(m, 2) for m in NAMESPACES), 20.0), logs()
+        # exploration on (the node's one writable parameter): the exploratory maneuvers are checked too
+        params = AsyncParameterClient(client.node, f"{NAMESPACES['enforce']}/decision_node")
+        assert params.wait_for_services(10.0)
+        future = params.set_parameters([Parameter("exploration", Parameter.Type.BOOL, True)])
+        client.executor.spin_until_future_complete(future, 10.0)
+        assert future.done() and future.result().results[0].successful
+        for key in EXPLORED:
+            pubs["enforce"].publish(codec.encode(key, UNSAFE_STATE, fresh=True))
+        assert client.spin_until(lambda: answered("enforce", 2 + len(EXPLORED)), 20.0), logs()
+        client.spin_until(lambda: False, 0.3)  # a veto of off would have arrived by now, with the arrays
+        yield got
+
+
+def _maneuvers(got):
+    return {key: (action, explored) for key, action, explored in (ManeuverCodec(3).decode(m) for m in got["maneuver"])}
+
+
+def _vetoes(got):
+    return dict(decode_supervisor(m, 3) for m in got["supervisor"])
+
+
+def test_enforce_vetoes_the_unsafe_maneuver_and_sends_one_that_passes(nodes, offline):
+    got, verdict = nodes["enforce"], offline["verdicts"][UNSAFE]
+    veto = _vetoes(got)[UNSAFE]
+    assert SAFE not in _vetoes(got)  # a decision that passed publishes nothing
+    assert veto["mode"] == "enforce" and veto["rule"] == verdict.rule and veto["explored"] is False
+    assert veto["proposed"] == verdict.proposed != veto["sent"] == verdict.action
+    assert (veto["proposed_name"], veto["sent_name"]) == (
+        offline["names"][verdict.proposed],
+        offline["names"][verdict.action],
+    )
+    assert veto["margins"] == pytest.approx(verdict.margins) and veto["margins"][verdict.rule] <= 0
+    maneuvers = _maneuvers(got)
+    assert (maneuvers[UNSAFE], maneuvers[SAFE]) == ((verdict.action, False), (offline["verdicts"][SAFE].action, False))
+    # the replacement passes every rule on the same observation
+    assert not Supervisor(SCENARIO, "enforce").check(UNSAFE_STATE, proposed=veto["sent"]).vetoed
+
+
+def test_enforce_checks_exploratory_maneuvers_too(nodes, offline):
+    maneuvers, vetoes = _maneuvers(nodes["enforce"]), _vetoes(nodes["enforce"])
+    for key in EXPLORED:
+        decision, verdict = offline["decisions"][key], offline["verdicts"][key]
+        assert maneuvers[key] == (verdict.action, decision.explored)
+        assert (key in vetoes) == verdict.vetoed
+        if verdict.vetoed:
+            assert (vetoes[key]["proposed"], vetoes[key]["sent"]) == (decision.action, verdict.action)
+            assert vetoes[key]["explored"] is decision.explored is True and vetoes[key]["rule"] == verdict.rule
+
+
+def test_monitor_sends_the_policys_maneuver_and_still_publishes_the_veto(nodes, offline):
+    got, verdict = nodes["monitor"], offline["verdicts"][UNSAFE]
+    vetoes = _vetoes(got)
+    assert list(vetoes) == [UNSAFE]
+    assert vetoes[UNSAFE]["mode"] == "monitor" and vetoes[UNSAFE]["rule"] == verdict.rule
+    assert vetoes[UNSAFE]["proposed"] == vetoes[UNSAFE]["sent"] == verdict.proposed
+    assert vetoes[UNSAFE]["margins"] == pytest.approx(verdict.margins)
+    assert _maneuvers(got) == {UNSAFE: (verdict.proposed, False), SAFE: (offline["verdicts"][SAFE].proposed, False)}
+
+
+def test_off_publishes_no_veto(nodes, offline):
+    got = nodes["off"]
+    assert got["supervisor"] == []
+    assert _maneuvers(got)[UNSAFE] == (offline["verdicts"][UNSAFE].proposed, False)
+
+
+@pytest.mark.parametrize("mode", list(NAMESPACES))
+def test_the_arrays_describe_the_policys_choice_and_status_counts_vetoes(nodes, offline, mode):
+    got, verdicts = nodes[mode], offline["verdicts"]
+    q = dict(per_action_codec(3).decode(m) for m in got["q_values"])
+    assert int(np.argmax(q[UNSAFE])) == verdicts[UNSAFE].proposed  # the policy's, not the one sent
+    checked = {"off": [], "monitor": [UNSAFE, SAFE], "enforce": [UNSAFE, SAFE, *EXPLORED]}[mode]
+    vetoed = [verdicts[k] for k in checked if verdicts[k].vetoed]
+    by_rule: dict[str, int] = {}
+    for v in vetoed:
+        by_rule[v.rule] = by_rule.get(v.rule, 0) + 1
+    assert decode_json(got["status"][-1])["supervisor"] == {
+        "mode": mode,
+        "checked": len(checked),
+        "vetoes": len(vetoed),
+        "replaced": len(vetoed) if mode == "enforce" else 0,
+        "by_rule": by_rule,
+        "failures": 0,
+    }
+    assert json.loads(got["policy"][-1].data)["supervisor"] == mode
+
+
+def test_the_demo_enforces_by_default_and_its_summary_shows_the_counts():
+    """Seed 2 is the demo's episode that crashes 9 decisions in without the supervisor (docs/ros.md)."""
+    proc = subprocess.run(
+        [sys.executable, "-m", "agrl_ros.cli", "demo", "--episodes", "1", "--seed", "2", "--env", "duration=12"]
+        + ["--json"],
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    summary = json.loads(proc.stdout.splitlines()[-1])
+    counts = summary["supervisor"]
+    assert counts["mode"] == "enforce" and counts["checked"] == summary["steps"] == 12
+    assert summary["collision_rate"] == 0.0 and counts["replaced"] >= 1 and counts["failures"] == 0
+    rules = ", ".join(f"{rule} {n}" for rule, n in sorted(counts["by_rule"].items()))
+    line = (
+        f"collision rate 0.00, supervisor enforce: {counts['vetoes']} vetoes, {counts['replaced']} replaced ({rules})"
+    )
+    assert line in proc.stdout, proc.stdout
