@@ -11,7 +11,9 @@ checkpoints written and how many do not load, bag messages vs published, every p
 - ``signal_exits``: processes that ended by a signal they were not sent (target: none);
 - ``persisted_lost``: transitions the trainer had saved (checkpoint + state + replay) before a kill that are not
   in its replay after the restart, same contents, with the same step count (target: 0);
-- ``checkpoints_unloadable`` (target: 0) and ``stalled``: the loop stopped longer than the bridge's timeout.
+- ``checkpoints_unloadable`` (target: 0) and ``stalled``: the loop stopped longer than the bridge's timeout, by
+  the bridge's own clock (``step_period_max_s`` of its episodes: the longest time between two observations).
+  ``max_step_gap_s`` is the same seen from this process, which also waits for the processes it kills.
 """
 
 from __future__ import annotations
@@ -68,6 +70,7 @@ class Soak:
         self.exits: dict[str, int | None] = {}
         self.incarnation = {name: 0 for name in VICTIMS}
         self.persisted_lost = 0
+        self.resumes_unverified = 0  # restarts whose every incarnation was stopped while still starting
         self.resume_checks: list[dict[str, Any]] = []
         self.ends: list[dict[str, Any]] = []
         self.faults: list[tuple[float, str]] = []  # (when, which node was killed)
@@ -245,6 +248,10 @@ class Soak:
             resumed = [line for log in logs for line in log.splitlines() if "resumed from" in line][:1]
             after = self.newest_complete()
             check["resumed"] = resumed[0].split("resumed from ", 1)[1] if resumed else None
+            failed = ("resume: no complete checkpoint", "Traceback", "[ERROR]")
+            if not resumed and not any(mark in log for log in logs for mark in failed):
+                self.resumes_unverified += 1  # every incarnation since was stopped before it had loaded anything
+                continue
             if not resumed or after is None:
                 self.persisted_lost += len(old)
                 continue
@@ -296,6 +303,7 @@ class Soak:
         rejected = sum(s["rejected"] for s in per_trainer.values())
         lost = sum(s["lost"] for s in per_trainer.values())
         last_decision = decision[-1] if decision else {}
+        period = max((e["step_period_max_s"] for e in self.ends), default=0.0)
         return {
             "root": str(self.root),
             "steps_published": published,
@@ -310,18 +318,21 @@ class Soak:
             "timeouts_answered_with_lane_keep": sum(e["decision_timeouts"] for e in self.ends),
             "rejected_maneuvers": sum(e["rejected_maneuvers"] for e in self.ends),
             "replay_backpressure_s_max": max((e["replay_backpressure_s"] for e in self.ends), default=0.0),
+            "replay_queued_max": max((e["replay_queued_max"] for e in self.ends), default=0),
+            "bridge_step_period_max_s": period,
             "episode_wall_s_max": max((e["wall_s"] for e in self.ends), default=0.0),
             "decision_status_last_incarnation": last_decision,
             "checkpoints_written": len(files),
             "checkpoints_unloadable": unloadable,
             "bag_replay_messages": bags,
             "bag_replay_total": sum(bags.values()),
-            "trainer_restarts_checked": len(self.resume_checks),
+            "trainer_restarts_checked": len(self.resume_checks) - self.resumes_unverified,
+            "trainer_restarts_unverified": self.resumes_unverified,
             "persisted_lost": self.persisted_lost,
             "exit_codes": self.exits,
             "signal_exits": signal_exits,
             "max_step_gap_s": max(gaps) if gaps else None,
             "max_step_gap_after": worst_after,
             "faults": len(self.faults),
-            "stalled": bool(gaps) and max(gaps) > TIMEOUT_S + STALL_SLACK_S,
+            "stalled": period > TIMEOUT_S + STALL_SLACK_S,
         }

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import ctypes
 import difflib
 import json
 import signal
@@ -240,6 +242,129 @@ def publish_waiting(node: Node, pub: Any, msg: Any, why: str) -> float:
             node.get_logger().warning(
                 f"backpressure on {pub.topic_name}: {why} ({err}); waiting", throttle_duration_sec=5.0
             )
+
+
+class _SerializedMessage(ctypes.Structure):
+    """rcl's ``rcl_serialized_message_t`` (``rcutils_uint8_array_t``): the bytes, their length and capacity, and
+    an allocator (five pointers) that publishing never uses."""
+
+    _fields_ = [
+        ("buffer", ctypes.c_char_p),
+        ("buffer_length", ctypes.c_size_t),
+        ("buffer_capacity", ctypes.c_size_t),
+        ("allocator", ctypes.c_void_p * 5),
+    ]
+
+
+class Outbox:
+    """The messages of one reliable keep-all publisher, published in order from a thread of its own, so that the
+    caller never waits for a reader that holds the writer up.
+
+    A keep-all writer keeps each sample until every matched reader has acknowledged it, 5,000 at most (Fast DDS's
+    resource limit); then ``publish`` blocks ~0.1 s and fails until one does (``publish_waiting`` retries). A
+    reader that was SIGKILLed acknowledges nothing, and it stays matched until its participant's lease runs out
+    (20 s by default), so while it pins the history every publish blocks: the lock-step loop stalled.
+    rclpy's ``publish`` holds the GIL while it blocks, so a Python thread of its own would still stop every
+    other thread: this one publishes through rcl's C API (``rcl_publish_serialized_message``) by ctypes, which
+    releases the GIL during the call.
+
+    ``put`` waits only while ``capacity`` messages are queued (backpressure from a learner that stays behind,
+    as before, at a larger margin). Nothing is dropped: what ``close`` finds unpublished is returned.
+    """
+
+    def __init__(self, node: Node, pub: Any, capacity: int, why: str) -> None:
+        self.node, self.pub, self.capacity, self.why = node, pub, capacity, why
+        self.queue: collections.deque[bytes] = collections.deque()
+        self.busy = False  # the thread holds a message it has not yet published
+        self.stopping = False
+        self.most_queued = 0  # since the last ``take_most_queued``
+        self.cond = threading.Condition()
+        rcl = ctypes.CDLL("librcl.so")  # already loaded by rclpy: the same library
+        self._publish = rcl.rcl_publish_serialized_message
+        self._publish.argtypes = [ctypes.c_void_p, ctypes.POINTER(_SerializedMessage), ctypes.c_void_p]
+        self._publish.restype = ctypes.c_int
+        rcutils = ctypes.CDLL("librcutils.so")
+        self._reset_error = rcutils.rcutils_reset_error
+        self.thread = threading.Thread(target=self._run, name=f"outbox {pub.topic_name}", daemon=True)
+        self.thread.start()
+
+    def put(self, msg: Any) -> float:
+        """Queue ``msg``; the seconds it waited for room (0 unless ``capacity`` messages were queued)."""
+        from rclpy.serialization import serialize_message
+
+        data = serialize_message(msg)
+        waited = 0.0
+        with self.cond:
+            while len(self.queue) >= self.capacity and not self.stopping:
+                started = time.perf_counter()
+                if not self.cond.wait(timeout=5.0):
+                    self.node.get_logger().warning(
+                        f"backpressure on {self.pub.topic_name}: {self.why} ({len(self.queue)} queued); waiting",
+                        throttle_duration_sec=5.0,
+                    )
+                waited += time.perf_counter() - started
+            self.queue.append(data)
+            self.most_queued = max(self.most_queued, len(self.queue))
+            self.cond.notify_all()
+        return waited
+
+    def pending(self) -> int:
+        """Messages not yet published."""
+        with self.cond:
+            return len(self.queue) + self.busy
+
+    def take_most_queued(self) -> int:
+        """The most messages queued at once since the last call."""
+        with self.cond:
+            most, self.most_queued = self.most_queued, len(self.queue)
+            return most
+
+    def flush(self, timeout: float) -> bool:
+        """Wait up to ``timeout`` s until every queued message is published; True if it was."""
+        with self.cond:
+            return self.cond.wait_for(lambda: not self.queue and not self.busy, timeout)
+
+    def close(self) -> int:
+        """Stop the thread (after the message it is publishing); the messages left unpublished."""
+        with self.cond:
+            self.stopping = True
+            self.cond.notify_all()
+        self.thread.join(timeout=5.0)
+        return self.pending()
+
+    def _run(self) -> None:
+        while True:
+            with self.cond:
+                self.cond.wait_for(lambda: self.queue or self.stopping)
+                if self.stopping:
+                    return
+                data, self.busy = self.queue[0], True
+            while not self._publish_once(data):
+                if self.stopping or not self.node.context.ok():
+                    with self.cond:
+                        self.busy = False
+                    return
+            with self.cond:
+                self.queue.popleft()
+                self.busy = False
+                self.cond.notify_all()
+
+    def _publish_once(self, data: bytes) -> bool:
+        message = _SerializedMessage(data, len(data), len(data))
+        try:
+            with self.pub.handle:  # the publisher cannot be destroyed during the call
+                code = self._publish(self.pub.handle.pointer, ctypes.byref(message), None)
+        except Exception:  # noqa: BLE001 - InvalidHandle: the node is being destroyed
+            return False
+        if code == 0:
+            return True
+        self._reset_error()  # rcl's error state is per thread: this one's is ours to clear
+        if self.node.context.ok():
+            self.node.get_logger().warning(
+                f"backpressure on {self.pub.topic_name}: {self.why} (rcl returned {code}); waiting",
+                throttle_duration_sec=5.0,
+            )
+        return False
 
 
 def topic_name(key: str, under: str = "") -> str:

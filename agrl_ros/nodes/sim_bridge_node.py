@@ -26,12 +26,12 @@ from rosgraph_msgs.msg import Clock
 
 from agrl_ros.nodes.common import (
     LockstepWait,
+    Outbox,
     ParameterError,
     StartupError,
     declare,
     declare_json_object,
     drain,
-    publish_waiting,
     publisher,
     run_node,
     subscription,
@@ -54,6 +54,12 @@ from msg_spec import (
     spec_mismatch,
     spec_payload,
 )
+
+# Transitions the replay Outbox may hold before the loop waits for room: a reader that was killed pins the
+# writer's history (5,000) until its lease ends (20 s by default), and the Outbox holds what the loop makes
+# meanwhile; only a learner that stays behind for longer slows the loop (backpressure).
+REPLAY_OUTBOX = 20_000
+FLUSH_S = 60.0  # before "done": how long the rest of the replay may take to go out
 
 
 class SimBridgeNode(Node):
@@ -156,6 +162,7 @@ class SimBridgeNode(Node):
         self.pub_obs = publisher(self, "observation")
         self.pub_step = publisher(self, "step")
         self.pub_replay = publisher(self, "replay")
+        self.replay_out = Outbox(self, self.pub_replay, REPLAY_OUTBOX, "the learner is behind")
         self.pub_episode = publisher(self, "episode")
         self.pub_spec = publisher(self, "spec")
         self.pub_clock = publisher(self, "clock")
@@ -169,6 +176,8 @@ class SimBridgeNode(Node):
         self.pending: StepKey | None = None
         self.answer: tuple[int, bool] | None = None
         self.rejected = 0
+        self.last_sent: float | None = None  # when the last observation went out, over episodes
+        self.longest_period = 0.0  # the longest time between two observations since the last "end"
 
     # ------------------------------------------------------------------------------------------------
     def on_maneuver(self, msg: Any) -> None:
@@ -252,6 +261,9 @@ class SimBridgeNode(Node):
         key = StepKey.at(episode, step, self.sim_time())
         self.pending, self.answer = key, None
         sent = time.perf_counter()
+        if self.last_sent is not None:
+            self.longest_period = max(self.longest_period, sent - self.last_sent)
+        self.last_sent = sent
         self.pub_obs.publish(self.obs_codec.encode(key, obs))
         return key, sent
 
@@ -265,6 +277,15 @@ class SimBridgeNode(Node):
         while (self.episodes == 0 or episode < self.episodes) and (self.max_steps == 0 or total < self.max_steps):
             total += self.run_episode(executor, episode, period)["steps"]
             episode += 1
+        # "done" says every transition is out: a trainer counts the run complete on it
+        deadline = time.monotonic() + FLUSH_S
+        while not self.replay_out.flush(0.05) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0)
+        if self.replay_out.pending():
+            self.get_logger().error(
+                f"{self.replay_out.pending()} transitions still unpublished after {FLUSH_S:.0f} s: a replay reader "
+                "holds the writer up"
+            )
         self.pub_episode.publish(encode_json({"event": "done", "episodes": episode, "scenario": self.scenario}))
         drain(executor)
         return 0
@@ -279,7 +300,7 @@ class SimBridgeNode(Node):
         latencies: list[float] = []
         timeouts, rejected_before = 0, self.rejected
         env_time = 0.0  # wall time inside env.step: the rest of wall_s is ROS and waiting
-        backpressure_s = 0.0  # wall time publishing replay: ~0 unless a learner fell behind (publish_waiting)
+        backpressure_s = 0.0  # wall time waiting for room in the replay Outbox: 0 unless a learner stayed behind
         started = time.perf_counter()
         self.pub_episode.publish(
             encode_json({"event": "start", "episode": episode, "scenario": self.scenario, "seed": self.seed + episode})
@@ -319,17 +340,13 @@ class SimBridgeNode(Node):
             metrics.add(reward, info)
             self.pub_step.publish(self.step_codec.encode_step(acted, reward, info, terminated, truncated, action))
             if self.publish_replay:
-                backpressure_s += publish_waiting(
-                    self,
-                    self.pub_replay,
-                    self.transition_codec.encode_transition(
-                        acted, obs, action, reward, next_obs, terminated, truncated
-                    ),
-                    "the learner is behind",
+                backpressure_s += self.replay_out.put(
+                    self.transition_codec.encode_transition(acted, obs, action, reward, next_obs, terminated, truncated)
                 )
             self.publish_clock()
             obs, step = next_obs, step + 1
         wall = time.perf_counter() - started
+        self.longest_period, period_max = 0.0, self.longest_period
         lat = np.asarray(latencies) * 1e3
         summary = {
             "event": "end",
@@ -342,6 +359,8 @@ class SimBridgeNode(Node):
             "steps_per_s": step / wall if wall > 0 else 0.0,
             "env_step_s": env_time,
             "replay_backpressure_s": backpressure_s,
+            "replay_queued_max": self.replay_out.take_most_queued(),
+            "step_period_max_s": period_max,
             "decision_timeouts": timeouts,
             "rejected_maneuvers": self.rejected - rejected_before,
             "decision_latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
@@ -357,6 +376,9 @@ class SimBridgeNode(Node):
         return summary
 
     def close(self) -> None:
+        unpublished = self.replay_out.close()
+        if unpublished:  # stopped while a replay reader held the writer up: never sent, so never received
+            self.get_logger().warning(f"{unpublished} transitions were not published: the node stopped first")
         self.maneuver_wait.destroy()
         self.env.close()
 

@@ -24,3 +24,5 @@ def test_a_short_soak_meets_its_targets(tmp_path):
     assert report["persisted_lost"] == 0 and report["transitions_lost"] == 0, report
     assert all(code in (0, -9) for code in report["exit_codes"].values()), report
     assert report["decisions_answered"] > 0 and report["checkpoints_written"] > 0, report
+    # the loop hands transitions to the replay Outbox and never waits for a replay reader
+    assert report["replay_backpressure_s_max"] == 0.0 and report["replay_queued_max"] >= 1, report
