@@ -40,6 +40,9 @@ RULES: tuple[str, ...] = (
 LANE_LEFT, LANE_KEEP, LANE_RIGHT, ACCELERATE, DECELERATE = range(len(ACTION_NAMES))
 # The fixed ranking when no Q-values are given: keep, slow down, speed up, then lane changes.
 SAFE_ORDER = (SAFE_ACTION, DECELERATE, ACCELERATE, LANE_LEFT, LANE_RIGHT)
+# A maneuver the vehicle cannot make is replaced by what the vehicle makes of it (the ego ignores a lane change
+# into no lane: sim_bridge.vehicles.EgoVehicle.command), when that passes; other failures by the policy's next-best maneuver.
+EQUIVALENT = {"road_edge": SAFE_ACTION}
 TTC_CAP = 100.0  # [s] the time-to-collision of a gap that is not closing, or of an empty slot
 GAP_CAP = 100.0  # [m] the gap margin of an empty slot (the sensors' reach)
 # Rules whose failure ends the task rather than risks a collision: a safest maneuver is chosen by the other
@@ -194,6 +197,9 @@ class Supervisor:
         rule = _first_failed(margins)
         if not rule or self.mode == "monitor":
             return Verdict(proposed, proposed, rule, margins)
+        same = EQUIVALENT.get(rule)
+        if same is not None and not _first_failed(self.margins(s, same)):
+            return Verdict(proposed, same, rule, margins)
         return Verdict(proposed, self._replacement(s, q), rule, margins)
 
     def allowed(self, obs: np.ndarray) -> np.ndarray:
