@@ -244,8 +244,9 @@ SUPERVISOR = Topic(
     "JSON, one per vetoed decision: {"
     + ", ".join(f'"{f}"' for f in SUPERVISOR_FIELDS)
     + "}: the step's header (as the maneuver's), the supervisor's mode, the policy's action, the one sent "
-    "(equal under monitor), the rule that fired and every rule's margin (negative = failed; null = nothing to "
-    "measure); nothing is published for a decision that passed, or under supervisor:=off",
+    "(equal under monitor), the rule that fired and the margin of every rule that applies to the proposed maneuver "
+    "(> 0 satisfied, <= 0 failed; a non-finite one as null); nothing for a decision that passed, or under "
+    "supervisor:=off",
 )
 TRAINER_STATUS = Topic(
     "trainer_status",

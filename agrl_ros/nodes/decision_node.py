@@ -134,7 +134,7 @@ class DecisionNode(Node):
             choices=RULES,
         )
         self.seed = declare(self, "seed", 0, "seed of exploration and of the perturbation s~", minimum=0)
-        self.supervisor_mode = declare(
+        supervisor_mode = declare(
             self,
             "supervisor",
             "monitor",
@@ -193,7 +193,7 @@ class DecisionNode(Node):
                 )
         self._install(checkpoint)
         try:  # the rules follow the policy's scenario; a reload must fit it, so they never change
-            self.supervisor = SupervisedDecisions(self.supervisor_mode, self.checkpoint.scenario)
+            self.supervisor = SupervisedDecisions(supervisor_mode, self.checkpoint.scenario)
         except ValueError as err:
             raise StartupError(f"decision_node: cannot start the supervisor: {err}") from None
         self.pub_maneuver = publisher(self, "maneuver")
@@ -212,7 +212,7 @@ class DecisionNode(Node):
         self.get_logger().info(
             f"ready: {self.checkpoint.path} ({self.checkpoint.method}, {self.checkpoint.scenario}), exploration "
             f"{'on, metric ' + self.metric if self.exploration else 'off (greedy)'}, supervisor "
-            f"{self.supervisor_mode}, namespace {self.get_namespace()}"
+            f"{self.supervisor.mode}, namespace {self.get_namespace()}"
         )
 
     # ------------------------------------------------------------------------------------------------
@@ -254,7 +254,7 @@ class DecisionNode(Node):
                     "attribution": self.attribution,
                     "reference": None if reference is None else reference.tolist(),
                     "reference_q": None if reference is None else self.policy.q_values(reference).tolist(),
-                    "supervisor": self.supervisor_mode,
+                    "supervisor": self.supervisor.mode,
                 }
             )
         )
@@ -314,7 +314,7 @@ class DecisionNode(Node):
             self._answer_safe(key, "spec mismatch", self.spec_mismatch)
             return
         answered = False
-        verdict: Any = None
+        verdict: Verdict | None = None
 
         def publish_maneuver(action: int, explored: bool) -> None:
             nonlocal answered, verdict
@@ -343,7 +343,7 @@ class DecisionNode(Node):
                 encode_json(
                     supervisor_payload(
                         key,
-                        self.supervisor_mode,
+                        self.supervisor.mode,
                         verdict.proposed,
                         verdict.action,
                         decision.explored,
@@ -361,7 +361,7 @@ class DecisionNode(Node):
         if self.viewers is not None:  # last: what a person watches must not delay what the loop needs
             self.viewers.publish(key, state, decision, self.checkpoint.action_names)
 
-    def _supervise(self, state: Any, action: int) -> Any:
+    def _supervise(self, state: Any, action: int) -> Verdict | None:
         """The supervisor's verdict on the policy's ``action`` (None when off). A rule that raises must not
         change what monitor sends (logged, counted as a failure); under enforce it raises SupervisorFailure,
         and the step is answered with lane keep like any policy failure (a fallback of its own kind)."""
@@ -371,7 +371,7 @@ class DecisionNode(Node):
             return self.supervisor.check(state, action, self.policy.q_values)
         except Exception as err:  # noqa: BLE001 - see the docstring
             self.supervisor.failures += 1
-            if self.supervisor_mode == "enforce":
+            if self.supervisor.mode == "enforce":
                 raise SupervisorFailure(f"{type(err).__name__}: {err}") from err
             self.get_logger().error(
                 f"supervisor failure: {type(err).__name__}: {err}; sending the policy's maneuver",
