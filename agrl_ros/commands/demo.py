@@ -41,9 +41,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--supervisor",
         default="enforce",
         choices=MODES,
-        help="the decision node's safety supervisor (default enforce here, so that a first run does not crash: a "
-        "maneuver that fails a rule is replaced by the best-ranked one that passes; monitor only reports vetoes, "
-        "off skips the rules; the decision node's own default is monitor)",
+        help="the decision node's safety supervisor: enforce replaces a maneuver that fails a rule by the "
+        "best-ranked one that passes (the demo's default, so that a first run does not crash), monitor only "
+        "reports the vetoes (the decision node's own default), off skips the rules",
     )
     add_env_argument(parser, [f"{k}={v}" for k, v in DEFAULT_ENV.items()])
     parser.add_argument("--decision-timeout", type=float, default=1.0, help="bridge's wait per maneuver [s]")
