@@ -15,13 +15,23 @@ from agrl_ros.report.runs import (
     ReportError,
     Run,
     check_runs,
+    coverage,
     find_runs,
     group,
     label,
     load_references,
     load_run,
+    split_unfinished,
 )
-from agrl_ros.report.stats import bootstrap_ci, convergence_episode, mean_std, moving_average, permutation_p
+from agrl_ros.report.stats import (
+    bootstrap_ci,
+    convergence_episode,
+    mean_std,
+    minimum_detectable_effect,
+    moving_average,
+    permutation_p,
+    stays_above_episode,
+)
 from agrl_ros.report.tables import TEST_COLUMNS, comparison_table, test_table, training_table
 
 __all__ = [
@@ -32,6 +42,7 @@ __all__ = [
     "Run",
     "bootstrap_ci",
     "check_runs",
+    "coverage",
     "comparison_table",
     "convergence_episode",
     "find_runs",
@@ -40,10 +51,13 @@ __all__ = [
     "load_references",
     "load_run",
     "mean_std",
+    "minimum_detectable_effect",
     "moving_average",
     "permutation_p",
     "plot_attribution_heatmap",
     "plot_learning_curves",
+    "split_unfinished",
+    "stays_above_episode",
     "test_table",
     "training_table",
 ]

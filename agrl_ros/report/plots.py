@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 
 from agrl_ros.report.runs import GroupKey, Run, group
-from agrl_ros.report.stats import moving_average
+from agrl_ros.report.stats import mean_ci, moving_average
 
 CURVES = (
     ("return", "cumulative reward"),
@@ -33,10 +33,18 @@ def curves_of(scenario: str) -> tuple[tuple[str, str], ...]:
     return tuple(c for c in CURVES if c[0] != "merge_cost" or scenario in MERGE_SCENARIOS)
 
 
+SPREADS = {"std": "mean ± std over seeds", "ci": "mean over seeds, 95 % bootstrap CI"}
+
+
 def band(mean: np.ndarray, std: np.ndarray, key: str) -> tuple[np.ndarray, np.ndarray]:
     """mean ± std, clipped to what the metric can be (costs at 0 from below)."""
-    low, high = BOUNDS.get(key, (0.0, None))
-    return np.clip(mean - std, low, high), np.clip(mean + std, low, high)
+    return clip_band(mean - std, mean + std, key)
+
+
+def clip_band(low: np.ndarray, high: np.ndarray, key: str) -> tuple[np.ndarray, np.ndarray]:
+    """A band clipped to what the metric ``key`` can be (costs and speeds at 0 from below, rates to [0, 1])."""
+    floor, ceiling = BOUNDS.get(key, (0.0, None))
+    return np.clip(low, floor, ceiling), np.clip(high, floor, ceiling)
 
 
 def _curve(run: Run, key: str, smooth: int, by: str, n: int, grid: np.ndarray | None) -> np.ndarray:
@@ -80,11 +88,16 @@ def learning_curves_figure(
     smooth: int = 10,
     by: str = "episode",
     references: dict[str, dict[str, Any]] | None = None,
+    spread: str = "std",
+    heading: str | None = None,
+    colours: dict[GroupKey, int] | None = None,
 ) -> Any:
-    """The panels of Fig. 4-6 for one scenario in a grid, each method's mean over seeds with a ±std band.
+    """The panels of Fig. 4-6 for one scenario in a grid, each method's mean over seeds with a band.
 
     ``by="episode"`` is the paper's x axis; ``by="decisions"`` puts runs with equal sample budgets but
-    different episode lengths side by side. One legend below the grid serves every panel.
+    different episode lengths side by side. ``spread``: ``std`` (± std over seeds) or ``ci`` (a 95 % bootstrap
+    interval of the mean over seeds); either band is clipped to what the metric can be. One legend below the
+    grid serves every panel; ``colours`` (group → matplotlib colour index) keeps a method's colour across figures.
     """
     import matplotlib
 
@@ -98,7 +111,8 @@ def learning_curves_figure(
         ax.set_visible(False)
     x_label = "episode" if by == "episode" else "decisions"
     for i, (ax, (key, title)) in enumerate(zip(axes.flat, curves, strict=False)):
-        for colour, (group_key, group_runs) in enumerate(methods.items()):
+        for k, (group_key, group_runs) in enumerate(methods.items()):
+            colour = (colours or {}).get(group_key, k)
             n = min(len(r.rows) for r in group_runs)
             if n < smooth:
                 continue
@@ -109,8 +123,9 @@ def learning_curves_figure(
             with warnings.catch_warnings():  # the first smooth-1 episodes have no moving average yet
                 warnings.simplefilter("ignore", RuntimeWarning)
                 m, s = np.nanmean(values, 0), np.nanstd(values, 0)
+            low, high = band(m, s, key) if spread == "std" else clip_band(*mean_ci(values), key)
             ax.plot(x, m, color=f"C{colour}", lw=1.2, label=f"{group_key.title} ({len(group_runs)} seeds)")
-            ax.fill_between(x, *band(m, s, key), color=f"C{colour}", alpha=0.2, lw=0)
+            ax.fill_between(x, low, high, color=f"C{colour}", alpha=0.2, lw=0)
         for k, (policy, ref) in enumerate(sorted((references or {}).items())):
             ax.axhline(ref["metrics"][key]["mean"], color=f"C{7 + k}", ls="--", lw=1, label=f"reference: {policy}")
         ax.set_title(title, fontsize=10)
@@ -121,7 +136,7 @@ def learning_curves_figure(
     handles, labels = axes.flat[0].get_legend_handles_labels()
     if handles:
         fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 3), fontsize=8, frameon=False)
-    fig.suptitle(f"{scenario}: {smooth}-episode moving average, mean ± std over seeds", fontsize=11)
+    fig.suptitle(f"{heading or scenario}: {smooth}-episode moving average, {SPREADS[spread]}", fontsize=11)
     return fig
 
 

@@ -36,6 +36,15 @@ class Run:
         episodes, max_steps = self.meta.get("episodes"), self.meta.get("max_steps")
         return (None if episodes is None else int(episodes)), (None if max_steps is None else int(max_steps))
 
+    @property
+    def finished(self) -> bool:
+        """Whether the run reached its budget: all its episodes, or its decision cap (the episode that crosses the
+        cap is played to its end). A run without a budget in run.json counts as finished."""
+        episodes, max_steps = self.budget
+        if episodes is None or len(self.rows) >= episodes:
+            return True
+        return max_steps is not None and bool(self.rows) and self.rows[-1]["total_steps"] >= max_steps
+
     def column(self, key: str) -> np.ndarray:
         return np.array([r[key] for r in self.rows], dtype=np.float64)
 
@@ -98,6 +107,64 @@ def check_runs(runs: Sequence[Run]) -> None:
                 f"{run.scenario}: {other.path} ran {_budget_text(other.budget)}, {run.path} "
                 f"{_budget_text(run.budget)}: compare equal budgets, or report them apart (--label)"
             )
+
+
+DONE = "done.json"  # agrl sweep writes it last, after eval.json: the grid's run is trained and evaluated
+
+
+def split_unfinished(runs: Sequence[Run], require_done: bool = False) -> tuple[list[Run], list[Run]]:
+    """(finished, unfinished) runs: a run still under way must never be pooled with finished seeds of its method.
+
+    ``require_done``: a grid's run counts as finished only with its ``done.json`` (trained to its budget and
+    evaluated), so a method whose seeds are still being evaluated is not reported on part of them.
+    """
+    done = [r for r in runs if r.finished and (not require_done or (r.path / DONE).exists())]
+    ids = {id(r) for r in done}
+    return done, [r for r in runs if id(r) not in ids]
+
+
+def coverage(runs: Sequence[Run], unfinished: Sequence[Run], expected: Sequence[tuple[str, str, int]] = ()) -> str:
+    """Markdown: per scenario and method, the seeds reported, those left out as unfinished (with their episodes so
+    far) and, given the ``expected`` (scenario, method, seed) of a grid, those with no run at all."""
+    cells: dict[tuple[str, str], dict[str, list[str]]] = defaultdict(lambda: defaultdict(list))
+    for run in runs:
+        cells[run.scenario, run.method]["reported"].append(str(run.seed))
+    for run in unfinished:
+        state = f"{len(run.rows)}/{run.budget[0]} ep" + (", not evaluated yet" if run.finished else "")
+        cells[run.scenario, run.method]["unfinished"].append(f"{run.seed} ({state})")
+    have = {(r.scenario, r.method, r.seed) for r in [*runs, *unfinished]}
+    for scenario, method, seed in expected:
+        if (scenario, method, seed) not in have:
+            cells[scenario, method]["missing"].append(str(seed))
+    for scenario, method in dict.fromkeys((s, m) for s, m, _ in expected):
+        cells[scenario, method]  # a method of the grid with nothing at all still gets its row
+    order = list(METHODS)
+    lines = [
+        "| Scenario | Method | Reported seeds | Unfinished (left out) | Missing |",
+        "| --- | --- | --- | --- | --- |",
+    ]
+    for (scenario, method), by in sorted(
+        cells.items(), key=lambda kv: (kv[0][0], order.index(kv[0][1]) if kv[0][1] in order else 99)
+    ):
+        reported = by["reported"]
+        lines.append(
+            f"| {scenario} | {label(method)} | {len(reported)}"
+            + (f": {_seed_ranges(reported)}" if reported else "")
+            + f" | {', '.join(by['unfinished']) or '—'} | {_seed_ranges(by['missing']) or '—'} |"
+        )
+    return "\n".join(lines) + "\n"
+
+
+def _seed_ranges(seeds: Sequence[str]) -> str:
+    """'0-3, 7' for seeds 0, 1, 2, 3, 7."""
+    values = sorted({int(s) for s in seeds})
+    parts: list[tuple[int, int]] = []
+    for v in values:
+        if parts and parts[-1][1] == v - 1:
+            parts[-1] = (parts[-1][0], v)
+        else:
+            parts.append((v, v))
+    return ", ".join(f"{a}" if a == b else f"{a}-{b}" for a, b in parts)
 
 
 def load_references(dirs: Sequence[str | Path]) -> dict[str, dict[str, dict[str, Any]]]:

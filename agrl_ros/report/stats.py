@@ -26,6 +26,48 @@ def convergence_episode(returns: Sequence[float], window: int, threshold: float)
     return int(hits[0]) + 1 if hits.size else None
 
 
+def stays_above_episode(returns: Sequence[float], window: int, threshold: float) -> int | None:
+    """The first episode e (1-based) from which the moving average (eq. 33) never falls below R_th again, to the
+    end of the run; None if it ends below. A stricter criterion than eq. 34's first crossing: a run that
+    reaches R_th once and falls back is not counted as converged there."""
+    avg = moving_average(np.asarray(returns, dtype=np.float64), window)
+    if not avg.size or not avg[-1] >= threshold:
+        return None
+    below = np.flatnonzero(~(avg >= threshold))  # NaN (before episode W) counts as below
+    return int(below[-1]) + 2 if below.size else 1
+
+
+def minimum_detectable_effect(a: Sequence[float], b: Sequence[float], alpha: float = 0.05, power: float = 0.8) -> float:
+    """The smallest difference of means that a two-sided two-sample test at level ``alpha`` detects with
+    ``power``, at these seed counts and their pooled standard deviation: (t_{1-α/2} + t_{power})·s·√(1/n_a + 1/n_b)
+    with n_a + n_b − 2 degrees of freedom (the normal approximation with t quantiles)."""
+    from scipy import stats
+
+    a, b = np.asarray(a, dtype=np.float64), np.asarray(b, dtype=np.float64)
+    dof = len(a) + len(b) - 2
+    if dof < 1:
+        return float("nan")
+    pooled = np.sqrt(((len(a) - 1) * a.var(ddof=1) + (len(b) - 1) * b.var(ddof=1)) / dof)
+    factor = stats.t.ppf(1 - alpha / 2, dof) + stats.t.ppf(power, dof)
+    return float(factor * pooled * np.sqrt(1 / len(a) + 1 / len(b)))
+
+
+def mean_ci(values: np.ndarray, level: float = 0.95, draws: int = 2000, seed: int = 0) -> tuple[np.ndarray, np.ndarray]:
+    """Percentile bootstrap interval of the mean over seeds (axis 0), per column; NaNs are left out of each mean."""
+    import warnings
+
+    values = np.asarray(values, dtype=np.float64)
+    if values.ndim == 1:
+        values = values[:, None]
+    rng = np.random.default_rng(seed)
+    idx = rng.integers(0, values.shape[0], (draws, values.shape[0]))
+    with warnings.catch_warnings():  # a column with no value yet (before the first moving average) is NaN
+        warnings.simplefilter("ignore", RuntimeWarning)
+        means = np.nanmean(values[idx], axis=1)
+        lo, hi = np.nanquantile(means, [(1 - level) / 2, (1 + level) / 2], axis=0)
+    return lo, hi
+
+
 def mean_std(values: Sequence[float]) -> tuple[float, float]:
     v = np.asarray(values, dtype=np.float64)
     if v.size == 0:
@@ -66,9 +108,13 @@ def bootstrap_ci(
 
 
 def seed_measures(runs: Sequence[Run]) -> dict[str, tuple[list[float], int]]:
-    """Per seed: convergence episodes (censored at one past the last episode; with the count) and collisions."""
+    """Per seed: convergence episodes (censored at one past the last episode; with the count), training collisions
+    and, where every run has its eval.json, the held-out test return."""
     conv = CONVERGENCE[runs[0].scenario]
     reached = [convergence_episode(r.column("return"), conv.window, conv.threshold) for r in runs]
     episodes = [float(e if e is not None else len(r.rows) + 1) for r, e in zip(runs, reached, strict=True)]
     collisions = [float(r.column("collision").sum()) for r in runs]
-    return {"convergence episodes": (episodes, sum(e is None for e in reached)), "training collisions": (collisions, 0)}
+    out = {"convergence episodes": (episodes, sum(e is None for e in reached)), "training collisions": (collisions, 0)}
+    if all(r.eval is not None for r in runs):
+        out["held-out return"] = ([float(r.eval["metrics"]["return"]["mean"]) for r in runs], 0)
+    return out

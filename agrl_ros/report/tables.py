@@ -9,7 +9,15 @@ import numpy as np
 
 from agrl_ros.hyperparams import CONVERGENCE
 from agrl_ros.report.runs import Run, group
-from agrl_ros.report.stats import bootstrap_ci, convergence_episode, mean_std, permutation_p, seed_measures
+from agrl_ros.report.stats import (
+    bootstrap_ci,
+    convergence_episode,
+    mean_std,
+    minimum_detectable_effect,
+    permutation_p,
+    seed_measures,
+    stays_above_episode,
+)
 
 TEST_COLUMNS = (
     ("return", "Avg. cumulative reward", 1.0),
@@ -51,10 +59,13 @@ def training_table(runs: Sequence[Run], window: int | None = None, threshold: fl
         "Convergence episodes",
         "Convergence decisions",
         "Reached",
+        "Stays above R_th from episode",
+        "Stayed",
         "Final return (last W)",
     )
     lines = [
-        f"Convergence: first episode whose W-episode moving average return reaches R_th (eq. 33–34; {per_scenario}).",
+        f"Convergence: first episode whose W-episode moving average return reaches R_th (eq. 33–34; {per_scenario}); "
+        "stays above: the first episode from which it never falls below R_th again until the run ends.",
         "",
         "| " + " | ".join(header) + " |",
         "|" + "---|" * len(header),
@@ -65,6 +76,7 @@ def training_table(runs: Sequence[Run], window: int | None = None, threshold: fl
         collisions = [r.column("collision").sum() for r in group_runs]
         reached = [convergence_episode(r.column("return"), w, th) for r in group_runs]
         hit = [e for e in reached if e is not None]
+        stayed = [e for r in group_runs if (e := stays_above_episode(r.column("return"), w, th)) is not None]
         final = [np.nanmean(r.column("return")[-w:]) for r in group_runs]
         n_eps = "/".join(map(str, sorted({len(r.rows) for r in group_runs})))
         decisions = [r.column("total_steps")[-1] for r in group_runs]
@@ -81,6 +93,8 @@ def training_table(runs: Sequence[Run], window: int | None = None, threshold: fl
             _fmt(hit, digits=1) if hit else "not reached",
             _fmt(hit_steps, digits=0) if hit else "—",
             f"{len(hit)}/{len(group_runs)}",
+            _fmt(stayed, digits=1) if stayed else "never",
+            f"{len(stayed)}/{len(group_runs)}",
             _fmt(final),
         )
         lines.append("| " + " | ".join(map(str, cells)) + " |")
@@ -92,12 +106,15 @@ def comparison_table(runs: Sequence[Run], focus: str = "agrl") -> str:
 
     A seed that never reaches R_th is counted at one episode past its last (a censored value, which favours
     it), and the table says how many were. The difference of means has a 95 % bootstrap interval and a
-    two-sided permutation p-value (exact over the C(10, 5) = 252 splits of two 5-seed groups).
+    two-sided permutation p-value (exact over the C(10, 5) = 252 splits of two 5-seed groups), and the minimum
+    detectable effect: the smallest difference a two-sided test at 5 % finds with 80 % power at these seed counts
+    and the pooled std (``stats.minimum_detectable_effect``). A difference below it that the test misses is not
+    evidence of no difference.
     """
     lines = [
         "| Scenario | Measure | AGRL | Baseline | Baseline value | Difference (AGRL − baseline) [95 % CI] | "
-        "p (permutation) |",
-        "|---|---|---|---|---|---|---|",
+        "p (permutation) | Min. detectable effect (80 % power) |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     groups = group(runs)
     for key, mine in groups.items():
@@ -112,13 +129,17 @@ def comparison_table(runs: Sequence[Run], focus: str = "agrl") -> str:
                 continue
             theirs = seed_measures(theirs_runs)
             for name, (a, censored_a) in ours.items():
+                if name not in theirs:
+                    continue
                 b, censored_b = theirs[name]
                 lo, hi = bootstrap_ci(a, b)
+                mde = minimum_detectable_effect(a, b)
+                d = 2 if name == "held-out return" else 1
                 note = lambda c, n: f" ({c}/{n} never reached)" if c else ""  # noqa: E731
                 lines.append(
-                    f"| {scenario} | {name} | {np.mean(a):.1f}{note(censored_a, len(a))} | {other.title} | "
-                    f"{np.mean(b):.1f}{note(censored_b, len(b))} | {np.mean(a) - np.mean(b):+.1f} "
-                    f"[{lo:+.1f}, {hi:+.1f}] | {permutation_p(a, b):.3f} |"
+                    f"| {scenario} | {name} | {np.mean(a):.{d}f}{note(censored_a, len(a))} | {other.title} | "
+                    f"{np.mean(b):.{d}f}{note(censored_b, len(b))} | {np.mean(a) - np.mean(b):+.{d}f} "
+                    f"[{lo:+.{d}f}, {hi:+.{d}f}] | {permutation_p(a, b):.3f} | ±{mde:.{d}f} |"
                 )
     return "\n".join(lines) + "\n" if len(lines) > 2 else "(no AGRL run with baselines to compare)\n"
 

@@ -35,7 +35,7 @@ def test_test_episodes_reset_with_held_out_seeds() -> None:
             _, reward, terminated, truncated, info = env.step(sim_bridge.SAFE_ACTION)
             metrics.add(reward, info)
             done = terminated or truncated
-        assert metrics.summary() == row
+        assert {"episode": episode, **metrics.summary()} == row
     env.close()
 
 
