@@ -52,38 +52,63 @@ def observation(**values: float) -> np.ndarray:
     return np.clip(np.array(list(obs.values()), dtype=np.float32), -1.0, 1.0)
 
 
-# The ego in the rightmost of four lanes (14 m from the left boundary, 2 m from the right) at 25 m/s; in the
-# lane to its left a car 18 m ahead drives 7 m/s slower: changing left puts the ego right behind it (the demo's
-# seed-2 episode, 6 decisions before its crash, rounded; the shipped policy changes left here).
+# The ego in the second of four lanes (6 m from the left boundary, 10 m from the right) at 25 m/s; in the lane to
+# its left a car is alongside, its front bumper 0.2 m behind the ego's rear one and 3.8 m/s faster: changing left
+# cuts it off (a lane-change episode, seed 10, 44 decisions in, rounded: the shipped policy changes left here, and
+# the follower hits it).
 UNSAFE_STATE = observation(
+    ego__presence=1,
+    ego__x=6.0,
+    ego__y=10.0,
+    ego__vx=25.2,
+    leader__presence=1,
+    leader__x=68.6,
+    leader__vx=-0.4,
+    left_leader__presence=1,
+    left_leader__x=77.5,
+    left_leader__y=-4.0,
+    left_leader__vx=4.3,
+    left_leader__ax=-0.65,
+    left_follower__presence=1,
+    left_follower__x=-5.2,
+    left_follower__y=-4.0,
+    left_follower__vx=3.8,
+    right_leader__presence=1,
+    right_leader__x=97.5,
+    right_leader__y=4.0,
+    right_leader__vx=-4.6,
+    right_follower__presence=1,
+    right_follower__x=-62.2,
+    right_follower__y=4.0,
+    right_follower__vx=-4.9,
+)
+# The same ego on an empty road: nothing to hit.
+SAFE_STATE = observation(ego__presence=1, ego__x=6.0, ego__y=10.0, ego__vx=25.2)
+# Where exploration is switched on: the ego in the rightmost lane, a slower car 18 m ahead in the lane to its
+# left. The node's exploratory picks here include a change to the right, into no lane.
+EXPLORE_STATE = observation(
     ego__presence=1,
     ego__x=14.0,
     ego__y=2.0,
     ego__vx=25.0,
-    ego__ax=-0.65,
-    leader__presence=1,
-    leader__x=93.0,
-    leader__vx=-10.0,
-    leader__ax=-1.0,
     left_leader__presence=1,
     left_leader__x=18.0,
     left_leader__y=-4.0,
     left_leader__vx=-7.0,
 )
-# The same ego on an empty road: nothing to hit.
-SAFE_STATE = observation(ego__presence=1, ego__x=14.0, ego__y=2.0, ego__vx=25.0)
 
 
 @pytest.fixture(scope="module")
 def offline():
-    """What the shipped policy and the supervisor decide here without ROS, in the nodes' order: the greedy
-    UNSAFE and SAFE, then (enforce only) exploration on and UNSAFE twice, with the node's seed and schedule."""
+    """What the shipped policy and the supervisor decide here without ROS, in the nodes' order (the greedy
+    UNSAFE and SAFE, then, enforce only, exploration on and EXPLORE_STATE three times), with the node's seed and
+    epsilon schedule."""
     checkpoint = load_checkpoint(shipped_policy_path(SCENARIO))
     policy = AttributionGuidedPolicy(checkpoint.model, checkpoint.feature_names, "euclidean", seed=0)
     schedule = EpsilonSchedule(1.0, 0.05, 5e-4)  # the node's defaults; t = decisions made
     supervisor = Supervisor(SCENARIO, "enforce")
     steps = [(UNSAFE, UNSAFE_STATE, 0.0), (SAFE, SAFE_STATE, 0.0)]
-    steps += [(key, UNSAFE_STATE, schedule(2 + i)) for i, key in enumerate(EXPLORED)]
+    steps += [(key, EXPLORE_STATE, schedule(2 + i)) for i, key in enumerate(EXPLORED)]
     decisions, verdicts = {}, {}
     for key, state, epsilon in steps:
         decisions[key] = policy.decide(state, epsilon)
@@ -91,8 +116,10 @@ def offline():
     assert verdicts[UNSAFE].vetoed and verdicts[UNSAFE].action != verdicts[UNSAFE].proposed, verdicts[UNSAFE]
     assert not verdicts[SAFE].vetoed, verdicts[SAFE]
     # the check is on the explored action, not argmax Q: one vetoed exploratory maneuver is not the greedy one
-    greedy = int(np.argmax(decisions[UNSAFE].q))
-    assert any(decisions[k].explored and verdicts[k].vetoed and verdicts[k].proposed != greedy for k in EXPLORED)
+    assert any(
+        decisions[k].explored and verdicts[k].vetoed and verdicts[k].proposed != int(np.argmax(decisions[k].q))
+        for k in EXPLORED
+    )
     return {"decisions": decisions, "verdicts": verdicts, "names": checkpoint.action_names}
 
 
@@ -129,7 +156,7 @@ def nodes():
         client.executor.spin_until_future_complete(future, 10.0)
         assert future.done() and future.result().results[0].successful
         for key in EXPLORED:
-            pubs["enforce"].publish(codec.encode(key, UNSAFE_STATE, fresh=True))
+            pubs["enforce"].publish(codec.encode(key, EXPLORE_STATE, fresh=True))
         assert client.spin_until(lambda: answered("enforce", 2 + len(EXPLORED)), 20.0), logs()
         client.spin_until(lambda: False, 0.3)  # a veto of off would have arrived by now, with the arrays
         yield got
