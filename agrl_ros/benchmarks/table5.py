@@ -1,0 +1,173 @@
+"""Table 5 of the paper: trainable parameters, learner update time and inference latency per method, in one run.
+
+Per method (the agent ``agrl train`` builds, lane change): trainable parameters (the Q-network plus a trainable
+intrinsic module: RND's predictor, ICM's encoder and models); one learner update (``Agent.learn``: sample 256,
+TD target, backward, Adam, soft update, the intrinsic module's own step) on a filled buffer; and the inference
+latency of a deployment decision, ``Agent.act(obs, explore=False)`` (ε = 0: one forward pass of the Q-network,
+as the paper deploys AGRL with exploration off), at batch 1. AGRL's exploratory training decision (forward at
+s and s̃, LRP-KAN for every action, D_a) is timed beside it. One torch thread; the latencies are interleaved
+over rounds so every method sees the same machine; ratios are against ``--baseline`` in the same run.
+
+``--runs DIR...`` adds the training time of finished runs: the training loop's own clock (episodes.csv ``wall_s``
+at the last episode; runs that resumed are left out, their clock may miss a segment), grouped by method, road
+engine and learner (one-seed loop or seed-batched), so that only runs of one engine and learner are compared.
+The seed-batched learner trains all seeds of a batch in one process, so its wall time is the batch's.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+from collections import defaultdict
+from pathlib import Path
+
+import numpy as np
+
+METHODS = ("dueling", "kan-idrl", "rnd", "simhash", "icm", "agrl")  # Table 5's rows
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--methods", nargs="*", default=list(METHODS), help="methods to time (hyperparams.METHODS)")
+    parser.add_argument("--baseline", default="dueling", help="the method every ratio is against")
+    parser.add_argument("--repeats", type=int, default=2000, help="timed decisions per method (after warm-up)")
+    parser.add_argument("--updates", type=int, default=100, help="timed learner updates per method")
+    parser.add_argument("--runs", nargs="*", default=[], help="folders of finished runs for the training-time rows")
+    parser.add_argument("--json", action="store_true", help="end with one JSON line")
+
+
+def trainable_parameters(agent) -> int:
+    """Q-network parameters plus the intrinsic module's trainable ones (RND's frozen target does not count)."""
+    from agrl_ros.models import count_parameters
+
+    intrinsic = [p for p in agent.intrinsic.parameters() if p.requires_grad] if agent.intrinsic else []
+    return count_parameters(agent.model) + sum(p.numel() for p in intrinsic)
+
+
+def update_ms(agent, updates: int, filled: int = 2_000) -> float:
+    """Milliseconds per ``Agent.learn()`` on a buffer of ``filled`` random transitions, after 5 warm-up updates."""
+    import time
+
+    rng = np.random.default_rng(0)
+    f = len(agent.feature_names)
+    for _ in range(filled):
+        s, s2 = rng.uniform(-1, 1, f).astype(np.float32), rng.uniform(-1, 1, f).astype(np.float32)
+        agent.observe(s, int(rng.integers(len(agent.action_names))), float(rng.normal()), s2, False, False)
+    for _ in range(5):
+        agent.learn()
+    start = time.perf_counter()
+    for _ in range(updates):
+        agent.learn()
+    return 1e3 * (time.perf_counter() - start) / updates
+
+
+def _training_clock(csv_path: Path) -> float | None:
+    """The training loop's own clock at its last episode (episodes.csv ``wall_s``: evaluation not included)."""
+    import csv
+
+    with csv_path.open(newline="") as f:
+        rows = list(csv.DictReader(f))
+    return float(rows[-1]["wall_s"]) if rows and rows[-1].get("wall_s") else None
+
+
+def training_times(dirs: list[str]) -> list[dict]:
+    """Per (method, road engine, learner): finished runs, decisions and training wall time from done.json."""
+    groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
+    for d in map(Path, dirs):
+        for done in sorted(d.rglob("done.json")):
+            meta = json.loads((done.parent / "run.json").read_text())
+            result = json.loads(done.read_text())
+            if result.get("resumed"):  # the clock of a resumed run may miss its first segment
+                continue
+            engine = (meta.get("env_config") or {}).get("road_engine", "fast")
+            seeds = meta.get("batched_seeds")
+            learner = f"seed-batched ({len(seeds)} seeds)" if seeds else "one-seed loop"
+            wall = _training_clock(done.parent / "episodes.csv")
+            if wall:
+                groups[meta["method"], engine, learner].append(
+                    {"run": str(done.parent), "wall": wall, "decisions": result["steps"]}
+                )
+    rows = []
+    for (method, engine, learner), members in sorted(groups.items()):
+        wall = np.array([m["wall"] for m in members], dtype=np.float64)
+        decisions = np.array([m["decisions"] for m in members], dtype=np.float64)
+        rows.append(
+            {
+                "method": method,
+                "engine": engine,
+                "learner": learner,
+                "runs": len(members),
+                "wall_s_mean": float(wall.mean()),
+                "wall_s_std": float(wall.std(ddof=1)) if len(wall) > 1 else 0.0,
+                "decisions_mean": float(decisions.mean()),
+                # a batch trains its seeds together: its decisions/s is every seed's decisions over the batch's wall
+                "decisions_per_s": float(
+                    decisions.sum() / wall.max() if learner.startswith("seed-batched") else (decisions / wall).mean()
+                ),
+                "folders": sorted({str(Path(m["run"]).parent) for m in members}),
+            }
+        )
+    return rows
+
+
+def main(args: argparse.Namespace) -> int:
+    import torch
+
+    from agrl_ros.agents import build_agent
+    from agrl_ros.benchmarks.decision import time_rounds
+    from agrl_ros.commands._args import UsageError
+    from agrl_ros.hyperparams import METHODS as KNOWN
+    from agrl_ros.training import make_env
+
+    unknown = [m for m in [*args.methods, args.baseline] if m not in KNOWN]
+    if unknown:
+        raise UsageError(f"unknown methods {unknown}; known: {', '.join(KNOWN)}")
+    methods = list(dict.fromkeys([args.baseline, *args.methods]))
+    torch.set_num_threads(1)
+    env = make_env("lane-change", {"road_engine": "fast"})
+    features, actions = env.unwrapped.feature_names, env.unwrapped.action_names
+    obs, _ = env.reset(seed=0)
+    env.close()
+    prior = torch.rand(len(features), generator=torch.Generator().manual_seed(0))  # any prior: timing only
+    agents = {
+        m: build_agent(
+            m, features, actions, "lane-change", 0, prior=prior if KNOWN[m].prior else None, buffer_size=10_000
+        )
+        for m in methods
+    }
+    calls = {m: (lambda a=agents[m]: a.act(obs, explore=False)) for m in methods}
+    if "agrl" in agents:  # the training-time exploratory decision: Alg. 1's attribution pass
+        calls["agrl (exploratory step)"] = lambda a=agents["agrl"]: a.policy.decide(obs, 1.0)
+    latency = {key: float(np.median(samples)) for key, samples in time_rounds(calls, args.repeats).items()}
+    updates = {m: update_ms(agents[m], args.updates) for m in methods}
+    base_latency, base_update = latency[args.baseline], updates[args.baseline]
+    rows = []
+    print(f"lane change, batch 1, 1 torch thread; ratios against {args.baseline} in this run")
+    print(f"{'method':<26} {'parameters':>10} {'update ms':>10} {'x':>6} {'decision us':>12} {'x':>6}")
+    for key, us in latency.items():
+        method = key.split(" ")[0]
+        params = trainable_parameters(agents[method])
+        update = updates[method] if key == method else None
+        rows.append(
+            {
+                "method": key,
+                "parameters": params,
+                "update_ms": update,
+                "update_ratio": None if update is None else update / base_update,
+                "decision_us": us,
+                "decision_ratio": us / base_latency,
+            }
+        )
+        update_text = f"{update:10.2f} {update / base_update:6.2f}" if update is not None else f"{'':>10} {'':>6}"
+        print(f"{key:<26} {params:>10,} {update_text} {us:12.1f} {us / base_latency:6.2f}")
+    training = training_times(args.runs) if args.runs else []
+    if training:
+        print("\ntraining time of finished runs (the training clock; resumed runs left out)")
+        for r in training:
+            print(
+                f"  {r['method']:<16} {r['engine']:<5} {r['learner']:<26} {r['runs']:>3} runs  "
+                f"{r['wall_s_mean']:8.1f} ± {r['wall_s_std']:6.1f} s  {r['decisions_mean']:9.0f} decisions  "
+                f"{r['decisions_per_s']:7.0f} decisions/s"
+            )
+    if args.json:
+        print(json.dumps({"baseline": args.baseline, "methods": rows, "training": training}))
+    return 0
