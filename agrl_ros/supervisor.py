@@ -33,15 +33,16 @@ RULES: tuple[str, ...] = (
     "target_front_ttc",  # [s] time-to-collision with the target lane's leader minus the minimum
     "target_rear_gap",  # [m] bumper gap to the target lane's follower minus the safe gap it needs
     "target_rear_ttc",  # [s] time-to-collision of the target lane's follower minus the minimum
+    "lane_end",  # [m] distance to the acceleration lane's end minus the room a merge needs (merging)
     "front_ttc",  # [s] time-to-collision with the leader minus the minimum (raising the target speed)
     "front_headway",  # [s] time headway to the leader minus the minimum (raising the target speed)
-    "lane_end",  # [m] distance to the acceleration lane's end minus the room a merge needs (merging)
 )
 LANE_LEFT, LANE_KEEP, LANE_RIGHT, ACCELERATE, DECELERATE = range(len(ACTION_NAMES))
 # The fixed ranking when no Q-values are given: keep, slow down, speed up, then lane changes.
 SAFE_ORDER = (SAFE_ACTION, DECELERATE, ACCELERATE, LANE_LEFT, LANE_RIGHT)
 # A maneuver the vehicle cannot make is replaced by what the vehicle makes of it (the ego ignores a lane change
-# into no lane: sim_bridge.vehicles.EgoVehicle.command), when that passes; other failures by the policy's next-best maneuver.
+# into no lane: sim_bridge.vehicles.EgoVehicle.command), when that passes; other failures by the best-ranked
+# passing maneuver.
 EQUIVALENT = {"road_edge": SAFE_ACTION}
 TTC_CAP = 100.0  # [s] the time-to-collision of a gap that is not closing, or of an empty slot
 GAP_CAP = 100.0  # [m] the gap margin of an empty slot (the sensors' reach)
@@ -55,10 +56,10 @@ _SLOT = {"leader": 1, "left_leader": 2, "left_follower": 3, "right_leader": 4, "
 class Thresholds:
     """The rules' parameters (tuned on validation episodes, docs/safety.md)."""
 
-    ttc: float = 2.0  # [s] least time-to-collision with a leader or follower
-    headway: float = 0.25  # [s] time gap in a target lane's safe gap (the expert's merge headway)
-    margin: float = 2.0  # [m] standstill bumper gap in the safe gap
-    braking: float = 4.0  # [m/s2] deceleration a rear car may need to shed the closing speed
+    ttc: float = 1.25  # [s] least time-to-collision with a target lane's leader or follower, or the leader
+    headway: float = 0.0  # [s] time gap in a target lane's safe gap, on top of the margin
+    margin: float = 0.0  # [m] standstill bumper gap in the safe gap
+    braking: float = 6.0  # [m/s2] deceleration the rear car may need to shed the closing speed (IDM's ACC_MAX)
     front_headway: float = 0.5  # [s] least time headway to the leader before raising the target speed
     change_time: float = 2.0  # [s] a merge's lane change: the acceleration lane must last this long at speed
     moving: float = 0.5  # [m/s] lateral speed above which a lane change is under way (the expert's)
@@ -77,15 +78,17 @@ class Verdict:
         return bool(self.rule)
 
 
-@dataclass(frozen=True)
 class Scene:
-    """The scalars of one observation the rules read, decoded (m, m/s)."""
+    """The scalars of one observation the rules read, decoded (m, m/s). A plain class: it is built per check."""
 
-    v: float  # ego speed
-    vy: float  # ego lateral speed (> 0: to the right)
-    left: float  # distance to the left road boundary
-    lane: int  # nearest lane, 0 = leftmost
-    slots: tuple[tuple[float, float, float], ...]  # per slot row 1..5: presence, dx, relative vx
+    __slots__ = ("v", "vy", "left", "lane", "slots")
+
+    def __init__(self, v: float, vy: float, left: float, slots: tuple[tuple[float, float, float], ...]) -> None:
+        self.v = v  # ego speed
+        self.vy = vy  # ego lateral speed (> 0: to the right)
+        self.left = left  # distance to the left road boundary
+        self.lane = driving.lane(left)  # nearest lane, 0 = leftmost
+        self.slots = slots  # rows 1..5 (leader, left leader, left follower, right leader, right follower): p, dx, vx
 
 
 class Supervisor:
@@ -121,13 +124,17 @@ class Supervisor:
 
     # ---- the observation
     def scene(self, obs: np.ndarray) -> Scene:
-        values = np.asarray(obs).reshape(-1).tolist()
-        boundary, ego_speed, vy_range, x_range, speed_range = self._scale
-        left = values[1] * boundary
-        slots = tuple(
-            (values[6 * i], values[6 * i + 1] * x_range, values[6 * i + 3] * speed_range) for i in range(1, 6)
+        """The decoded scalars of ``obs`` (``msg_spec.observation.decode``'s values, without the array)."""
+        o = np.asarray(obs).reshape(-1).tolist()
+        boundary, ego_speed, vy_range, x, vx = self._scale
+        slots = (  # unrolled: this runs at every decision
+            (o[6], o[7] * x, o[9] * vx),
+            (o[12], o[13] * x, o[15] * vx),
+            (o[18], o[19] * x, o[21] * vx),
+            (o[24], o[25] * x, o[27] * vx),
+            (o[30], o[31] * x, o[33] * vx),
         )
-        return Scene(values[3] * ego_speed, values[4] * vy_range, left, driving.lane(left), slots)
+        return Scene(o[3] * ego_speed, o[4] * vy_range, o[1] * boundary, slots)
 
     # ---- the rules
     def margins(self, s: Scene, action: int) -> dict[str, float]:
@@ -185,10 +192,11 @@ class Supervisor:
     # ---- the verdict
     def check(self, obs: np.ndarray, q: np.ndarray | None = None, proposed: int | None = None) -> Verdict:
         """Check ``proposed`` (default: argmax ``q``) in ``obs``; in enforce mode replace it if it fails."""
+        ranked = None if q is None else np.asarray(q).tolist()
         if proposed is None:
-            if q is None:
+            if ranked is None:
                 raise ValueError("Supervisor.check needs the policy's Q-values or its proposed maneuver")
-            proposed = int(np.argmax(q))
+            proposed = max(range(len(ranked)), key=ranked.__getitem__)  # argmax: the first of equal maxima
         proposed = int(proposed)
         if self.mode == "off":
             return Verdict(proposed, proposed, "", {})
@@ -200,16 +208,16 @@ class Supervisor:
         same = EQUIVALENT.get(rule)
         if same is not None and not _first_failed(self.margins(s, same)):
             return Verdict(proposed, same, rule, margins)
-        return Verdict(proposed, self._replacement(s, q), rule, margins)
+        return Verdict(proposed, self._replacement(s, ranked), rule, margins)
 
     def allowed(self, obs: np.ndarray) -> np.ndarray:
         """bool[n_actions]: which maneuvers pass every rule in ``obs`` (whatever the mode)."""
         s = self.scene(obs)
         return np.array([not _first_failed(self.margins(s, a)) for a in range(self.n_actions)])
 
-    def _replacement(self, s: Scene, q: np.ndarray | None) -> int:
+    def _replacement(self, s: Scene, q: list[float] | None) -> int:
         """The best-ranked maneuver that passes every rule, else the safest one that exists."""
-        order = self.safe_order if q is None else tuple(int(a) for a in np.argsort(-np.asarray(q), kind="stable"))
+        order = self.safe_order if q is None else sorted(range(len(q)), key=lambda a: -q[a])  # stable: ties by index
         every = [(a, self.margins(s, a)) for a in order]
         for a, m in every:
             if not _first_failed(m):
@@ -230,8 +238,9 @@ class Supervisor:
 
 
 def _first_failed(margins: dict[str, float]) -> str:
-    for rule in RULES:
-        if margins.get(rule, 1.0) <= 0.0:
+    """The first rule (in RULES order: ``margins`` are built in it) whose margin is <= 0, or ""."""
+    for rule, m in margins.items():
+        if m <= 0.0:
             return rule
     return ""
 

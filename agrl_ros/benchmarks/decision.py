@@ -8,7 +8,10 @@ run-sized batch on both. The reference-point rule (``lrp-ref``, ``agrl_ros.attri
 paper's on the same engine: its attribution alone, and a decision that publishes it (D_a stays the paper's),
 with its cost as a ratio to the paper's rule from the same rounds. The baselines are captum's InputXGradient
 (gradient × input, the gradient analogue of relevance) and IntegratedGradients, each for every action, on the
-same PAE-KAN. One thread, medians and p99 over many repeats after warm-up, all in one run.
+same PAE-KAN. The safety supervisor's check (``agrl_ros.supervisor``, issue 24's budget: 20 us p50) is timed in
+the same rounds on a lane-change state with traffic in every slot, once where the maneuver passes and once where
+it is vetoed and enforce ranks a replacement. One thread, medians and p99 over many repeats after warm-up, all in
+one run.
 """
 
 from __future__ import annotations
@@ -25,6 +28,8 @@ from agrl_ros.attribution import lrp
 from agrl_ros.exploration import AttributionGuidedPolicy
 from agrl_ros.inference import NumpyPAEKAN
 from agrl_ros.models import PAEKAN, count_parameters
+from agrl_ros.supervisor import Supervisor
+from msg_spec.observation import OBSERVATION
 
 ROUNDS = 5  # interleaved rounds per pair of figures: drift on a shared machine hits both alike
 
@@ -55,6 +60,19 @@ def time_rounds(fns: dict[str, Callable[[], object]], repeats: int) -> dict[str,
         for key, fn in fns.items():
             pooled[key].append(time_call(fn, max(1, repeats // ROUNDS), warmup=50))
     return {key: np.concatenate(parts) for key, parts in pooled.items()}
+
+
+def traffic_state(left_follower_dx: float) -> np.ndarray:
+    """A scaled lane-change observation: the ego in lane 1 at 25 m/s, a vehicle in every slot; the left
+    follower ``-left_follower_dx`` m behind closes at 4 m/s (near: a left change fails its gap)."""
+    r = OBSERVATION
+    rows = np.zeros((6, 6), dtype=np.float32)
+    rows[0] = (1.0, 6.0 / r["boundary_range"], 10.0 / r["boundary_range"], 25.0 / r["ego_speed_range"], 0.0, 0.0)
+    for i, (dx, dy, dvx) in enumerate(
+        ((40.0, 0.0, -2.0), (50.0, -4.0, 1.0), (-left_follower_dx, -4.0, 4.0), (30.0, 4.0, -3.0), (-25.0, 4.0, 1.0)), 1
+    ):
+        rows[i] = (1.0, dx / r["x_range"], dy / r["y_range"], dvx / r["speed_range"], 0.0, 0.0)
+    return rows.reshape(-1)
 
 
 def states_per_second(fn: Callable[[np.ndarray], object], states: np.ndarray) -> float:
@@ -95,6 +113,10 @@ def main(args: argparse.Namespace) -> int:
         lrp(model, state_t)
 
     ixg, ig = InputXGradient(model), IntegratedGradients(model)
+    supervisor = Supervisor("lane-change", "enforce")
+    wants_left = np.array([1.0, 0.2, 0.5])  # the policy's Q: left first
+    open_left, closed_left = traffic_state(40.0), traffic_state(8.0)
+    assert not supervisor.check(open_left, wants_left).vetoed and supervisor.check(closed_left, wants_left).vetoed
 
     def input_x_gradient() -> None:
         for a in actions:
@@ -114,6 +136,8 @@ def main(args: argparse.Namespace) -> int:
             "attribution_numpy": lrp_all_actions(reference),
             "decision_ref": lambda: policy_ref.decide(state, epsilon=1.0),
             "attribution_ref": lrp_ref_all_actions(policy_ref),
+            "supervisor_check": lambda: supervisor.check(open_left, wants_left),
+            "supervisor_veto": lambda: supervisor.check(closed_left, wants_left),
         },
         args.repeats,
     )
@@ -131,6 +155,8 @@ def main(args: argparse.Namespace) -> int:
         "attribution_numpy": "LRP-KAN, all actions, NumPy path",
         "decision_ref": f"AGRL decision publishing lrp-ref (D_a: the paper's rule), {engine}",
         "attribution_ref": f"lrp-ref, all actions (forward at s and x0 + relevance), {engine}",
+        "supervisor_check": "supervisor check, the maneuver passes (every slot full)",
+        "supervisor_veto": "supervisor check, vetoed (enforce ranks a replacement)",
         "attribution_torch": "LRP-KAN in torch (training path), all actions",
         "baseline_attribution": "captum InputXGradient, all actions",
         "integrated_gradients": "captum IntegratedGradients (32 steps), all actions",
@@ -163,6 +189,10 @@ def main(args: argparse.Namespace) -> int:
         f"attribution {cost('attribution_ref', 'attribution')}x (medians, same run; issue 25's bound: 2x)"
     )
     print(
+        f"  supervisor check / greedy Q on {engine}: passes {cost('supervisor_check', 'greedy_q')}x, vetoed "
+        f"{cost('supervisor_veto', 'greedy_q')}x (medians, same run; issue 24's budget: 20 us p50)"
+    )
+    print(
         f"  batch mode, relevance for {args.batch} states: {engine} {batch_rate['batch']:,.0f} states/s, NumPy "
         f"path {batch_rate['batch_numpy']:,.0f} states/s ({batch_rate['batch'] / batch_rate['batch_numpy']:.1f}x)"
     )
@@ -180,6 +210,8 @@ def main(args: argparse.Namespace) -> int:
             summary[f"{key}_vs_numpy"] = ratio(key)
         summary["decision_ref_vs_lrp"] = cost("decision_ref", "decision")
         summary["attribution_ref_vs_lrp"] = cost("attribution_ref", "attribution")
+        summary["supervisor_check_vs_greedy_q"] = cost("supervisor_check", "greedy_q")
+        summary["supervisor_veto_vs_greedy_q"] = cost("supervisor_veto", "greedy_q")
         summary["batch_states"] = args.batch
         summary |= {f"{key}_states_per_s": round(rate) for key, rate in batch_rate.items()}
         summary["batch_vs_numpy"] = round(batch_rate["batch"] / batch_rate["batch_numpy"], 2)
