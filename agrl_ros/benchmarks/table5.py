@@ -1,7 +1,7 @@
 """Table 5 of the paper: trainable parameters, learner update time and inference latency per method, in one run.
 
 Per method (the agent ``agrl train`` builds, lane change): trainable parameters (the Q-network plus a trainable
-intrinsic module: RND's predictor, ICM's encoder and models); one learner update (``Agent.learn``: sample 256,
+intrinsic module: RND's predictor, ICM's encoder and models); the median learner update (``Agent.learn``: sample 256,
 TD target, backward, Adam, soft update, the intrinsic module's own step) on a filled buffer; and the inference
 latency of a deployment decision, ``Agent.act(obs, explore=False)`` (ε = 0: one forward pass of the Q-network,
 as the paper deploys AGRL with exploration off), at batch 1. AGRL's exploratory training decision (forward at
@@ -43,21 +43,32 @@ def trainable_parameters(agent) -> int:
     return count_parameters(agent.model) + sum(p.numel() for p in intrinsic)
 
 
-def update_ms(agent, updates: int, filled: int = 2_000) -> float:
-    """Milliseconds per ``Agent.learn()`` on a buffer of ``filled`` random transitions, after 5 warm-up updates."""
-    import time
-
+def fill(agent, transitions: int = 2_000) -> None:
+    """``transitions`` random transitions in the agent's buffer, so that ``Agent.learn`` samples full batches."""
     rng = np.random.default_rng(0)
     f = len(agent.feature_names)
-    for _ in range(filled):
+    for _ in range(transitions):
         s, s2 = rng.uniform(-1, 1, f).astype(np.float32), rng.uniform(-1, 1, f).astype(np.float32)
         agent.observe(s, int(rng.integers(len(agent.action_names))), float(rng.normal()), s2, False, False)
-    for _ in range(5):
-        agent.learn()
-    start = time.perf_counter()
-    for _ in range(updates):
-        agent.learn()
-    return 1e3 * (time.perf_counter() - start) / updates
+
+
+def update_ms(agents: dict, updates: int, rounds: int = 5) -> dict[str, float]:
+    """Median milliseconds per ``Agent.learn()`` of every agent, interleaved over ``rounds`` rounds (drift on a
+    shared machine hits every method alike), after 5 warm-up updates each."""
+    import time
+
+    for agent in agents.values():
+        fill(agent)
+        for _ in range(5):
+            agent.learn()
+    samples: dict[str, list[float]] = {key: [] for key in agents}
+    for _ in range(rounds):
+        for key, agent in agents.items():
+            for _ in range(max(1, updates // rounds)):
+                start = time.perf_counter()
+                agent.learn()
+                samples[key].append(1e3 * (time.perf_counter() - start))
+    return {key: float(np.median(v)) for key, v in samples.items()}
 
 
 def _training_clock(csv_path: Path) -> float | None:
@@ -138,7 +149,7 @@ def main(args: argparse.Namespace) -> int:
     if "agrl" in agents:  # the training-time exploratory decision: Alg. 1's attribution pass
         calls["agrl (exploratory step)"] = lambda a=agents["agrl"]: a.policy.decide(obs, 1.0)
     latency = {key: float(np.median(samples)) for key, samples in time_rounds(calls, args.repeats).items()}
-    updates = {m: update_ms(agents[m], args.updates) for m in methods}
+    updates = update_ms(agents, args.updates)
     base_latency, base_update = latency[args.baseline], updates[args.baseline]
     rows = []
     print(f"lane change, batch 1, 1 torch thread; ratios against {args.baseline} in this run")

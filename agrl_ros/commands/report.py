@@ -79,6 +79,7 @@ def main(args: argparse.Namespace) -> int:
         out = out or (str(grid.report_out) if grid.report_out else None)
         reference = reference or ([str(grid.reference)] if grid.reference else [])
         docs_asked = docs_asked or out == str(grid.report_out)  # the grid file names its report folder
+        args.heatmap = args.heatmap or (str(grid.heatmap) if grid.heatmap else None)
     elif not dirs:
         raise UsageError("give run directories or --grid FILE")
     out = Path(out or "runs/report")

@@ -21,8 +21,9 @@ CURVES = (
     ("comfort_cost", "comfort cost"),
     ("merge_cost", "merge-speed cost"),
 )
-# Eq. 32's merge-speed cost exists where the ego merges or yields to a merging vehicle (Fig. 5); it is 0 elsewhere
-MERGE_SCENARIOS = ("yielding", "merging")
+# Eq. 32's merge-speed cost is the yielding scenario's (the ramp vehicle's speed, Fig. 5 (c)); the scenarios charge
+# it nowhere else (docs/scenarios.md), so merging's curves, like the paper's Fig. 6, have no such panel
+MERGE_SCENARIOS = ("yielding",)
 # What a metric can be: a mean ± std band is clipped to it (a cost or a speed is never negative, a rate is in [0, 1])
 BOUNDS = {"success": (0.0, 1.0), "avg_speed": (0.0, None), "return": (None, None)}
 COLUMNS = 3  # panels per row: six panels in a 3 × 2 grid fit a README's width (≈ 900 px) with legible text

@@ -130,8 +130,10 @@ def coverage(runs: Sequence[Run], unfinished: Sequence[Run], expected: Sequence[
     for run in runs:
         cells[run.scenario, run.method]["reported"].append(str(run.seed))
     for run in unfinished:
-        state = f"{len(run.rows)}/{run.budget[0]} ep" + (", not evaluated yet" if run.finished else "")
-        cells[run.scenario, run.method]["unfinished"].append(f"{run.seed} ({state})")
+        if run.finished:  # trained to its budget, waiting for its evaluation (no done.json yet)
+            cells[run.scenario, run.method]["unevaluated"].append(str(run.seed))
+        else:
+            cells[run.scenario, run.method]["unfinished"].append(f"{run.seed} ({len(run.rows)}/{run.budget[0]} ep)")
     have = {(r.scenario, r.method, r.seed) for r in [*runs, *unfinished]}
     for scenario, method, seed in expected:
         if (scenario, method, seed) not in have:
@@ -150,9 +152,14 @@ def coverage(runs: Sequence[Run], unfinished: Sequence[Run], expected: Sequence[
         lines.append(
             f"| {scenario} | {label(method)} | {len(reported)}"
             + (f": {_seed_ranges(reported)}" if reported else "")
-            + f" | {', '.join(by['unfinished']) or '—'} | {_seed_ranges(by['missing']) or '—'} |"
+            + f" | {_unfinished_text(by['unfinished'], by['unevaluated'])} | {_seed_ranges(by['missing']) or '—'} |"
         )
     return "\n".join(lines) + "\n"
+
+
+def _unfinished_text(training: Sequence[str], unevaluated: Sequence[str]) -> str:
+    parts = list(training) + ([f"{_seed_ranges(unevaluated)} (trained, not evaluated yet)"] if unevaluated else [])
+    return ", ".join(parts) or "—"
 
 
 def _seed_ranges(seeds: Sequence[str]) -> str:

@@ -41,7 +41,7 @@ def test_every_metric_in_a_grid_that_fits_a_readme(tmp_path: Path) -> None:
     height, width = matplotlib.image.imread(path).shape[:2]
     assert width <= 1000 and height <= 0.8 * width, (width, height)
     methods = {key: members for key, members in group(runs).items()}
-    for scenario, merge in (("lane-change", False), ("yielding", True)):
+    for scenario, merge in (("lane-change", False), ("yielding", True), ("merging", False)):
         fig = learning_curves_figure(scenario, methods, smooth=2)
         titles = [ax.get_title() for ax in fig.axes if ax.get_visible()]
         expected = ["cumulative reward", "success rate", "average speed [m/s]", "safety cost", "comfort cost"]

@@ -70,7 +70,7 @@ def test_a_grid_report_names_missing_and_unevaluated_runs(tmp_path: Path, capsys
     assert agrl(["report", "--grid", str(grid)]) == 0
     coverage = (tmp_path / "report" / "coverage.md").read_text()
     assert "| AGRL | 3: 0-2 | — | — |" in coverage
-    assert "| AGRL-CosDir | 2: 0-1 | 2 (4/4 ep, not evaluated yet) | — |" in coverage
+    assert "| AGRL-CosDir | 2: 0-1 | 2 (trained, not evaluated yet) | — |" in coverage
     assert "| AGRL-TopK | 0 | — | 0-2 |" in coverage  # a method of the grid with no run at all is named
     assert "not evaluated yet" in capsys.readouterr().err
     figures = sorted(p.name for p in (tmp_path / "report").glob("fig*.png"))
