@@ -6,6 +6,8 @@ import collections
 import contextlib
 import ctypes
 import difflib
+import hashlib
+import hmac
 import json
 import signal
 import sys
@@ -115,13 +117,14 @@ def declare_json_object(
 
 def declare_fleet_key(node: Node) -> bytes | None:
     """The ``fleet_key_file`` parameter: a file holding a fleet's shared secret for signed checkpoint
-    announcements (a file, not the value: parameters can be read by anyone on the graph). None when empty."""
+    announcements and replay transitions (a file, not the value: parameters can be read by anyone on the graph).
+    None when empty."""
     path = declare(
         node,
         "fleet_key_file",
         "",
-        "file with the fleet's shared key: checkpoint announcements are signed (HMAC-SHA256) and unsigned or "
-        "wrongly signed ones refused; empty = no signatures",
+        "file with the fleet's shared key: checkpoint announcements and replay transitions are signed "
+        "(HMAC-SHA256) and unsigned or wrongly signed ones refused; empty = no signatures",
     )
     if not path:
         return None
@@ -132,6 +135,14 @@ def declare_fleet_key(node: Node) -> bytes | None:
     if len(key) < 16:
         raise ParameterError(f"{node.get_name()}: parameter fleet_key_file={path!r}: the key needs 16 bytes or more")
     return key
+
+
+def transition_hmac(key: bytes, msg: Any) -> str:
+    """HMAC-SHA256 (hex) of a replay transition: its data (header and row) as little-endian float64 bytes. The
+    layout is not signed: the codec accepts only the contract's."""
+    import numpy as np
+
+    return hmac.new(key, np.asarray(msg.data, dtype="<f8").tobytes(), hashlib.sha256).hexdigest()
 
 
 def drain(executor: SingleThreadedExecutor, seconds: float = DRAIN_S) -> None:

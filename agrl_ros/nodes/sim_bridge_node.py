@@ -30,11 +30,13 @@ from agrl_ros.nodes.common import (
     ParameterError,
     StartupError,
     declare,
+    declare_fleet_key,
     declare_json_object,
     drain,
     publisher,
     run_node,
     subscription,
+    transition_hmac,
 )
 from agrl_ros.nodes.recorder_node import RECORDER_NODE, RecorderWatch
 from msg_spec import (
@@ -124,6 +126,7 @@ class SimBridgeNode(Node):
             minimum=0.0,
         )
         self.publish_replay = declare(self, "publish_replay", True, "publish transitions on the replay topic")
+        self.fleet_key = declare_fleet_key(self)  # signs each transition; the HMACs go out in the "end" event
 
         import sim_bridge  # lazy: highway-env is slow to import, and parameters are checked first
         from sim_bridge.config import default_config
@@ -301,6 +304,7 @@ class SimBridgeNode(Node):
         timeouts, rejected_before = 0, self.rejected
         env_time = 0.0  # wall time inside env.step: the rest of wall_s is ROS and waiting
         backpressure_s = 0.0  # wall time waiting for room in the replay Outbox: 0 unless a learner stayed behind
+        signatures: list[str] = []  # with a fleet key: each published transition's HMAC, in step order
         started = time.perf_counter()
         self.pub_episode.publish(
             encode_json({"event": "start", "episode": episode, "scenario": self.scenario, "seed": self.seed + episode})
@@ -340,9 +344,12 @@ class SimBridgeNode(Node):
             metrics.add(reward, info)
             self.pub_step.publish(self.step_codec.encode_step(acted, reward, info, terminated, truncated, action))
             if self.publish_replay:
-                backpressure_s += self.replay_out.put(
-                    self.transition_codec.encode_transition(acted, obs, action, reward, next_obs, terminated, truncated)
+                transition = self.transition_codec.encode_transition(
+                    acted, obs, action, reward, next_obs, terminated, truncated
                 )
+                if self.fleet_key is not None:
+                    signatures.append(transition_hmac(self.fleet_key, transition))
+                backpressure_s += self.replay_out.put(transition)
             self.publish_clock()
             obs, step = next_obs, step + 1
         wall = time.perf_counter() - started
@@ -366,6 +373,7 @@ class SimBridgeNode(Node):
             "decision_latency_p50_ms": float(np.percentile(lat, 50)) if lat.size else None,
             "decision_latency_p99_ms": float(np.percentile(lat, 99)) if lat.size else None,
             "decision_latency_ms": [round(float(x), 4) for x in lat],
+            **({"replay_hmac": signatures} if self.fleet_key is not None and self.publish_replay else {}),
         }
         self.pub_episode.publish(encode_json(summary))
         log.info(

@@ -11,7 +11,8 @@ announced while the graph is still up. Offline mode reads the replay topic of a
 recording (``bag``), trains ``offline_epochs`` passes over it, writes and announces the final checkpoint and
 exits. A recording cut short by a crash trains on what it holds, with a warning. Transitions from another
 scenario (the bag's or the bridge's ``spec``) are refused; malformed rows are rejected, logged and counted;
-a run that made no update writes no checkpoint and exits 1.
+a run that made no update writes no checkpoint and exits 1. With ``fleet_key_file`` online transitions are
+learned from only with a valid HMAC from their bridge's "end" event (``SignedReplay``); a bag is trusted.
 
     ros2 run agrl_ros trainer_node --ros-args -r __ns:=/agrl -p checkpoint_dir:=/tmp/agrl -p checkpoint_every:=500
     ros2 run agrl_ros trainer_node --ros-args -r __ns:=/agrl -p "actors:=[car1, car2]"
@@ -20,6 +21,8 @@ a run that made no update writes no checkpoint and exits 1.
 
 from __future__ import annotations
 
+import hmac
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +42,7 @@ from agrl_ros.nodes.common import (
     run_node,
     subscription,
     topic_name,
+    transition_hmac,
 )
 from agrl_ros.offline import ActorStream, TransitionIntake, train_offline
 from msg_spec import (
@@ -46,11 +50,73 @@ from msg_spec import (
     SpecError,
     action_names,
     checkpoint_payload,
+    decode_header,
     decode_json,
     decode_spec,
     encode_json,
     feature_names,
 )
+
+
+class SignedReplay:
+    """With a fleet key, one actor's transitions are learned from only if signed: each waits here until its
+    bridge's "end" event brings the episode's HMACs (``replay_hmac``, one per step, in step order), or is checked
+    at once if they came first (the episode topic and the replay topic are not ordered with each other).
+    Arrival order is kept. A transition whose HMAC does not match is rejected ("wrong signature"), and one
+    without an HMAC once the end event of its episode (or of a later one) has come is rejected ("unsigned").
+    A wrong one does not use up its step's HMAC, so a forged copy cannot push out the bridge's own row."""
+
+    HELD = 20_000  # at most this many transitions and HMACs held per actor; beyond, the oldest go
+
+    def __init__(self, key: bytes, accept: Callable[[Any], None], reject: Callable[[Any, str], None]) -> None:
+        self.key, self.accept, self.reject = key, accept, reject
+        self.held: list[tuple[tuple[int, int], Any]] = []  # (episode, step), message; in arrival order
+        self.tags: dict[tuple[int, int], str] = {}
+        self.ended = -1  # the latest episode whose end event came
+
+    def transition(self, msg: Any) -> None:
+        try:
+            key = decode_header(msg)
+        except SpecError:
+            self.accept(msg)  # the intake rejects it for its header, and counts it
+            return
+        step = (key.episode, key.step)
+        if step in self.tags:
+            self._check(step, msg)
+            return
+        if step[0] <= self.ended:
+            self.reject(msg, self._unsigned(step))
+            return
+        self.held.append((step, msg))
+        if len(self.held) > self.HELD:
+            self.reject(self.held.pop(0)[1], "unsigned: held too long without an HMAC")
+
+    def end(self, episode: int, tags: Any) -> None:
+        """The end event of ``episode`` with its HMACs (anything but a list of strings counts as none)."""
+        if isinstance(tags, list) and all(isinstance(t, str) for t in tags):
+            self.tags.update(((episode, i), tag) for i, tag in enumerate(tags))
+            for old in list(self.tags)[: max(0, len(self.tags) - self.HELD)]:
+                del self.tags[old]
+        self.ended = max(self.ended, episode)
+        held, self.held = self.held, []
+        for step, msg in held:
+            if step in self.tags:
+                self._check(step, msg)
+            elif step[0] <= self.ended:
+                self.reject(msg, self._unsigned(step))
+            else:
+                self.held.append((step, msg))
+
+    @staticmethod
+    def _unsigned(step: tuple[int, int]) -> str:
+        return f"unsigned: no HMAC for episode {step[0]} step {step[1]} in its end event"
+
+    def _check(self, step: tuple[int, int], msg: Any) -> None:
+        if hmac.compare_digest(self.tags[step], transition_hmac(self.key, msg)):
+            del self.tags[step]
+            self.accept(msg)
+        else:
+            self.reject(msg, f"wrong signature (hmac) for episode {step[0]} step {step[1]}")
 
 
 class TrainerNode(Node):
@@ -142,6 +208,15 @@ class TrainerNode(Node):
             self.agent, self.scenario, self.features, self.actions, streams, self.get_logger()
         )
         self.actors = streams
+        self.signed = {
+            topic: SignedReplay(
+                self.fleet_key,
+                lambda msg, a=actor: self.learn(a, msg),
+                lambda msg, why, a=actor: self.intake.reject(a, why, msg),
+            )
+            for topic, actor in streams.items()
+            if self.fleet_key is not None
+        }
         self.status_out = LatchedStatus(self, "trainer_status", self.status)
         self.finished = False  # every actor done and received (announce_final_if_done)
         if self.mode == "online":
@@ -185,6 +260,14 @@ class TrainerNode(Node):
             self.get_logger().error(f"the spec of {actor.topic}: {actor.spec_problem}; they are rejected")
 
     def on_transition(self, actor: ActorStream, msg: Any) -> None:
+        if actor.topic in self.signed:
+            self.signed[actor.topic].transition(msg)
+        else:
+            self.learn(actor, msg)
+        self.status_out.changed()
+        self.announce_final_if_done()
+
+    def learn(self, actor: ActorStream, msg: Any) -> None:
         # No checkpoint before the first update: the decision node would swap in an untrained policy.
         if (
             self.intake.learn_from(actor, msg)
@@ -192,8 +275,6 @@ class TrainerNode(Node):
             and self.agent.step_count - self.last_saved_step >= self.checkpoint_every
         ):
             self.save_and_announce()
-        self.status_out.changed()
-        self.announce_final_if_done()
 
     def on_episode(self, actor: ActorStream, msg: Any) -> None:
         """An actor's episode events: "end" says how many transitions its bridge published, "done" that it
@@ -204,6 +285,9 @@ class TrainerNode(Node):
             return
         if event["event"] == "end" and isinstance(event.get("steps"), int):
             actor.published += event["steps"]
+            if actor.topic in self.signed and isinstance(event.get("episode"), int):
+                self.signed[actor.topic].end(event["episode"], event.get("replay_hmac"))
+                self.status_out.changed()
         elif event["event"] == "done":
             actor.done = True
         self.announce_final_if_done()
@@ -271,6 +355,9 @@ class TrainerNode(Node):
                 self.save_and_announce()
             except Exception as err:  # noqa: BLE001 - shutting down: report, do not mask the exit
                 self.get_logger().error(f"final checkpoint not written: {err}")
+        held = sum(len(signed.held) for signed in self.signed.values())
+        if held:  # their episodes' end events never came: neither learned from nor rejected
+            self.get_logger().warning(f"{held} transitions were still waiting for their HMACs")
         self.status_out.close()
         self.get_logger().info(f"per actor (received, lost, rejected): {self.status()['actors']}")
 
