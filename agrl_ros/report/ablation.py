@@ -37,6 +37,7 @@ ORDER = (
     "agrl-signflip",
     "agrl-topk",
 )
+ABLATIONS = frozenset(ORDER) - {"agrl", "kan-idrl"}  # without one of these, runs are a main comparison, no ablation
 
 
 def colours(groups: Sequence[GroupKey]) -> dict[GroupKey, int]:
@@ -45,7 +46,8 @@ def colours(groups: Sequence[GroupKey]) -> dict[GroupKey, int]:
 
 
 def plot_ablation(runs: Sequence[Run], out: Path, smooth: int = 10) -> list[Path]:
-    """Fig. 7 and Fig. 8 for every scenario where at least two of a figure's methods have runs, and the summary."""
+    """Fig. 7 and Fig. 8 for every scenario where at least two of a figure's methods have runs, one of them an
+    ablation (AGRL beside KAN-IDRL alone is the main comparison, ``plot_learning_curves``), and the summary."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -61,7 +63,8 @@ def plot_ablation(runs: Sequence[Run], out: Path, smooth: int = 10) -> list[Path
         for name, (title, methods) in FIGURES.items():
             chosen = {key: rs for key, rs in mine.items() if key.method in methods}
             chosen = dict(sorted(chosen.items(), key=lambda kv: methods.index(kv[0].method)))
-            if len({key.method for key in chosen}) < 2:
+            present = {key.method for key in chosen}
+            if len(present) < 2 or not present & ABLATIONS:
                 continue
             missing = [label(m) for m in methods if m not in {key.method for key in chosen}]
             heading = f"{scenario}, {title}" + (f" (no runs yet: {', '.join(missing)})" if missing else "")
@@ -70,7 +73,7 @@ def plot_ablation(runs: Sequence[Run], out: Path, smooth: int = 10) -> list[Path
             fig.savefig(path, dpi=100)
             plt.close(fig)
             written.append(path)
-        if any(m in ORDER for m in {key.method for key in mine}):
+        if {key.method for key in mine} & ABLATIONS:
             fig = summary_figure(scenario, mine, palette)
             path = out / f"ablation_summary_{scenario}.png"
             fig.savefig(path, dpi=100)

@@ -83,7 +83,10 @@ def test_ablation_figures_keep_cost_bands_above_zero_and_name_missing_methods(tm
     for method in ("agrl", "agrl-wo-ase", "agrl-wo-pa"):
         for seed in range(4):
             make_run(tmp_path / f"{method}-s{seed}", method, seed, list(rng.normal(5, 3, 12)), episodes=12)
-    runs = report.find_runs([tmp_path])
+    make_run(tmp_path / "main" / "kan-idrl-s0", "kan-idrl", 0, list(rng.normal(5, 3, 12)), episodes=12)
+    main_comparison = [r for r in report.find_runs([tmp_path]) if r.method in ("agrl", "kan-idrl")]
+    assert plot_ablation(main_comparison, tmp_path / "main", smooth=3) == []  # AGRL vs KAN-IDRL is no ablation
+    runs = [r for r in report.find_runs([tmp_path]) if r.method != "kan-idrl"]
     import matplotlib.image
 
     paths = plot_ablation(runs, tmp_path, smooth=3)
