@@ -49,6 +49,7 @@ from msg_spec import (
     StepKey,
     TransitionCodec,
     action_names,
+    announcement_hmac,
     check_answer,
     decode_header,
     encode_json,
@@ -205,6 +206,13 @@ class SimBridgeNode(Node):
         if self.answer is None:
             self.answer = (action, explored)
 
+    def publish_event(self, event: dict[str, Any]) -> None:
+        """An episode event; with a fleet key signed like a checkpoint announcement (its "hmac"), so that a trainer
+        takes no "end" (its count, its replay HMACs) or "done" from anyone else."""
+        if self.fleet_key is not None:
+            event["hmac"] = announcement_hmac(event, self.fleet_key)
+        self.pub_episode.publish(encode_json(event))
+
     def sim_time(self) -> float:
         """Simulation time of the run: the episode's start plus the env's own time, which restarts at 0."""
         return self.episode_start_time + float(self.env.unwrapped.time)
@@ -289,7 +297,7 @@ class SimBridgeNode(Node):
                 f"{self.replay_out.pending()} transitions still unpublished after {FLUSH_S:.0f} s: a replay reader "
                 "holds the writer up"
             )
-        self.pub_episode.publish(encode_json({"event": "done", "episodes": episode, "scenario": self.scenario}))
+        self.publish_event({"event": "done", "episodes": episode, "scenario": self.scenario})
         drain(executor)
         return 0
 
@@ -306,8 +314,8 @@ class SimBridgeNode(Node):
         backpressure_s = 0.0  # wall time waiting for room in the replay Outbox: 0 unless a learner stayed behind
         signatures: list[str] = []  # with a fleet key: each published transition's HMAC, in step order
         started = time.perf_counter()
-        self.pub_episode.publish(
-            encode_json({"event": "start", "episode": episode, "scenario": self.scenario, "seed": self.seed + episode})
+        self.publish_event(
+            {"event": "start", "episode": episode, "scenario": self.scenario, "seed": self.seed + episode}
         )
         step, done = 0, False
         next_tick = time.monotonic()
@@ -375,7 +383,7 @@ class SimBridgeNode(Node):
             "decision_latency_ms": [round(float(x), 4) for x in lat],
             **({"replay_hmac": signatures} if self.fleet_key is not None and self.publish_replay else {}),
         }
-        self.pub_episode.publish(encode_json(summary))
+        self.publish_event(summary)
         log.info(
             f"episode {episode}: return {summary['return']:.2f}, success {summary['success']}, collision "
             f"{summary['collision']}, {step} steps, {summary['steps_per_s']:.1f} steps/s, decision latency "

@@ -49,6 +49,7 @@ from msg_spec import (
     SCENARIOS,
     SpecError,
     action_names,
+    announcement_hmac,
     checkpoint_payload,
     decode_header,
     decode_json,
@@ -219,6 +220,7 @@ class TrainerNode(Node):
         }
         self.status_out = LatchedStatus(self, "trainer_status", self.status)
         self.finished = False  # every actor done and received (announce_final_if_done)
+        self.refused_events = 0  # with a fleet key: episode events without a valid signature
         if self.mode == "online":
             for actor in self.actors.values():
                 subscription(self, "replay", lambda msg, a=actor: self.on_transition(a, msg), under=actor.name)
@@ -283,6 +285,17 @@ class TrainerNode(Node):
             event = decode_json(msg, ("event",))
         except SpecError:
             return
+        if self.fleet_key is not None and not (
+            isinstance(event.get("hmac"), str)
+            and hmac.compare_digest(event["hmac"], announcement_hmac(event, self.fleet_key))
+        ):
+            self.refused_events += 1
+            self.get_logger().warning(
+                f"ignoring an unsigned or wrongly signed {event['event']!r} event on {actor.topic} "
+                f"({self.refused_events} in all)",
+                throttle_duration_sec=5.0,
+            )
+            return
         if event["event"] == "end" and isinstance(event.get("steps"), int):
             actor.published += event["steps"]
             if actor.topic in self.signed and isinstance(event.get("episode"), int):
@@ -342,6 +355,7 @@ class TrainerNode(Node):
             "updates": self.intake.updates,
             "rejected": self.intake.rejected,
             "lost": self.intake.lost(),
+            "refused_events": self.refused_events,
             "last_checkpoint_step": self.last_saved_step,
         }
 
