@@ -83,6 +83,7 @@ def _training_clock(csv_path: Path) -> float | None:
 def training_times(dirs: list[str]) -> list[dict]:
     """Per (method, road engine, learner): finished runs, decisions and training wall time from done.json."""
     groups: dict[tuple[str, str, str], list[dict]] = defaultdict(list)
+    batch_sizes: dict[tuple[str, str, str], int] = {}
     for d in map(Path, dirs):
         for done in sorted(d.rglob("done.json")):
             meta = json.loads((done.parent / "run.json").read_text())
@@ -92,6 +93,7 @@ def training_times(dirs: list[str]) -> list[dict]:
             engine = (meta.get("env_config") or {}).get("road_engine", "fast")
             seeds = meta.get("batched_seeds")
             learner = f"seed-batched ({len(seeds)} seeds)" if seeds else "one-seed loop"
+            batch_sizes[meta["method"], engine, learner] = len(seeds) if seeds else 1
             wall = _training_clock(done.parent / "episodes.csv")
             if wall:
                 groups[meta["method"], engine, learner].append(
@@ -110,9 +112,14 @@ def training_times(dirs: list[str]) -> list[dict]:
                 "wall_s_mean": float(wall.mean()),
                 "wall_s_std": float(wall.std(ddof=1)) if len(wall) > 1 else 0.0,
                 "decisions_mean": float(decisions.mean()),
-                # a batch trains its seeds together: its decisions/s is every seed's decisions over the batch's wall
-                "decisions_per_s": float(
-                    decisions.sum() / wall.max() if learner.startswith("seed-batched") else (decisions / wall).mean()
+                # a batch trains its seeds together: its decisions/s is every seed's decisions over the batch's
+                # wall, so it needs the whole batch (None while some of its seeds have not finished)
+                "decisions_per_s": (
+                    float((decisions / wall).mean())
+                    if not learner.startswith("seed-batched")
+                    else float(decisions.sum() / wall.max())
+                    if len(members) % batch_sizes[method, engine, learner] == 0
+                    else None
                 ),
                 "folders": sorted({str(Path(m["run"]).parent) for m in members}),
             }
@@ -177,7 +184,7 @@ def main(args: argparse.Namespace) -> int:
             print(
                 f"  {r['method']:<16} {r['engine']:<5} {r['learner']:<26} {r['runs']:>3} runs  "
                 f"{r['wall_s_mean']:8.1f} ± {r['wall_s_std']:6.1f} s  {r['decisions_mean']:9.0f} decisions  "
-                f"{r['decisions_per_s']:7.0f} decisions/s"
+                + (f"{r['decisions_per_s']:7.0f} decisions/s" if r["decisions_per_s"] else "batch not finished")
             )
     if args.json:
         print(json.dumps({"baseline": args.baseline, "methods": rows, "training": training}))

@@ -31,8 +31,11 @@ def test_engines_and_learners_stay_apart(tmp_path: Path) -> None:
     make_run(tmp_path / "a" / "agrl-s2", "agrl", "fast", 1.0, 1000, resumed=True)  # its clock missed a segment
     make_run(tmp_path / "b" / "agrl-s0", "agrl", "jit", 50.0, 1000, batch=2)
     make_run(tmp_path / "b" / "agrl-s1", "agrl", "jit", 40.0, 1200, batch=2)
-    rows = {(r["engine"], r["learner"]): r for r in training_times([str(tmp_path)])}
+    make_run(tmp_path / "c" / "dueling-s0", "dueling", "jit", 40.0, 1200, batch=3)  # 1 of its batch's 3 seeds done
+    rows = {(r["engine"], r["learner"]): r for r in training_times([str(tmp_path)]) if r["method"] == "agrl"}
     assert sorted(rows) == [("fast", "one-seed loop"), ("jit", "seed-batched (2 seeds)")]
+    (partial,) = [r for r in training_times([str(tmp_path)]) if r["method"] == "dueling"]
+    assert partial["decisions_per_s"] is None  # a batch's rate needs all of its seeds
     one = rows["fast", "one-seed loop"]
     assert one["runs"] == 2 and one["wall_s_mean"] == 200.0
     assert one["decisions_per_s"] == pytest.approx((1000 / 100 + 1500 / 300) / 2)
