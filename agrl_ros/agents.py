@@ -13,7 +13,7 @@ from __future__ import annotations
 
 import copy
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -94,8 +94,18 @@ class Agent:
         # foreach: Adam's multi-tensor path, bit-identical to the per-tensor loop here (checked), fewer dispatches
         self.optimizer = torch.optim.Adam(groups, foreach=True)
         self.replay = ReplayBuffer(self.config.buffer_size, len(self.feature_names), seed)
-        self.policy = AttributionGuidedPolicy(model, self.feature_names, self.spec.metric, seed)
+        self.policy = AttributionGuidedPolicy(
+            model,
+            self.feature_names,
+            self.spec.metric,
+            seed,
+            pick=self.spec.pick,
+            perturbation=self.config.perturbation,
+        )
         self.schedule = EpsilonSchedule(self.config.eps_start, self.config.eps_end, self.config.eps_decay)
+        # shielded exploration: which maneuvers an exploratory step may take (the scenario's default observation
+        # ranges and lanes; the training loops set the one for their env's config, ``use_env_config``)
+        self.shield = shield_for(scenario) if self.spec.shield else None
         self.step_count = 0  # transitions observed (the ε schedule's t)
         self.update_count = 0
 
@@ -112,7 +122,12 @@ class Agent:
         """
         epsilon = self.epsilon if explore else 0.0
         attribution = attribution and isinstance(self.model, PAEKAN)  # LRP-KAN exists for KAN backbones only
-        return self.policy.decide(obs, epsilon, attribution=attribution)
+        return self.policy.decide(obs, epsilon, attribution=attribution, candidates=self.shield)
+
+    def use_env_config(self, config: dict[str, Any] | None) -> None:
+        """Shield with the supervisor of the env the agent trains in (its observation ranges, lane count)."""
+        if self.shield is not None and config is not None:
+            self.shield = shield_for(self.scenario, config)
 
     def observe(
         self, obs: np.ndarray, action: int, reward: float, next_obs: np.ndarray, terminated: bool, truncated: bool
@@ -248,6 +263,14 @@ class Agent:
         return agent
 
 
+def shield_for(scenario: str, config: dict[str, Any] | None = None) -> Callable[[np.ndarray], np.ndarray]:
+    """``Supervisor.allowed`` in enforce mode for ``scenario`` (with an env's ``config`` where given)."""
+    from agrl_ros.supervisor import Supervisor
+
+    supervisor = Supervisor(scenario, "enforce") if config is None else Supervisor.from_config(scenario, config)
+    return supervisor.allowed
+
+
 def _prior_importance(prior: Prior | str | os.PathLike | Tensor, feature_names: Sequence[str]) -> tuple[Tensor, dict]:
     if isinstance(prior, Tensor):
         return prior.float(), {"source": "tensor"}
@@ -258,9 +281,10 @@ def _prior_importance(prior: Prior | str | os.PathLike | Tensor, feature_names: 
     return prior.importance, {"source": str(prior.path), "scenario": prior.scenario}
 
 
-def build_model_for(spec: MethodSpec, n_features: int, n_actions: int) -> nn.Module:
+def build_model_for(spec: MethodSpec, n_features: int, n_actions: int, gate_scale: float = 2.0) -> nn.Module:
+    """The method's Q-network; ``gate_scale`` is λ of a gated PAE-KAN (``TrainConfig.gate_scale``)."""
     if spec.backbone == "kan":
-        return PAEKAN(n_features, n_actions, gate=spec.gate)
+        return PAEKAN(n_features, n_actions, gate=spec.gate, gate_scale=float(gate_scale))
     return MLPQNetwork(n_features, n_actions, hidden=(256, 256), dueling=spec.dueling)
 
 
@@ -282,7 +306,7 @@ def build_agent(
     spec = method_spec(method)
     config = scenario_config(scenario, **overrides)
     torch.manual_seed(seed)
-    model = build_model_for(spec, len(feature_names), len(action_names))
+    model = build_model_for(spec, len(feature_names), len(action_names), config.gate_scale)
     prior_info: dict[str, Any] = {}
     if spec.prior:
         if prior is None:

@@ -244,6 +244,7 @@ def train_seeds(
     tensorboard: bool = True,
     update: str = "auto",
     profile: dict[str, float] | None = None,
+    variant: str | None = None,
     **overrides: Any,
 ) -> list[dict[str, Any]]:
     """``training.train`` for every seed at once; ``outs[i]`` is seed ``seeds[i]``'s run directory.
@@ -251,7 +252,7 @@ def train_seeds(
     Returns one summary per seed, as ``train`` does. ``update``: ``torch`` (each seed's ``Agent.learn``, the
     reference), ``fused`` (the KAN methods' compiled step) or ``auto``. A CSV row's ``wall_s`` is the batch's
     wall clock: the seeds share it. ``profile``, if given, receives the seconds spent in ``act``, ``env`` and
-    ``update`` (what ``agrl bench train --seeds`` splits a decision into).
+    ``update`` (what ``agrl bench train --seeds`` splits a decision into). ``variant``: as ``train``'s.
     """
     if len(seeds) != len(outs) or len(set(seeds)) != len(seeds):
         raise ValueError("train_seeds needs one run directory per seed and no seed twice")
@@ -266,7 +267,7 @@ def train_seeds(
         for i, (seed, out) in enumerate(zip(seeds, outs, strict=True)):
             out = Path(out)
             out.mkdir(parents=True, exist_ok=True)
-            meta = run_meta(scenario, method, seed, episodes, max_steps, prior, env_config, overrides)
+            meta = run_meta(scenario, method, seed, episodes, max_steps, prior, env_config, overrides, variant)
             meta.update(update=path, batched_seeds=list(seeds))
             last = out / LAST
             agent, done, wall = start_agent(last if resume else None, scenario, method, seed, prior, envs, overrides)

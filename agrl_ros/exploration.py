@@ -4,6 +4,20 @@ On an exploratory step (probability ε) the agent takes the action whose LRP-KAN
 when the state is perturbed a little, instead of a random one. ``metric`` chooses how "moves most" is
 measured: ``euclidean`` is AGRL's D_a (eq. 21); ``cosine``, ``signflip`` and ``topk`` are the §5.4.2
 ablations; ``random`` is ordinary ε-greedy (KAN-IDRL, the DQN family, AGRL without ASE).
+
+``pick`` chooses how D_a becomes the exploratory action: ``argmax`` is eq. 23 (AGRL and its ablations);
+``sample`` is this project's rule (method ``agrl-dsample``, docs/exploration.md), fixed before any run:
+
+    p_a = (1 − β)·D_a / Σ_b D_b + β / |A|,   β = ``SAMPLE_UNIFORM_SHARE`` = 0.5   (uniform where Σ_b D_b = 0)
+
+It keeps AGRL's idea (a larger D_a, a likelier pick; the order of the actions by p is the order by D_a)
+but cannot collapse onto one action: every action keeps at least β/|A| (1/6 of the exploratory picks with
+3 actions, 1/10 with 5) and none gets more than 1 − β + β/|A|, whatever the scale of D.
+
+``perturbation`` chooses s̃: ``additive`` is eq. 19–20, s̃ = clip(s + N(0, σ_i²), −1, 1) (every method);
+``multiplicative`` is Algorithm 1 line 6, s̃ = clip(s + N(0, σ_i² s_i²), −1, 1), with Table 1's σ_i (a
+sensitivity check, issue 20 item 4). Both draw the same standard-normal numbers, so the random stream and
+every greedy decision are the same under either.
 """
 
 from __future__ import annotations
@@ -16,6 +30,7 @@ import numpy as np
 import torch
 
 from agrl_ros.attribution import RULES, rule_reference
+from agrl_ros.hyperparams import PERTURBATIONS
 from agrl_ros.inference import DecisionArrays, make_engine
 from agrl_ros.models import PAEKAN
 
@@ -23,6 +38,8 @@ from agrl_ros.models import PAEKAN
 # Eq. 19 (additive N(0, σ_i²)) is used, not Algorithm 1's N(0, σ² s²): eq. 19–20 and Table 1 are explicit.
 PERTURBATION_SIGMA = {"presence": 0.0, "x": 0.03, "y": 0.03, "vx": 0.02, "vy": 0.02, "ax": 0.01}
 METRICS = ("euclidean", "cosine", "signflip", "topk", "random")
+PICKS = ("argmax", "sample")  # eq. 23; this project's D_a-proportional mixture with uniform
+SAMPLE_UNIFORM_SHARE = 0.5  # β of the ``sample`` pick, fixed before its runs (docs/exploration.md)
 TOP_K = 5  # §5.5 compares top-5 feature sets
 
 
@@ -35,14 +52,26 @@ def perturbation_scales(feature_names: Sequence[str]) -> np.ndarray:
         raise ValueError(f"no perturbation scale for feature type {err.args[0]!r}; known: {known}") from None
 
 
-def perturb(states: np.ndarray, sigma: np.ndarray, rng: np.random.Generator) -> np.ndarray:
-    """Eq. 19–20: s̃ = clip(s + N(0, σ²), −1, 1); features with σ = 0 (presence) are returned unchanged."""
-    return perturb_with(states, rng.standard_normal(states.shape, dtype=np.float32), sigma)
+def perturb(states: np.ndarray, sigma: np.ndarray, rng: np.random.Generator, form: str = "additive") -> np.ndarray:
+    """Eq. 19–20: s̃ = clip(s + N(0, σ²), −1, 1) (``form="multiplicative"``: Algorithm 1's N(0, σ² s²));
+    features with σ = 0 (presence) are returned unchanged."""
+    return perturb_with(states, rng.standard_normal(states.shape, dtype=np.float32), sigma, form)
 
 
-def perturb_with(states: np.ndarray, noise: np.ndarray, sigma: np.ndarray) -> np.ndarray:
+def perturbation_noise(states: np.ndarray, noise: np.ndarray, form: str) -> np.ndarray:
+    """The standard-normal draws in the units that s̃ = clip(s + noise·σ, −1, 1) takes: as drawn for eq. 19,
+    times s (float32) for Algorithm 1's N(0, σ² s²). The fused kernel is given this, so both paths form s̃
+    with the same float32 operations in the same order."""
+    if form == "additive":
+        return noise
+    if form == "multiplicative":
+        return noise * states
+    raise ValueError(f"unknown perturbation {form!r}; choose from {PERTURBATIONS}")
+
+
+def perturb_with(states: np.ndarray, noise: np.ndarray, sigma: np.ndarray, form: str = "additive") -> np.ndarray:
     """``perturb`` with its standard-normal draws given (the fused kernel forms the same s̃ from them)."""
-    return np.clip(states + noise * sigma, -1.0, 1.0)
+    return np.clip(states + perturbation_noise(states, noise, form) * sigma, -1.0, 1.0)
 
 
 def attribution_change(r: np.ndarray, r_tilde: np.ndarray, metric: str = "euclidean", k: int = TOP_K) -> np.ndarray:
@@ -91,6 +120,33 @@ def argmax_random_ties(values: np.ndarray, rng: np.random.Generator) -> int:
     return best[0] if len(best) == 1 else int(rng.choice(best))
 
 
+def argmax_among(values: np.ndarray, allowed: np.ndarray, rng: np.random.Generator) -> int:
+    """``argmax_random_ties`` over the actions ``allowed`` (bool [A]) marks, or over all of them where it marks
+    none: the exploratory pick of shielded exploration."""
+    allowed = np.asarray(allowed, dtype=bool)
+    if not allowed.any() or allowed.all():
+        return argmax_random_ties(values, rng)
+    return argmax_random_ties(np.where(allowed, np.asarray(values, dtype=np.float64), -np.inf), rng)
+
+
+def sample_probabilities(values: np.ndarray, uniform_share: float = SAMPLE_UNIFORM_SHARE) -> np.ndarray:
+    """The ``sample`` pick's p_a = (1 − β)·D_a / Σ_b D_b + β/|A| (float64; uniform where Σ_b D_b is 0)."""
+    d = np.asarray(values, dtype=np.float64).ravel()
+    total = d.sum()
+    uniform = np.full(d.size, 1.0 / d.size)
+    if not total > 0.0:  # every D_a is 0 (or not finite): nothing to prefer
+        return uniform
+    return (1.0 - uniform_share) * (d / total) + uniform_share * uniform
+
+
+def sample_by_sensitivity(values: np.ndarray, rng: np.random.Generator) -> int:
+    """One action drawn from ``sample_probabilities(values)``: one uniform draw u, the first a whose
+    cumulative probability exceeds u (``Generator.choice(p=...)``'s inverse-CDF rule, one draw per pick)."""
+    cumulative = np.cumsum(sample_probabilities(values))
+    u = rng.random() * cumulative[-1]
+    return int(min(np.searchsorted(cumulative, u, side="right"), cumulative.size - 1))
+
+
 @dataclass
 class Decision:
     """One decision and everything behind it (what the decision node publishes).
@@ -132,12 +188,17 @@ class AttributionGuidedPolicy:
         metric: str = "euclidean",
         seed: int = 0,
         attribution: str = "lrp",
+        pick: str = "argmax",
+        perturbation: str = "additive",
     ) -> None:
         if metric not in METRICS:
             raise ValueError(f"unknown exploration metric {metric!r}; choose from {METRICS}")
         if attribution not in RULES:
             raise ValueError(f"unknown attribution rule {attribution!r}; choose from {RULES}")
+        if pick not in PICKS or perturbation not in PERTURBATIONS:
+            raise ValueError(f"pick {pick!r} / perturbation {perturbation!r}: choose from {PICKS} / {PERTURBATIONS}")
         self.model, self.metric, self.attribution = model, metric, attribution
+        self.pick, self.perturbation = pick, perturbation
         self.reference = rule_reference(attribution, feature_names)  # None for the paper's rule
         self.sigma = perturbation_scales(feature_names)
         if len(self.sigma) != model.n_features:
@@ -162,9 +223,11 @@ class AttributionGuidedPolicy:
         noise = self.rng.standard_normal(states.shape, dtype=np.float32)  # what perturb draws, in its order
         fused = getattr(self.engine, "decision", None)
         if fused is not None:
+            noise = perturbation_noise(states, noise, self.perturbation)  # the additive form: the draws as they are
             return fused(states, noise, self.sigma, metric, TOP_K, self.reference)
         batch = states.shape[0]
-        both = np.concatenate([states, perturb_with(states, noise, self.sigma)]).astype(np.float32, copy=False)
+        perturbed = perturb_with(states, noise, self.sigma, self.perturbation)
+        both = np.concatenate([states, perturbed]).astype(np.float32, copy=False)
         out = self.engine(both)
         r, r_tilde = out.relevance[:batch], out.relevance[batch:]
         explained = out if self.reference is None else self.engine(both[:batch], self.reference)
@@ -182,8 +245,10 @@ class AttributionGuidedPolicy:
         epsilon: float,
         attribution: bool = True,
         on_action: Callable[[int, bool], None] | None = None,
+        candidates: Callable[[np.ndarray], np.ndarray] | None = None,
     ) -> Decision:
-        """Eq. 24 / Alg. 1: greedy with probability 1 − ε, else argmax_a D_a (a uniform action for ``random``).
+        """Eq. 24 / Alg. 1: greedy with probability 1 − ε, else argmax_a D_a (a uniform action for ``random``,
+        a draw from ``sample_probabilities(D)`` for ``pick="sample"``).
 
         This is the one ε-greedy decision: training (``Agent.act``) and the decision node both call it.
         ``attribution=False``: LRP only where it decides the action (an exploratory step of an attribution
@@ -192,6 +257,10 @@ class AttributionGuidedPolicy:
         that is after a forward pass of s without LRP, before the attribution pass, so a caller that acts
         on the action (the decision node's maneuver) does not wait for the attributions. The random draws,
         and so the decisions, are the same with or without it, and with or without ``attribution``.
+        ``candidates(state) -> bool[A]``, if given, is asked on exploratory steps only and limits the exploratory
+        argmax D_a pick (an attribution metric's, ``pick="argmax"``) to the actions it allows, or leaves all of
+        them where it allows none (shielded exploration, method ``agrl-shielded``:
+        ``agrl_ros.supervisor.Supervisor.allowed``); it draws nothing from the policy's RNG.
         """
         explore = bool(self.rng.random() < epsilon)
         state = np.asarray(state, dtype=np.float32).reshape(1, -1)
@@ -224,6 +293,10 @@ class AttributionGuidedPolicy:
             decision.action = int(q.argmax())
         elif self.metric == "random":
             decision.action = int(self.rng.integers(len(q)))
+        elif self.pick == "sample":
+            decision.action = sample_by_sensitivity(decision.attribution_change, self.rng)
+        elif candidates is not None:
+            decision.action = argmax_among(decision.attribution_change, candidates(state[0]), self.rng)
         else:
             decision.action = argmax_random_ties(decision.attribution_change, self.rng)
         if on_action is not None and explore:

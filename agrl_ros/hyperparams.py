@@ -9,6 +9,8 @@ from __future__ import annotations
 from dataclasses import dataclass, fields, replace
 from typing import Any
 
+PERTURBATIONS = ("additive", "multiplicative")  # TrainConfig.perturbation: eq. 19, Algorithm 1 line 6
+
 
 @dataclass(frozen=True)
 class TrainConfig:
@@ -24,6 +26,9 @@ class TrainConfig:
     learning_starts: int = 256  # first update once the buffer holds one batch
     train_every: int = 1  # gradient steps every this many decisions
     grad_clip: float = 10.0  # max gradient norm (keeps early KAN updates from blowing up the splines)
+    # sensitivity settings (issue 20 item 4); the defaults are what every method of the paper's comparison runs
+    perturbation: str = "additive"  # s̃ for D_a: eq. 19 ("additive") or Algorithm 1's N(0, σ²s²) ("multiplicative")
+    gate_scale: float = 2.0  # λ of the prior-attention gate g = λ·σ(z) (eq. 6); 2 makes z = 0 the uniform g = 1
 
 
 @dataclass(frozen=True)
@@ -55,6 +60,8 @@ class MethodSpec:
     gate: bool = False  # KAN only: prior-attention gate (PAE-KAN)
     prior: bool = False  # gate initialised from a global prior (eq. 16–17); False → uniform g = 1
     metric: str = "random"  # exploration: exploration.METRICS
+    pick: str = "argmax"  # how D_a picks the exploratory action: exploration.PICKS (eq. 23 or the mixture)
+    shield: bool = False  # exploratory picks only among the maneuvers the safety supervisor allows (issue 24)
     intrinsic: str | None = None  # "rnd", "icm", "simhash" (agrl_ros.intrinsic)
     label: str = ""
 
@@ -71,6 +78,12 @@ METHODS: dict[str, MethodSpec] = {
     "agrl-cosdir": MethodSpec("kan", gate=True, prior=True, metric="cosine", label="AGRL-CosDir"),
     "agrl-signflip": MethodSpec("kan", gate=True, prior=True, metric="signflip", label="AGRL-SignFlip"),
     "agrl-topk": MethodSpec("kan", gate=True, prior=True, metric="topk", label="AGRL-TopK"),
+    # beyond the paper (issue 20 item 5): AGRL with the exploratory action drawn from a D_a-proportional
+    # mixture with uniform instead of argmax D_a (exploration.sample_probabilities, docs/exploration.md)
+    "agrl-dsample": MethodSpec("kan", gate=True, prior=True, metric="euclidean", pick="sample", label="AGRL-DSample"),
+    # issue 24's shielded exploration: AGRL whose exploratory argmax D_a is taken among the maneuvers that
+    # agrl_ros.supervisor allows (all of them where it allows none); greedy steps are AGRL's
+    "agrl-shielded": MethodSpec("kan", gate=True, prior=True, metric="euclidean", shield=True, label="AGRL-Shielded"),
     "rnd": MethodSpec("mlp", intrinsic="rnd", label="RND"),
     "icm": MethodSpec("mlp", intrinsic="icm", label="ICM"),
     "simhash": MethodSpec("mlp", intrinsic="simhash", label="SimHash"),
@@ -85,7 +98,12 @@ def scenario_config(scenario: str, **overrides: Any) -> TrainConfig:
     bad = set(overrides) - known
     if bad:
         raise ValueError(f"unknown training settings {sorted(bad)}; known: {sorted(known)}")
-    return replace(SCENARIOS[scenario], **overrides)
+    config = replace(SCENARIOS[scenario], **overrides)
+    if config.perturbation not in PERTURBATIONS:
+        raise ValueError(f"unknown perturbation {config.perturbation!r}; choose from {list(PERTURBATIONS)}")
+    if not config.gate_scale > 0:
+        raise ValueError(f"gate_scale must be positive, got {config.gate_scale!r}")
+    return config
 
 
 def method_spec(method: str) -> MethodSpec:

@@ -63,9 +63,12 @@ def train(
     max_steps: int | None = None,
     progress: bool = True,
     tensorboard: bool = True,
+    variant: str | None = None,
     **overrides: Any,
 ) -> dict[str, Any]:
     """Train ``method`` on ``scenario`` for ``episodes`` (Table 2's count by default); returns a summary.
+
+    ``variant``: the name a grid gives this method with its settings (``agrl_ros.sweep``), written to run.json.
 
     ``max_steps`` also ends the run after the episode in which the agent's decision count reaches it: a
     budget equal in samples for every method when the machine cannot afford Table 2's episode count.
@@ -78,7 +81,7 @@ def train(
     out.mkdir(parents=True, exist_ok=True)
     episodes = int(episodes if episodes is not None else scenario_config(scenario).episodes)
     last = out / LAST
-    meta = run_meta(scenario, method, seed, episodes, max_steps, prior, env_config, overrides)
+    meta = run_meta(scenario, method, seed, episodes, max_steps, prior, env_config, overrides, variant)
     envs = loop_env(scenario, env_config)
     agent, done, wall_offset = start_agent(last if resume else None, scenario, method, seed, prior, envs, overrides)
     env = LearnerEnv(envs, agent)
@@ -123,11 +126,13 @@ def run_meta(
     prior: Any,
     env_config: dict[str, Any] | None,
     overrides: dict[str, Any],
+    variant: str | None = None,
 ) -> dict[str, Any]:
-    """What ``run.json`` says was run (``agrl report`` and ``agrl sweep`` read it)."""
-    return {
+    """What ``run.json`` says was run (``agrl report`` and ``agrl sweep`` read it). A grid's variant of a method
+    is reported under its own name: ``method`` is the variant's, ``variant_of`` the method trained."""
+    meta = {
         "scenario": scenario,
-        "method": method,
+        "method": variant or method,
         "seed": seed,
         "episodes": episodes,
         "max_steps": max_steps,
@@ -135,6 +140,9 @@ def run_meta(
         "env_config": env_config or {},
         "overrides": overrides,
     }
+    if variant:
+        meta["variant_of"] = method
+    return meta
 
 
 def run_summary(out: Path, log: RunLog, agent: Agent) -> dict[str, Any]:
@@ -163,15 +171,19 @@ def warn_if_no_updates(agent: Agent) -> None:
 def start_agent(
     last: Path | None, scenario: str, method: str, seed: int, prior: Any, env: Any, overrides: dict[str, Any]
 ) -> tuple[Agent, int, float]:
-    """(agent, episodes done, wall seconds spent): resumed from ``last`` if it exists, else a fresh agent."""
+    """(agent, episodes done, wall seconds spent): resumed from ``last`` if it exists, else a fresh agent. A
+    shielded agent is given the supervisor of ``env``'s config."""
     if last is not None and last.exists():
         agent = Agent.load(last)
         if (agent.scenario, agent.method) != (scenario, method):
             raise ValueError(f"{last} is a {agent.method} run on {agent.scenario}, not {method} on {scenario}")
         extra = agent_extra(last)
-        return agent, int(extra.get("episodes_done", 0)), float(extra.get("wall_s", 0.0))
-    features, actions = env_names(env)
-    return build_agent(method, features, actions, scenario, seed, prior=prior, **overrides), 0, 0.0
+        done, wall = int(extra.get("episodes_done", 0)), float(extra.get("wall_s", 0.0))
+    else:
+        features, actions = env_names(env)
+        agent, done, wall = build_agent(method, features, actions, scenario, seed, prior=prior, **overrides), 0, 0.0
+    agent.use_env_config(getattr(env.unwrapped, "config", None))
+    return agent, done, wall
 
 
 def agent_extra(path: Path) -> dict[str, Any]:

@@ -133,3 +133,29 @@ def test_agrl_train_seeds_writes_one_run_directory_per_seed(tmp_path):
         timeout=120,
     )
     assert bad.returncode == 2 and "distinct" in bad.stderr and len(bad.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.parametrize(
+    ("method", "settings"),
+    [("agrl-dsample", {}), ("agrl-shielded", {}), ("agrl", {"perturbation": "multiplicative", "gate_scale": 4.0})],
+    ids=["sample-pick", "shielded", "multiplicative-lambda4"],
+)
+def test_new_exploration_settings_run_batched_as_they_run_alone(tmp_path, method, settings):
+    """The own rule, shielded exploration and the sensitivity settings on the grids' path: the torch batch
+    equals the single runs bit for bit, and the fused update trains the same settings (λ reaches its step
+    through the model)."""
+    from agrl_ros.checkpoint import shipped_prior_path
+
+    prior, seeds = shipped_prior_path("lane-change"), SEEDS[:2]
+    batched = _batched(tmp_path, method, "torch", seeds=seeds, prior=prior, **settings)
+    for seed, result in zip(seeds, batched, strict=True):
+        out = tmp_path / "single" / f"{method}-s{seed}"
+        common = dict(episodes=4, env_config=ENV, max_steps=90, progress=False, tensorboard=False, prior=prior)
+        train("lane-change", method, seed, out, **common, **SMALL, **settings)
+        assert int(_result(out)[0][-1]["updates"]) > 20 and int(_result(out)[0][-1]["explored"]) > 0
+        _same(result, _result(out))
+    fused = _batched(tmp_path, method, "fused", seeds=seeds, tag="fused", prior=prior, **settings)
+    for (rows_f, _), (rows_t, _) in zip(fused, batched, strict=True):
+        assert int(rows_f[-1]["updates"]) == int(rows_t[-1]["updates"]) > 20
+    scale = load_checkpoint(tmp_path / "fused" / f"{method}-s0" / "last.pt").model.gate.scale
+    assert scale == settings.get("gate_scale", 2.0)

@@ -217,3 +217,49 @@ def test_one_epsilon_greedy_decision_for_training_and_the_node():
     assert 5 < sum(d.explored for d in trained) < 35 and all(d.epsilon == 0.5 for d in trained)
     # training skips LRP where it decides nothing: a greedy step is one forward pass
     assert all((d.relevance is None) != d.explored for d in trained)
+
+
+def test_sensitivity_settings_and_the_sample_pick_reach_the_agent_and_survive_a_reload(tmp_path):
+    """TrainConfig.gate_scale is λ of the gate (g = λ·σ(z), eq. 6), perturbation the policy's s̃, and
+    agrl-dsample's pick the sample rule; the defaults are what AGRL has always run."""
+    prior = torch.rand(36, generator=torch.Generator().manual_seed(0))
+    default = build_agent("agrl", FEATURES, ACTIONS, "lane-change", 0, prior=prior, **SMALL)
+    assert (default.policy.pick, default.policy.perturbation, default.model.gate.scale) == ("argmax", "additive", 2.0)
+    varied = build_agent(
+        "agrl", FEATURES, ACTIONS, "lane-change", 0, prior=prior, gate_scale=4.0, perturbation="multiplicative", **SMALL
+    )
+    assert varied.model.gate.scale == 4.0 and varied.policy.perturbation == "multiplicative"
+    torch.testing.assert_close(varied.model.gate.gate(), 2.0 * default.model.gate.gate())  # same logits, λ 4 vs 2
+    sampling = build_agent("agrl-dsample", FEATURES, ACTIONS, "lane-change", 0, prior=prior, **SMALL)
+    assert sampling.policy.pick == "sample" and sampling.policy.metric == "euclidean"
+    assert METHODS["agrl-dsample"].gate and METHODS["agrl-dsample"].prior
+    back = Agent.load(varied.save(tmp_path / "v.pt"))
+    assert back.model.gate.scale == 4.0 and back.policy.perturbation == "multiplicative"
+    assert Agent.load(sampling.save(tmp_path / "s.pt")).policy.pick == "sample"
+    for bad in ({"perturbation": "relative"}, {"gate_scale": 0.0}):
+        with pytest.raises(ValueError, match="perturbation|gate_scale"):
+            build_agent("agrl", FEATURES, ACTIONS, "lane-change", 0, prior=prior, **bad)
+
+
+def test_shielded_exploration_takes_argmax_d_among_the_maneuvers_the_supervisor_allows():
+    from agrl_ros.supervisor import Supervisor
+
+    prior = torch.rand(36, generator=torch.Generator().manual_seed(0))
+    common = dict(prior=prior, eps_start=1.0, eps_end=1.0, **SMALL)
+    shielded = build_agent("agrl-shielded", FEATURES, ACTIONS, "lane-change", 0, **common)
+    plain = build_agent("agrl", FEATURES, ACTIONS, "lane-change", 0, **common)
+    assert plain.shield is None and shielded.shield is not None
+    supervisor = Supervisor("lane-change", "enforce")
+    states = np.random.default_rng(2).uniform(-1, 1, (80, 36)).astype(np.float32)
+    states[:, ::6] = states[:, ::6] > 0
+    restricted = 0
+    for s in states:
+        a, b = plain.act(s), shielded.act(s)
+        allowed = supervisor.allowed(s)
+        np.testing.assert_array_equal(a.attribution_change, b.attribution_change)  # same net, same draws
+        if allowed.any():
+            assert allowed[b.action] and b.attribution_change[b.action] == b.attribution_change[allowed].max()
+        else:
+            assert b.action == a.action, "none allowed: AGRL's own pick"
+        restricted += not allowed[a.action] and allowed.any()
+    assert restricted > 5, "states where AGRL's pick was not allowed and the shield chose another"

@@ -9,12 +9,16 @@ import torch
 from agrl_ros.attribution import lrp
 from agrl_ros.exploration import (
     PERTURBATION_SIGMA,
+    SAMPLE_UNIFORM_SHARE,
     AttributionGuidedPolicy,
     EpsilonSchedule,
+    argmax_among,
     argmax_random_ties,
     attribution_change,
     perturb,
     perturbation_scales,
+    sample_by_sensitivity,
+    sample_probabilities,
 )
 from agrl_ros.models import PAEKAN
 
@@ -218,3 +222,121 @@ def test_reference_rule_changes_the_explanation_not_the_exploration():
     assert paper.rng.bit_generator.state == by_reference.rng.bit_generator.state
     with pytest.raises(ValueError, match="attribution rule"):
         AttributionGuidedPolicy(model, NAMES, attribution="lrp-eps")
+
+
+def test_multiplicative_perturbation_scales_by_the_state_and_draws_what_the_additive_one_draws():
+    sigma = perturbation_scales(NAMES)
+    states = np.random.default_rng(0).uniform(-1, 1, (20000, 36)).astype(np.float32)
+    states[:, ::6] = 1.0
+    states[:, 1] = 0.0  # a zero feature: Algorithm 1's N(0, σ² s²) leaves it alone
+    additive_rng, multiplicative_rng = np.random.default_rng(4), np.random.default_rng(4)
+    perturb(states, sigma, additive_rng)
+    multiplicative = perturb(states, sigma, multiplicative_rng, form="multiplicative")
+    assert additive_rng.bit_generator.state == multiplicative_rng.bit_generator.state, "the same draws"
+    assert np.array_equal(multiplicative[:, ::6], states[:, ::6]) and np.all(multiplicative[:, 1] == 0.0)
+    noise = np.random.default_rng(4).standard_normal(states.shape, dtype=np.float32)
+    np.testing.assert_array_equal(multiplicative, np.clip(states + noise * states * sigma, -1, 1))
+    spread = (multiplicative - states).std(0)
+    expected = sigma * np.sqrt(np.mean(np.square(states), 0))  # the std of σ_i·s_i·N(0, 1) over the states
+    np.testing.assert_allclose(spread[2:6], expected[2:6], rtol=0.05)
+    with pytest.raises(ValueError, match="perturbation"):
+        perturb(states, sigma, additive_rng, form="relative")
+
+
+def test_perturbation_form_changes_d_a_not_the_random_stream():
+    model, states = model_and_states(5)
+    additive = AttributionGuidedPolicy(model, NAMES, seed=2)
+    multiplicative = AttributionGuidedPolicy(model, NAMES, seed=2, perturbation="multiplicative")
+    for s in states[:24]:
+        a, b = additive.decide(s, epsilon=0.5), multiplicative.decide(s, epsilon=0.5)
+        assert a.explored == b.explored
+        np.testing.assert_array_equal(a.q, b.q)
+        np.testing.assert_array_equal(a.relevance, b.relevance)
+        assert not np.array_equal(a.attribution_change, b.attribution_change)
+        if not a.explored:
+            assert a.action == b.action
+    assert additive.rng.bit_generator.state == multiplicative.rng.bit_generator.state
+    with pytest.raises(ValueError, match="perturbation"):
+        AttributionGuidedPolicy(model, NAMES, perturbation="relative")
+
+
+def test_sample_pick_probabilities_on_constructed_values():
+    beta = SAMPLE_UNIFORM_SHARE
+    assert beta == 0.5, "the rule's one parameter, fixed before its runs (docs/exploration.md)"
+    np.testing.assert_allclose(
+        sample_probabilities(np.array([2.0, 0.0, 0.0])), [1 - beta + beta / 3, beta / 3, beta / 3]
+    )
+    np.testing.assert_allclose(sample_probabilities(np.array([3.0, 1.0, 0.0, 0.0, 0.0])), [0.475, 0.225, 0.1, 0.1, 0.1])
+    np.testing.assert_allclose(sample_probabilities(np.zeros(3)), [1 / 3] * 3)
+    np.testing.assert_allclose(sample_probabilities(np.array([1e-30, 1e-30, 1e-30])), [1 / 3] * 3)
+    d = np.random.default_rng(0).exponential(size=(200, 5))
+    p = np.stack([sample_probabilities(row) for row in d])
+    np.testing.assert_allclose(p.sum(1), 1.0)
+    assert p.min() >= beta / 5 - 1e-12 and p.max() <= 1 - beta + beta / 5 + 1e-12
+    assert np.array_equal(np.argsort(p, 1, kind="stable"), np.argsort(d, 1, kind="stable")), "D's order is kept"
+
+
+def test_sample_pick_is_the_inverse_cdf_draw_of_generator_choice():
+    """The explicit slow version: numpy's own weighted choice, from the same generator state, picks the same."""
+    values = np.random.default_rng(1).exponential(size=(500, 3)).astype(np.float32)
+    fast, slow = np.random.default_rng(9), np.random.default_rng(9)
+    for d in values:
+        assert sample_by_sensitivity(d, fast) == int(slow.choice(3, p=sample_probabilities(d)))
+    assert fast.bit_generator.state == slow.bit_generator.state, "one draw per pick"
+
+
+def test_sample_pick_does_not_collapse_where_argmax_does():
+    """A state on which argmax D_a takes one action nearly every time (the diagnosed failure): the sample pick
+    spreads its picks with the probabilities of the rule, each action at least β/|A| of them."""
+    model, states = model_and_states(6)
+    argmax_policy = AttributionGuidedPolicy(model, NAMES, seed=0)
+    sample_policy = AttributionGuidedPolicy(model, NAMES, seed=0, pick="sample")
+    shares = []
+    for s in states[:16]:
+        picks = [argmax_policy.decide(s, epsilon=1.0).action for _ in range(60)]
+        shares.append(np.bincount(picks, minlength=3).max() / 60)
+    state = states[int(np.argmax(shares))]
+    assert max(shares) >= 0.95, "a state where argmax D_a (nearly) always picks one action"
+    n = 2000
+    decisions = [sample_policy.decide(state, epsilon=1.0) for _ in range(n)]
+    counts = np.bincount([d.action for d in decisions], minlength=3) / n
+    expected = np.mean([sample_probabilities(d.attribution_change) for d in decisions], 0)
+    np.testing.assert_allclose(counts, expected, atol=0.035)
+    assert counts.min() > SAMPLE_UNIFORM_SHARE / 3 - 0.035 and counts.max() < 0.72
+    entropy = -(counts * np.log2(counts)).sum()
+    assert entropy > 1.2, f"{counts}: close to the 1.58 bits of uniform, far from argmax's ~0"
+
+
+def test_argmax_among_the_allowed_actions():
+    rng = np.random.default_rng(0)
+    d = np.array([0.9, 0.5, 0.7], np.float32)
+    assert argmax_among(d, np.array([False, True, True]), rng) == 2
+    assert argmax_among(d, np.array([False, True, False]), rng) == 1
+    assert argmax_among(d, np.zeros(3, bool), rng) == 0, "none allowed: every action is a candidate"
+    assert argmax_among(d, np.ones(3, bool), rng) == 0
+
+
+def test_candidates_limit_exploratory_picks_only_and_are_asked_on_exploratory_steps_only():
+    model, states = model_and_states(7)
+    plain, shielded = AttributionGuidedPolicy(model, NAMES, seed=4), AttributionGuidedPolicy(model, NAMES, seed=4)
+    asked: list[np.ndarray] = []
+
+    def keep_or_right(state: np.ndarray) -> np.ndarray:
+        asked.append(state)
+        return np.array([False, True, True])
+
+    explored = moved = 0
+    for s in states:
+        a = plain.decide(s, epsilon=0.4, attribution=False)
+        b = shielded.decide(s, epsilon=0.4, attribution=False, candidates=keep_or_right)
+        assert a.explored == b.explored
+        if b.explored:
+            explored += 1
+            np.testing.assert_array_equal(asked[-1], s)
+            assert b.action == 1 + int(np.argmax(b.attribution_change[1:])), "the best allowed action"
+            assert a.action == int(np.argmax(a.attribution_change))
+            moved += a.action != b.action
+        else:
+            assert a.action == b.action == int(b.q.argmax())
+    assert len(asked) == explored and 5 < explored < 60 and moved > 0
+    assert plain.rng.bit_generator.state == shielded.rng.bit_generator.state, "the shield draws nothing"

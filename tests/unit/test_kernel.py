@@ -18,7 +18,13 @@ import torch
 
 from agrl_ros import inference
 from agrl_ros.attribution import absorbed_reference, vanishing_hidden_state
-from agrl_ros.exploration import AttributionGuidedPolicy, argmax_random_ties, attribution_change, perturb
+from agrl_ros.exploration import (
+    AttributionGuidedPolicy,
+    argmax_random_ties,
+    attribution_change,
+    perturb,
+    perturbation_noise,
+)
 from agrl_ros.inference import NumpyPAEKAN, make_engine
 from agrl_ros.models import PAEKAN
 
@@ -67,8 +73,14 @@ def fresh_engine_choice():
 
 @pytest.mark.parametrize(
     "model",
-    [PAEKAN(36, 3), PAEKAN(42, 5, gate=False), PAEKAN(20, 4, hidden=8, grid_size=7)],
-    ids=["paekan", "kan-idrl", "wider-finer"],
+    [
+        PAEKAN(36, 3),
+        PAEKAN(42, 5, gate=False),
+        PAEKAN(20, 4, hidden=8, grid_size=7),
+        PAEKAN(36, 3, gate_scale=1.0),
+        PAEKAN(36, 3, gate_scale=4.0),
+    ],
+    ids=["paekan", "kan-idrl", "wider-finer", "gate-scale-1", "gate-scale-4"],
 )
 def test_kernel_equals_the_numpy_reference(model):
     model = trained_like(model, 0)
@@ -172,16 +184,16 @@ def test_batch_mode_equals_one_state_at_a_time():
         np.testing.assert_array_equal(one.residual[0], batch.residual[b])
 
 
-@pytest.mark.parametrize("metric", METRICS)
-def test_fused_decision_equals_the_reference_at_s_and_s_tilde(metric):
+@pytest.mark.parametrize(("metric", "form"), [(m, "additive") for m in METRICS] + [("euclidean", "multiplicative")])
+def test_fused_decision_equals_the_reference_at_s_and_s_tilde(metric, form):
     model = trained_like(PAEKAN(36, 3), 2)
     fused, reference = kernel.FusedPAEKAN(model), NumpyPAEKAN(model)
     sigma = np.tile(np.array([0.0, 0.03, 0.03, 0.02, 0.02, 0.01], np.float32), 6)
     states = states_for(model, 128, seed=3)
     noise = np.random.default_rng(9).standard_normal(states.shape, dtype=np.float32)
-    out = fused.decision(states, noise, sigma, metric)
+    out = fused.decision(states, perturbation_noise(states, noise, form), sigma, metric)
     q, r, r_tilde = out.q, out.relevance, out.relevance_perturbed
-    perturbed = perturb(states, sigma, np.random.default_rng(9))  # the same draws, the policy's own s̃
+    perturbed = perturb(states, sigma, np.random.default_rng(9), form)  # the same draws, the policy's own s̃
     ref, ref_tilde = reference(states.astype(np.float64)), reference(perturbed.astype(np.float64))
     clear = clear_of_zero(model, states) & clear_of_zero(model, perturbed)
     assert clear.sum() > 100
@@ -199,11 +211,21 @@ def test_fused_decision_equals_the_reference_at_s_and_s_tilde(metric):
     assert chosen == [argmax_random_ties(d, rng_b) for d in expected[clear].astype(np.float32)]
 
 
-@pytest.mark.parametrize(("metric", "rule"), [("euclidean", "lrp"), ("topk", "lrp"), ("euclidean", "lrp-ref")])
-def test_policy_decisions_and_draws_are_the_same_on_both_paths(metric, rule):
+@pytest.mark.parametrize(
+    ("metric", "rule", "settings"),
+    [
+        ("euclidean", "lrp", {}),
+        ("topk", "lrp", {}),
+        ("euclidean", "lrp-ref", {}),
+        ("euclidean", "lrp", {"perturbation": "multiplicative"}),
+        ("euclidean", "lrp", {"pick": "sample"}),
+    ],
+    ids=["agrl", "topk", "lrp-ref", "multiplicative", "sample-pick"],
+)
+def test_policy_decisions_and_draws_are_the_same_on_both_paths(metric, rule, settings):
     model = trained_like(PAEKAN(36, 3), 4)
-    fast = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11, attribution=rule)
-    slow = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11, attribution=rule)
+    fast = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11, attribution=rule, **settings)
+    slow = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11, attribution=rule, **settings)
     slow.engine = NumpyPAEKAN(model)
     assert isinstance(fast.engine, kernel.FusedPAEKAN)
     states = states_for(model, 96, seed=5)
