@@ -15,6 +15,14 @@ buffers are not committed) is started again from scratch. Re-running a finished 
 each trained by the seed-batched learner (``agrl_ros.batched``; ``update`` picks its update path); every run keeps
 its own directory, resume point and evaluation. With ``batch_seeds = 1`` (the default) each run is a job of its
 own on the one-seed loop (``training.train``). The setting is the grid's, so one grid never mixes the two loops.
+
+``[variants.<name>]`` names a method with settings of its own, so that one grid can compare them: ``method`` (a
+``hyperparams.METHODS`` name), ``train`` (``TrainConfig`` fields over the grid's ``[train]``) and ``prior`` (keys
+of ``[prior]`` over the grid's, e.g. ``seeds`` and ``states``). A variant is listed in ``methods`` by its name; its
+runs are ``OUT/<scenario>/<name>-s<seed>`` and their ``run.json`` says ``"method": "<name>"`` with
+``"variant_of"`` the method trained, so the report keeps them apart from the method's own runs. A prior other
+than the grid's is ``OUT/<scenario>/prior-<method>-s<seeds>-m<states>.pt``; one from several source runs
+(``seeds = [0, 1, 2]``) splits its M states among them (``commands.prior.make_prior``).
 """
 
 from __future__ import annotations
@@ -52,10 +60,16 @@ class RunSpec:
     eval_episodes: int
     eval_seed: int
     prior: Path | None = None  # the prior file this run waits for (methods with a gated, prior-initialised net)
+    variant: str = ""  # the grid's [variants] name for this run of ``method`` with its own settings, if any
+
+    @property
+    def reported(self) -> str:
+        """The name the run goes by: its directory's, run.json's ``method``, the report's."""
+        return self.variant or self.method
 
     @property
     def name(self) -> str:
-        return f"{self.scenario}/{self.method}-s{self.seed}"
+        return f"{self.scenario}/{self.reported}-s{self.seed}"
 
 
 @dataclass
@@ -63,7 +77,10 @@ class Grid:
     path: Path
     out: Path
     runs: list[RunSpec]
-    priors: dict[str, tuple[Path, Path, int, dict]] = field(default_factory=dict)  # scenario -> source, file, M, env
+    # scenario -> (source runs, file, M, env): the grid's [prior] (OUT/<scenario>/prior.pt)
+    priors: dict[str, tuple[tuple[Path, ...], Path, int, dict]] = field(default_factory=dict)
+    # file -> (scenario, source runs, M): the priors of [variants] whose prior settings differ from the grid's
+    variant_priors: dict[Path, tuple[str, tuple[Path, ...], int]] = field(default_factory=dict)
     report_out: Path | None = None
     reference: Path | None = None
     heatmap: Path | None = None  # checkpoint whose Fig. 9-style attribution heatmap the report draws
@@ -100,6 +117,7 @@ def load_grid(path: str | Path) -> Grid:
         "report",
         "batch_seeds",
         "update",
+        "variants",
     }
     unknown = set(raw) - known
     if unknown:
@@ -107,7 +125,11 @@ def load_grid(path: str | Path) -> Grid:
     base = path.parent
     out = (base / str(raw.get("out", "runs/grid"))).resolve()
     scenarios, methods, seeds = raw.get("scenarios", []), raw.get("methods", []), raw.get("seeds", [])
-    for name, values, allowed in (("scenarios", scenarios, SCENARIOS), ("methods", methods, METHODS)):
+    variant_names = set(_table(raw, "variants", path))
+    for name, values, allowed in (
+        ("scenarios", scenarios, SCENARIOS),
+        ("methods", methods, {*METHODS, *variant_names}),
+    ):
         bad = [v for v in values if v not in allowed]
         if bad or not values:
             raise GridError(f"{path}: {name} {bad or values} not among {sorted(allowed)}")
@@ -118,12 +140,11 @@ def load_grid(path: str | Path) -> Grid:
         scenario_config(scenarios[0], **train)  # unknown or ill-typed TrainConfig fields fail here
     except (TypeError, ValueError) as err:
         raise GridError(f"{path}: [train] {err}") from None
-    prior = _table(raw, "prior", path)
-    prior_method, prior_seed = str(prior.get("method", "kan-idrl")), int(prior.get("seed", 0))
-    states = int(prior.get("states", 400))
+    grid_prior = _prior_settings(_table(raw, "prior", path), f"{path}: [prior]")
+    variants = _variants(_table(raw, "variants", path), methods, train, grid_prior, path)
     eval_episodes, checkpoint_every = int(raw.get("eval_episodes", 20)), int(raw.get("checkpoint_every", 10))
-    if eval_episodes < 1 or checkpoint_every < 1 or states < 1:
-        raise GridError(f"{path}: eval_episodes, checkpoint_every and [prior].states must be at least 1")
+    if eval_episodes < 1 or checkpoint_every < 1:
+        raise GridError(f"{path}: eval_episodes and checkpoint_every must be at least 1")
     report = _table(raw, "report", path)
     unknown = sorted(set(report) - {"out", "reference", "heatmap"})
     if unknown:
@@ -152,35 +173,94 @@ def load_grid(path: str | Path) -> Grid:
         max_steps = int(b["max_steps"]) if "max_steps" in b else None
         if episodes < 1 or (max_steps is not None and max_steps < 1):
             raise GridError(f"{path}: [budget.{scenario}] episodes and max_steps must be at least 1")
-        needs_prior = [m for m in methods if method_spec(m).prior]
-        prior_file = out / scenario / "prior.pt"
-        if needs_prior:
-            source = out / scenario / f"{prior_method}-s{prior_seed}"
-            grid.priors[scenario] = (source, prior_file, states, env_for(scenario))
-            if method_spec(prior_method).prior:
-                raise GridError(f"{path}: [prior].method {prior_method!r} itself needs a prior")
         scenario_env = env_for(scenario)
+        folder = out / scenario
+        prior_files: dict[str, Path] = {}  # method or variant name -> the prior file its runs wait for
+        sources: list[tuple[str, int]] = []  # the pretrained policies of stage 1: runs of their own
+        for name in methods:
+            base, _, settings = variants.get(name, (name, {}, grid_prior))
+            if not method_spec(base).prior:
+                continue
+            prior_method, prior_seeds, states = settings
+            runs_of_source = tuple(folder / f"{prior_method}-s{seed}" for seed in prior_seeds)
+            if settings == grid_prior:
+                prior_files[name] = folder / "prior.pt"
+                grid.priors[scenario] = (runs_of_source, prior_files[name], states, scenario_env)
+            else:
+                tag = "-".join(str(seed) for seed in prior_seeds)
+                prior_files[name] = folder / f"prior-{prior_method}-s{tag}-m{states}.pt"
+                grid.variant_priors[prior_files[name]] = (scenario, runs_of_source, states)
+            sources += [(prior_method, seed) for seed in prior_seeds if (prior_method, seed) not in sources]
         specs = [(m, s) for m in methods for s in seeds]
-        if needs_prior and (prior_method, prior_seed) not in specs:
-            specs.insert(0, (prior_method, prior_seed))  # the pretrained policy of stage 1 is a run of its own
-        for method, seed in specs:
+        specs = [source for source in sources if source not in specs] + specs
+        for name, seed in specs:
+            method, overrides = (variants[name][0], variants[name][1]) if name in variants else (name, {})
             grid.runs.append(
                 RunSpec(
                     scenario,
                     method,
                     seed,
-                    out / scenario / f"{method}-s{seed}",
+                    folder / f"{name}-s{seed}",
                     episodes,
                     max_steps,
                     scenario_env,
-                    dict(train),
+                    {**train, **overrides},
                     checkpoint_every,
                     eval_episodes,
                     int(raw.get("eval_seed", 0)),
-                    prior_file if method_spec(method).prior else None,
+                    prior_files.get(name),
+                    name if name in variants else "",
                 )
             )
     return grid
+
+
+PriorSettings = tuple[str, tuple[int, ...], int]  # (method of the source runs, their seeds, M)
+
+
+def _prior_settings(table: dict[str, Any], where: str, base: PriorSettings | None = None) -> PriorSettings:
+    """``[prior]`` (or a variant's ``prior``) over ``base``: the source method, its seeds (``seed`` or
+    ``seeds``), and M = ``states`` in all."""
+    unknown = sorted(set(table) - {"method", "seed", "seeds", "states"})
+    if unknown or ("seed" in table and "seeds" in table):
+        raise GridError(f"{where}: {unknown or 'seed and seeds'}: prior settings are method, seed or seeds, states")
+    method, seeds, states = base or ("kan-idrl", (0,), 400)
+    method = str(table.get("method", method))
+    if "seed" in table or "seeds" in table:
+        seeds = tuple(table["seeds"]) if "seeds" in table else (table["seed"],)
+    states = table.get("states", states)
+    if method not in METHODS or method_spec(method).prior:
+        raise GridError(f"{where}: method {method!r} must be a method that needs no prior")
+    if not seeds or not all(isinstance(s, int) and s >= 0 for s in seeds) or len(set(seeds)) != len(seeds):
+        raise GridError(f"{where}: seeds must be distinct non-negative integers")
+    if not isinstance(states, int) or states < len(seeds):
+        raise GridError(f"{where}: states must be an integer of at least 1 per source run")
+    return method, tuple(seeds), states
+
+
+def _variants(
+    table: dict[str, Any], methods: list[str], train: dict[str, Any], grid_prior: PriorSettings, path: Path
+) -> dict[str, tuple[str, dict[str, Any], PriorSettings]]:
+    """``[variants.<name>]`` → name: (method, its [train] overrides, its prior settings), each checked."""
+    out: dict[str, tuple[str, dict[str, Any], PriorSettings]] = {}
+    for name, spec in table.items():
+        where = f"{path}: [variants.{name}]"
+        if not isinstance(spec, dict) or name in METHODS or name == "prior" or not name.replace("-", "").isalnum():
+            raise GridError(f"{where}: a variant is a table named apart from every method (letters, digits, -)")
+        unknown = sorted(set(spec) - {"method", "train", "prior"})
+        if unknown or spec.get("method") not in METHODS:
+            raise GridError(f"{where}: needs method = one of {sorted(METHODS)}, and may set train and prior only")
+        if name not in methods:
+            raise GridError(f"{where}: not in methods (list it there to run it)")
+        overrides, prior = _table(spec, "train", path), _table(spec, "prior", path)
+        try:
+            scenario_config(next(iter(SCENARIOS)), **{**train, **overrides})
+        except (TypeError, ValueError) as err:
+            raise GridError(f"{where} train: {err}") from None
+        if prior and not method_spec(spec["method"]).prior:
+            raise GridError(f"{where}: {spec['method']} uses no prior")
+        out[name] = (spec["method"], dict(overrides), _prior_settings(prior, f"{where} prior", grid_prior))
+    return out
 
 
 def is_done(run: RunSpec) -> bool:
@@ -246,6 +326,7 @@ def train_and_evaluate(run: RunSpec) -> dict[str, Any]:
             run.method,
             run.seed,
             run.out,
+            variant=run.variant or None,
             episodes=run.episodes,
             prior=run.prior,
             resume=resume,
@@ -282,6 +363,7 @@ def train_and_evaluate_batch(runs: list[RunSpec], update: str = "auto") -> list[
             first.method,
             [run.seed for run in runs],
             [run.out for run in runs],
+            variant=first.variant or None,
             episodes=first.episodes,
             prior=first.prior,
             resume=True,  # each seed resumes from its own checkpoint where _prepare kept one
@@ -307,6 +389,7 @@ def batch_key(run: RunSpec) -> tuple:
         json.dumps(run.train, sort_keys=True),
         run.checkpoint_every,
         run.prior,
+        run.variant,
     )
 
 
@@ -331,15 +414,27 @@ def _last_wall(csv_path: Path) -> float | None:
     return float(rows[-1]["wall_s"]) if rows else None
 
 
-def make_prior(source: Path, prior_file: Path, states: int, env: dict[str, Any], seed: int = 12345) -> str:
-    """Stage 1 → 2: ``agrl prior`` (eq. 14–15, M greedy states) on the finished source run's policy."""
+def make_prior(sources: tuple[Path, ...], prior_file: Path, states: int, env: dict[str, Any], seed: int = 12345) -> str:
+    """Stage 1 → 2: ``agrl prior`` (eq. 14–15, M greedy states) on the finished source runs' policies (one run:
+    exactly ``agrl prior --checkpoint RUN/last.pt``)."""
     import torch
 
     from agrl_ros.commands.prior import make_prior as prior_of
 
     torch.set_num_threads(1)
-    prior_of(source / "last.pt", prior_file, states, seed, env)
+    checkpoints = [source / "last.pt" for source in sources]
+    prior_of(checkpoints[0] if len(checkpoints) == 1 else checkpoints, prior_file, states, seed, env)
     return str(prior_file)
+
+
+def prior_jobs(grid: Grid) -> list[tuple[str, tuple[Path, ...], Path, int, dict[str, Any]]]:
+    """Every prior the grid makes: (what to call it, source runs, file, M, env of the rollouts). A variant's prior
+    rolls out on its source runs' env (the scenario's, with any ``--env`` of the sweep)."""
+    jobs = [(scenario, *prior) for scenario, prior in grid.priors.items()]
+    env_of = {run.out: run.env for run in grid.runs}
+    for prior_file, (scenario, sources, states) in grid.variant_priors.items():
+        jobs.append((f"{scenario}/{prior_file.name}", sources, prior_file, states, env_of[sources[0]]))
+    return jobs
 
 
 Submit = Callable[..., Future]
@@ -359,7 +454,7 @@ def run_grid(
     finished = [r.name for r in grid.runs if is_done(r)]
     failed: dict[str, str] = {}
     futures: dict[Future, tuple[str, Any]] = {}
-    prior_jobs: set[str] = set()
+    launched: set[str] = set()  # the priors submitted
 
     def ready(run: RunSpec) -> bool:
         return run.prior is None or run.prior.exists()
@@ -367,14 +462,14 @@ def run_grid(
     started: set[Future] = set()
 
     def launch() -> None:
-        for scenario, (source, prior_file, states, env) in grid.priors.items():
+        for label, sources, prior_file, states, env in prior_jobs(grid):
             if len(futures) >= slots:
                 return
-            if scenario in prior_jobs or prior_file.exists() or not (source / DONE).exists():
+            if label in launched or prior_file.exists() or not all((source / DONE).exists() for source in sources):
                 continue
-            prior_jobs.add(scenario)
-            futures[submit(make_prior, source, prior_file, states, env)] = ("prior", scenario)
-            on_event("prior", scenario)
+            launched.add(label)
+            futures[submit(make_prior, sources, prior_file, states, env)] = ("prior", label)
+            on_event("prior", label)
         if grid.batch_seeds == 1:
             for run in [r for r in pending if ready(r)][: max(slots - len(futures), 0)]:
                 pending.remove(run)

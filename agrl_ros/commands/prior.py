@@ -4,6 +4,11 @@ Runs the policy greedily for ``--states`` M decisions (or samples M states from 
 with ``--source replay``), computes the LRP-KAN relevance of the greedy action in each, and writes
 u_i = mean_m |r_i^(m)| with ``save_prior``. ``agrl train --method agrl --prior OUT`` then min-max scales it
 and takes its logit (eq. 16-17) to initialise the PAE-KAN gate.
+
+``--checkpoint`` may name several trained runs of one scenario (issue 20 item 4: 4,000 states over 3 seeds):
+the M states are split among them as evenly as possible (the first ones take the remainder), each policy
+contributes its own greedy states and relevances, and u is the mean of |r| over all M (eq. 15 over the pooled
+states). One checkpoint is the paper's stage 1 as before.
 """
 
 from __future__ import annotations
@@ -20,9 +25,14 @@ from agrl_ros.commands._args import add_env_argument, at_least
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--checkpoint", required=True, help="a trained KAN-IDRL (or PAE-KAN) checkpoint")
+    parser.add_argument(
+        "--checkpoint",
+        required=True,
+        nargs="+",
+        help="a trained KAN-IDRL (or PAE-KAN) checkpoint, or several of one scenario (M split among them)",
+    )
     parser.add_argument("--out", required=True, help="prior file to write")
-    parser.add_argument("--states", type=at_least(1), default=2000, help="M, the number of states")
+    parser.add_argument("--states", type=at_least(1), default=2000, help="M, the number of states (in all)")
     parser.add_argument(
         "--source",
         choices=("rollout", "replay"),
@@ -56,7 +66,7 @@ def collect_states(checkpoint, n_states: int, seed: int, env_config: dict) -> np
 
 
 def make_prior(
-    checkpoint: str | Path,
+    checkpoint: str | Path | list[str | Path],
     out: str | Path,
     n_states: int,
     seed: int,
@@ -66,32 +76,73 @@ def make_prior(
 ) -> tuple[Any, torch.Tensor, int]:
     """Eq. 14–15 for a trained KAN checkpoint, saved as a prior file; (checkpoint, u, M). Also used by agrl sweep.
 
-    ``loaded`` is ``load_checkpoint(checkpoint)`` where the caller has read it already."""
-    from agrl_ros.attribution import global_importance_of_policy
+    ``checkpoint`` may be a list of several (the module docstring); the first is returned. ``loaded`` is
+    ``load_checkpoint(checkpoint)`` of a single checkpoint where the caller has read it already."""
     from agrl_ros.checkpoint import load_checkpoint, save_prior
-    from agrl_ros.commands._args import UsageError
-    from agrl_ros.models import PAEKAN
-    from agrl_ros.replay import ReplayBuffer
 
-    ckpt = loaded if loaded is not None else load_checkpoint(checkpoint)
-    if not isinstance(ckpt.model, PAEKAN):
-        raise UsageError(f"{checkpoint}: LRP-KAN needs a KAN policy, this is a {ckpt.config['kind']} network")
-    if source == "replay":
-        replay = ReplayBuffer.load(Path(checkpoint).with_suffix(".replay.npz"))
-        idx = np.random.default_rng(seed).choice(len(replay), size=min(n_states, len(replay)), replace=False)
-        states = replay.obs[idx]
-    else:
-        states = collect_states(ckpt, n_states, seed, env_config)
-    importance = global_importance_of_policy(ckpt.model, torch.from_numpy(states))
+    paths = list(checkpoint) if isinstance(checkpoint, list | tuple) else [checkpoint]
+    if len(paths) > 1:
+        return _pooled_prior(paths, out, n_states, seed, env_config, source)
+    ckpt = loaded if loaded is not None else load_checkpoint(paths[0])
+    importance, n = _importance(ckpt, paths[0], n_states, seed, env_config, source)
     extra = {
-        "source_checkpoint": str(checkpoint),
+        "source_checkpoint": str(paths[0]),
         "source_method": ckpt.method,
-        "n_states": int(len(states)),
+        "n_states": n,
         "state_source": source,
         "seed": seed,
     }
     save_prior(out, importance, feature_names=ckpt.feature_names, scenario=ckpt.scenario, extra=extra)
-    return ckpt, importance, len(states)
+    return ckpt, importance, n
+
+
+def _importance(ckpt: Any, path: str | Path, n_states: int, seed: int, env_config: dict, source: str):
+    """(u of eq. 15 over the policy's M states, M) for one loaded KAN checkpoint."""
+    from agrl_ros.attribution import global_importance_of_policy
+    from agrl_ros.commands._args import UsageError
+    from agrl_ros.models import PAEKAN
+    from agrl_ros.replay import ReplayBuffer
+
+    if not isinstance(ckpt.model, PAEKAN):
+        raise UsageError(f"{path}: LRP-KAN needs a KAN policy, this is a {ckpt.config['kind']} network")
+    if source == "replay":
+        replay = ReplayBuffer.load(Path(path).with_suffix(".replay.npz"))
+        idx = np.random.default_rng(seed).choice(len(replay), size=min(n_states, len(replay)), replace=False)
+        states = replay.obs[idx]
+    else:
+        states = collect_states(ckpt, n_states, seed, env_config)
+    return global_importance_of_policy(ckpt.model, torch.from_numpy(states)), int(len(states))
+
+
+def _pooled_prior(
+    paths: list[str | Path], out: str | Path, n_states: int, seed: int, env_config: dict, source: str
+) -> tuple[Any, torch.Tensor, int]:
+    """Eq. 15 over the states of several policies: M split among them, u the mean of |r| over all states."""
+    from agrl_ros.checkpoint import load_checkpoint, save_prior
+    from agrl_ros.commands._args import UsageError
+
+    if n_states < len(paths):
+        raise UsageError(f"--states {n_states}: fewer states than the {len(paths)} checkpoints to take them from")
+    loaded = [load_checkpoint(p) for p in paths]
+    first = loaded[0]
+    for path, ckpt in zip(paths[1:], loaded[1:], strict=True):
+        if (ckpt.scenario, tuple(ckpt.feature_names)) != (first.scenario, tuple(first.feature_names)):
+            raise UsageError(f"{path}: a {ckpt.scenario} policy, {paths[0]} one of {first.scenario}: one scenario")
+    shares = [n_states // len(paths) + (i < n_states % len(paths)) for i in range(len(paths))]
+    parts = [_importance(c, p, n, seed, env_config, source) for c, p, n in zip(loaded, paths, shares, strict=True)]
+    counts = [n for _, n in parts]
+    importance = sum(u.double() * n for u, n in parts) / sum(counts)  # the mean of |r| over the pooled states
+    extra = {
+        "source_checkpoints": [str(p) for p in paths],
+        "source_methods": [c.method for c in loaded],
+        "n_states": sum(counts),
+        "states_per_checkpoint": counts,
+        "state_source": source,
+        "seed": seed,
+    }
+    importance = importance.float()
+    save_prior(out, importance, feature_names=first.feature_names, scenario=first.scenario, extra=extra)
+    return first, importance, sum(counts)
 
 
 def main(args: argparse.Namespace) -> int:
@@ -99,10 +150,17 @@ def main(args: argparse.Namespace) -> int:
     from agrl_ros.commands._args import env_overrides
 
     torch.set_num_threads(1)
-    loaded = load_checkpoint(args.checkpoint)
+    loaded = load_checkpoint(args.checkpoint[0])
     env = env_overrides(loaded.scenario, args.env)
+    checkpoint = args.checkpoint[0] if len(args.checkpoint) == 1 else args.checkpoint
     ckpt, importance, n_states = make_prior(
-        args.checkpoint, args.out, args.states, args.seed, env, args.source, loaded=loaded
+        checkpoint,
+        args.out,
+        args.states,
+        args.seed,
+        env,
+        args.source,
+        loaded=loaded if len(args.checkpoint) == 1 else None,
     )
     top = torch.argsort(importance, descending=True)[:8].tolist()
     print(
