@@ -9,8 +9,9 @@ Publishes observations, per-step rewards and info, episode events with the paper
 simulation time, the spec of its layout (latched), and transitions on the replay topic for the trainer, all
 under the node's namespace. Transitions go out through an ``Outbox`` thread, so the loop never waits for a
 replay reader (a killed one holds the writer up until its lease ends); "done" follows the last of them. With
-``fleet_key_file`` every transition is signed (its HMAC in the episode's "end" event) and so is every event. Simulation time runs on over the whole run: an episode starts one decision period
-after the last one ended, so a ``use_sim_time`` node never sees time go back (the headers name the episode).
+``fleet_key_file`` every transition is signed (its HMAC in the episode's "end" event) and so is every event.
+Simulation time runs on over the whole run: an episode starts one decision period after the last one ended, so
+a ``use_sim_time`` node never sees time go back (the headers name the episode).
 
     ros2 run agrl_ros sim_bridge_node --ros-args -r __ns:=/agrl -p scenario:=lane-change -p episodes:=3 \
         -p env:='"{\"duration\": 30}"'
