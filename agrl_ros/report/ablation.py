@@ -19,11 +19,11 @@ from agrl_ros.report.stats import mean_ci
 
 FIGURES = {
     "fig7_component_ablation": (
-        "Fig. 7, component ablation",
+        "Fig. 7 (components)",
         ("agrl", "kan-idrl", "agrl-wo-pa", "agrl-uniform-pa", "agrl-wo-ase"),
     ),
     "fig8_signal_ablation": (
-        "Fig. 8, exploration signal",
+        "Fig. 8 (exploration signal)",
         ("agrl", "agrl-cosdir", "agrl-signflip", "agrl-topk", "agrl-wo-ase"),
     ),
 }
@@ -67,8 +67,10 @@ def plot_ablation(runs: Sequence[Run], out: Path, smooth: int = 10) -> list[Path
             if len(present) < 2 or not present & ABLATIONS:
                 continue
             missing = [label(m) for m in methods if m not in {key.method for key in chosen}]
-            heading = f"{scenario}, {title}" + (f" (no runs yet: {', '.join(missing)})" if missing else "")
-            fig = learning_curves_figure(scenario, chosen, smooth, spread="ci", heading=heading, colours=palette)
+            note = f"no finished runs yet: {', '.join(missing)}" if missing else ""
+            fig = learning_curves_figure(
+                scenario, chosen, smooth, spread="ci", heading=f"{title}, {scenario}", colours=palette, note=note
+            )
             path = out / f"{name}_{scenario}.png"
             fig.savefig(path, dpi=100)
             plt.close(fig)

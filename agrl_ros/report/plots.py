@@ -92,13 +92,15 @@ def learning_curves_figure(
     spread: str = "std",
     heading: str | None = None,
     colours: dict[GroupKey, int] | None = None,
+    note: str = "",
 ) -> Any:
     """The panels of Fig. 4-6 for one scenario in a grid, each method's mean over seeds with a band.
 
     ``by="episode"`` is the paper's x axis; ``by="decisions"`` puts runs with equal sample budgets but
     different episode lengths side by side. ``spread``: ``std`` (± std over seeds) or ``ci`` (a 95 % bootstrap
     interval of the mean over seeds); either band is clipped to what the metric can be. One legend below the
-    grid serves every panel; ``colours`` (group → matplotlib colour index) keeps a method's colour across figures.
+    grid serves every panel; ``colours`` (group → matplotlib colour index) keeps a method's colour across figures;
+    ``note`` is a second title line.
     """
     import matplotlib
 
@@ -137,7 +139,8 @@ def learning_curves_figure(
     handles, labels = axes.flat[0].get_legend_handles_labels()
     if handles:
         fig.legend(handles, labels, loc="outside lower center", ncol=min(len(labels), 3), fontsize=8, frameon=False)
-    fig.suptitle(f"{heading or scenario}: {smooth}-episode moving average, {SPREADS[spread]}", fontsize=11)
+    title = f"{heading or scenario}: {smooth}-episode moving average, {SPREADS[spread]}"
+    fig.suptitle(title + (f"\n{note}" if note else ""), fontsize=11)
     return fig
 
 
