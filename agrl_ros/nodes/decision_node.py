@@ -140,7 +140,7 @@ class DecisionNode(Node):
             "monitor",
             "safety rules checked on every decision before its maneuver is published: off; monitor (publish "
             "each veto on decision/supervisor, send the policy's maneuver anyway); enforce (send the best-ranked "
-            "maneuver that passes instead)",
+            "maneuver that passes instead); read only, so that no parameter call on the graph can switch it",
             choices=MODES,
         )
         self.publish_attribution = declare(

@@ -131,6 +131,7 @@ def nodes():
             procs.start("decision_node", {"supervisor": mode}, namespace=ns, label=mode)
             for key in KEYS:
                 subscription(client.node, key, got[mode][key].append, under=ns)
+        procs.start("decision_node", {"supervisor": "enforced"}, namespace="/t_sup_bad", label="bad")
         pubs = {mode: publisher(client.node, "observation", under=ns) for mode, ns in NAMESPACES.items()}
 
         def matched() -> bool:  # the latched policy proves the node's writers know of this client's readers
@@ -152,13 +153,23 @@ def nodes():
         # exploration on (the node's one writable parameter): the exploratory maneuvers are checked too
         params = AsyncParameterClient(client.node, f"{NAMESPACES['enforce']}/decision_node")
         assert params.wait_for_services(10.0)
-        future = params.set_parameters([Parameter("exploration", Parameter.Type.BOOL, True)])
-        client.executor.spin_until_future_complete(future, 10.0)
-        assert future.done() and future.result().results[0].successful
+
+        def call(future):
+            client.executor.spin_until_future_complete(future, 10.0)
+            assert future.done(), "the decision node did not answer its parameter service"
+            return future.result()
+
+        assert call(params.set_parameters([Parameter("exploration", Parameter.Type.BOOL, True)])).results[0].successful
+        switch = Parameter("supervisor", Parameter.Type.STRING, "off")
+        got["parameter"] = {
+            "described": call(params.describe_parameters(["supervisor"])).descriptors[0],
+            "switched": call(params.set_parameters([switch])).results[0].successful,
+        }
         for key in EXPLORED:
             pubs["enforce"].publish(codec.encode(key, EXPLORE_STATE, fresh=True))
         assert client.spin_until(lambda: answered("enforce", 2 + len(EXPLORED)), 20.0), logs()
         client.spin_until(lambda: False, 0.3)  # a veto of off would have arrived by now, with the arrays
+        got["parameter"]["bad"] = (procs.wait("bad", 60.0), procs.log("bad"))
         yield got
 
 
@@ -233,6 +244,14 @@ def test_the_arrays_describe_the_policys_choice_and_status_counts_vetoes(nodes, 
         "failures": 0,
     }
     assert json.loads(got["policy"][-1].data)["supervisor"] == mode
+
+
+def test_the_mode_is_fixed_at_start_and_a_bad_one_is_refused(nodes):
+    parameter = nodes["parameter"]
+    assert parameter["described"].read_only and "(one of: off, monitor, enforce)" in parameter["described"].description
+    assert not parameter["switched"]  # no parameter call on the graph can switch the supervisor off
+    code, log = parameter["bad"]
+    assert code == 2 and "parameter supervisor='enforced': choose from off, monitor, enforce" in log, log[-2000:]
 
 
 def test_the_demo_enforces_by_default_and_its_summary_shows_the_counts():
