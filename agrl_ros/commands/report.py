@@ -102,7 +102,9 @@ def main(args: argparse.Namespace) -> int:
         print(f"agrl report: {what}: {run.path} is unfinished ({state})", file=sys.stderr)
     if not runs:
         where = args.grid or " ".join(dirs)
-        raise UsageError(f"no finished run (run.json + episodes.csv at its budget) under {where}")
+        if not found:
+            raise UsageError(f"no run with a finished episode (run.json + episodes.csv) under {where}")
+        raise UsageError(f"no finished run under {where}: all {len(found)} are unfinished (--unfinished shows them)")
     report.check_runs(runs)  # a ReportError is one line at the CLI boundary
     out.mkdir(parents=True, exist_ok=True)
     scenarios = {r.scenario for r in runs}
