@@ -25,18 +25,19 @@ from msg_spec.observation import LANE_WIDTH, OBSERVATION
 from msg_spec.topics import ACTION_NAMES, SAFE_ACTION, SCENARIOS, action_names
 
 MODES = ("off", "monitor", "enforce")
-# In the order they are checked; Verdict.rule names the first one a maneuver fails.
-RULES: tuple[str, ...] = (
-    "road_edge",  # [lanes] lanes beyond the current one in the maneuver's direction (0: none to change into)
-    "change_under_way",  # [m] how far past the halfway line a lane change under way is (before it: unobserved)
-    "target_front_gap",  # [m] bumper gap to the target lane's leader minus the safe gap behind it
-    "target_front_ttc",  # [s] time-to-collision with the target lane's leader minus the minimum
-    "target_rear_gap",  # [m] bumper gap to the target lane's follower minus the safe gap it needs
-    "target_rear_ttc",  # [s] time-to-collision of the target lane's follower minus the minimum
-    "lane_end",  # [m] distance to the acceleration lane's end minus the room a merge needs (merging)
-    "front_ttc",  # [s] time-to-collision with the leader minus the minimum (raising the target speed)
-    "front_headway",  # [s] time headway to the leader minus the minimum (raising the target speed)
-)
+# Each rule with its margin's unit, in the order they are checked: Verdict.rule names the first one failed.
+UNITS: dict[str, str] = {
+    "road_edge": "lanes",  # lanes beyond the current one in the maneuver's direction (0: none to change into)
+    "change_under_way": "m",  # how far a lane change under way is past the halfway line (before it: unobserved)
+    "target_front_gap": "m",  # bumper gap to the target lane's leader minus the safe gap behind it
+    "target_front_ttc": "s",  # time-to-collision with the target lane's leader minus the minimum
+    "target_rear_gap": "m",  # bumper gap to the target lane's follower minus the safe gap it needs
+    "target_rear_ttc": "s",  # time-to-collision of the target lane's follower minus the minimum
+    "lane_end": "m",  # distance to the acceleration lane's end minus the room a merge needs (merging)
+    "front_ttc": "s",  # time-to-collision with the leader minus the minimum (raising the target speed)
+    "front_headway": "s",  # time headway to the leader minus the minimum (raising the target speed)
+}
+RULES: tuple[str, ...] = tuple(UNITS)
 LANE_LEFT, LANE_KEEP, LANE_RIGHT, ACCELERATE, DECELERATE = range(len(ACTION_NAMES))
 # The fixed ranking when no Q-values are given: keep, slow down, speed up, then lane changes.
 SAFE_ORDER = (SAFE_ACTION, DECELERATE, ACCELERATE, LANE_LEFT, LANE_RIGHT)
@@ -58,7 +59,7 @@ class Thresholds:
 
     ttc: float = 1.25  # [s] least time-to-collision with a target lane's leader or follower, or the leader
     headway: float = 0.0  # [s] time gap in a target lane's safe gap, on top of the margin
-    margin: float = 0.0  # [m] standstill bumper gap in the safe gap
+    margin: float = 1.0  # [m] standstill bumper gap in the safe gap
     braking: float = 6.0  # [m/s2] deceleration the rear car may need to shed the closing speed (IDM's ACC_MAX)
     front_headway: float = 0.5  # [s] least time headway to the leader before raising the target speed
     change_time: float = 2.0  # [s] a merge's lane change: the acceleration lane must last this long at speed
@@ -166,7 +167,9 @@ class Supervisor:
         out = self._lane_end(s) if self._merging else {}
         if action == ACCELERATE:
             p, dx, rel = s.slots[0]
-            if driving.present(p) and not driving.is_lane_end(p, s.v, rel, self.ranges["speed_range"]):
+            # Only merging has a lane end; elsewhere a standing leader is a vehicle (a wreck, a jam) to keep off.
+            lane_end = self._merging and driving.is_lane_end(p, s.v, rel, self.ranges["speed_range"])
+            if driving.present(p) and not lane_end:
                 gap = driving.front_gap(dx)
                 out["front_ttc"] = min(driving.time_to_collision(gap, -rel), TTC_CAP) - t.ttc
                 out["front_headway"] = min(driving.time_headway(gap, s.v), TTC_CAP) - t.front_headway
@@ -238,21 +241,8 @@ class Supervisor:
 
 
 def _first_failed(margins: dict[str, float]) -> str:
-    """The first rule (in RULES order: ``margins`` are built in it) whose margin is <= 0, or ""."""
+    """The first rule (in RULES order: ``margins`` are built in it) whose margin is <= 0 (or NaN), or ""."""
     for rule, m in margins.items():
-        if m <= 0.0:
+        if not m > 0.0:
             return rule
     return ""
-
-
-UNITS = {
-    "road_edge": "lanes",
-    "change_under_way": "m",
-    "target_front_gap": "m",
-    "target_front_ttc": "s",
-    "target_rear_gap": "m",
-    "target_rear_ttc": "s",
-    "front_ttc": "s",
-    "front_headway": "s",
-    "lane_end": "m",
-}

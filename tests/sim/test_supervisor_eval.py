@@ -114,7 +114,7 @@ def slow_margins(scenario: str, o: np.ndarray, action: int, lanes: int) -> dict[
     v, vy, left = o[0, 3], o[0, 4], o[0, 1]
     lane = round((left - 2.0) / 4.0)
     offset = (left - 2.0) - 4.0 * lane
-    margin, headway, braking, ttc_min, front_headway, change_time = 0.0, 0.0, 6.0, 1.25, 0.5, 2.0
+    margin, headway, braking, ttc_min, front_headway, change_time = 1.0, 0.0, 6.0, 1.25, 0.5, 2.0
     merging = scenario == "merging"
 
     def ttc(gap: float, closing: float) -> float:
@@ -153,7 +153,7 @@ def slow_margins(scenario: str, o: np.ndarray, action: int, lanes: int) -> dict[
     out = lane_end()
     if action == 3:
         p, dx, rel = o[1, 0], o[1, 1], o[1, 3]
-        if p > 0.5 and not (v + rel < 0.5 or rel <= -0.99 * 20.0):
+        if p > 0.5 and not (merging and (v + rel < 0.5 or rel <= -0.99 * 20.0)):
             out["front_ttc"] = ttc(dx - 5.0, -rel) - ttc_min
             out["front_headway"] = min((dx - 5.0) / v if v > 0 else math.inf, 100.0) - front_headway
         else:
