@@ -124,7 +124,7 @@ def offline():
 
 
 @pytest.fixture(scope="module")
-def nodes():
+def nodes(offline):  # after the preconditions: they fail in seconds, the nodes take a while to start
     with AgrlClient("/", name="t_sup_client") as client, NodeProcesses() as procs:
         got = {mode: {k: [] for k in KEYS} for mode in NAMESPACES}
         for mode, ns in NAMESPACES.items():
@@ -144,7 +144,7 @@ def nodes():
             return len(got[mode]["q_values"]) == n and bool(status) and decode_json(status[-1])["decisions"] == n
 
         logs = lambda: {m: procs.log(m)[-2000:] for m in NAMESPACES}  # noqa: E731
-        assert client.spin_until(matched, 60.0), logs()
+        assert client.spin_until(matched, 120.0), logs()  # four node processes start at once
         codec = ObservationCodec(len(UNSAFE_STATE))
         for mode in NAMESPACES:
             pubs[mode].publish(codec.encode(UNSAFE, UNSAFE_STATE, fresh=True))
