@@ -50,7 +50,6 @@ GAP_CAP = 100.0  # [m] the gap margin of an empty slot (the sensors' reach)
 # Rules whose failure ends the task rather than risks a collision: a safest maneuver is chosen by the other
 # rules' margins first (a missed merge costs less than a crash).
 TASK_RULES = frozenset({"lane_end"})
-_SLOT = {"leader": 1, "left_leader": 2, "left_follower": 3, "right_leader": 4, "right_follower": 5}
 
 
 @dataclass(frozen=True)
@@ -82,14 +81,22 @@ class Verdict:
 class Scene:
     """The scalars of one observation the rules read, decoded (m, m/s). A plain class: it is built per check."""
 
-    __slots__ = ("v", "vy", "left", "lane", "slots")
+    __slots__ = ("v", "vy", "left", "lane", "slots", "ramp")
 
-    def __init__(self, v: float, vy: float, left: float, slots: tuple[tuple[float, float, float], ...]) -> None:
+    def __init__(
+        self,
+        v: float,
+        vy: float,
+        left: float,
+        slots: tuple[tuple[float, float, float], ...],
+        ramp: tuple[float, float, float] | None,
+    ) -> None:
         self.v = v  # ego speed
         self.vy = vy  # ego lateral speed (> 0: to the right)
         self.left = left  # distance to the left road boundary
         self.lane = driving.lane(left)  # nearest lane, 0 = leftmost
         self.slots = slots  # rows 1..5 (leader, left leader, left follower, right leader, right follower): p, dx, vx
+        self.ramp = ramp  # row 6 (yielding): the ramp vehicle, which merges into the rightmost lane
 
 
 class Supervisor:
@@ -135,33 +142,36 @@ class Supervisor:
             (o[24], o[25] * x, o[27] * vx),
             (o[30], o[31] * x, o[33] * vx),
         )
-        return Scene(o[3] * ego_speed, o[4] * vy_range, o[1] * boundary, slots)
+        ramp = (o[36], o[37] * x, o[39] * vx) if len(o) > 36 else None
+        return Scene(o[3] * ego_speed, o[4] * vy_range, o[1] * boundary, slots, ramp)
 
     # ---- the rules
     def margins(self, s: Scene, action: int) -> dict[str, float]:
         """Every rule that applies to ``action`` in scene ``s``, with its margin (> 0 satisfied)."""
         t = self.t
         if action in (LANE_LEFT, LANE_RIGHT):
-            side = "left" if action == LANE_LEFT else "right"
-            if action == LANE_LEFT:
+            left = action == LANE_LEFT
+            if left:
                 lanes = 0 if self._merging and driving.on_ramp(s.left, self.lanes) else s.lane
             else:
                 lanes = self.lanes - 1 - s.lane
-            out = {"road_edge": float(lanes)}
-            out["change_under_way"] = self._past_halfway(s)
-            p, dx, rel = s.slots[_SLOT[f"{side}_leader"] - 1]
-            if driving.present(p):
-                out["target_front_gap"] = driving.leader_gap_margin(dx, rel, s.v, t.headway, t.margin, t.braking)
-                out["target_front_ttc"] = min(driving.time_to_collision(driving.front_gap(dx), -rel), TTC_CAP) - t.ttc
-            else:
-                out["target_front_gap"], out["target_front_ttc"] = GAP_CAP, TTC_CAP
-            p, dx, rel = s.slots[_SLOT[f"{side}_follower"] - 1]
-            if driving.present(p):
-                out["target_rear_gap"] = driving.follower_gap_margin(dx, rel, s.v, t.headway, t.margin, t.braking)
-                out["target_rear_ttc"] = min(driving.time_to_collision(driving.rear_gap(dx), rel), TTC_CAP) - t.ttc
-            else:
-                out["target_rear_gap"], out["target_rear_ttc"] = GAP_CAP, TTC_CAP
-            if action == LANE_RIGHT and self._merging:
+            out = {"road_edge": float(lanes), "change_under_way": self._past_halfway(s)}
+            leaders, followers = [s.slots[1 if left else 3]], [s.slots[2 if left else 4]]
+            if s.ramp is not None and s.lane + (-1 if left else 1) == self.lanes - 1 and driving.present(s.ramp[0]):
+                (leaders if s.ramp[1] > 0 else followers).append(s.ramp)  # it merges into that lane
+            gap, ttc = GAP_CAP, TTC_CAP
+            for p, dx, rel in leaders:
+                if driving.present(p):
+                    gap = min(gap, driving.leader_gap_margin(dx, rel, s.v, t.headway, t.margin, t.braking))
+                    ttc = min(ttc, min(driving.time_to_collision(driving.front_gap(dx), -rel), TTC_CAP) - t.ttc)
+            out["target_front_gap"], out["target_front_ttc"] = gap, ttc
+            gap, ttc = GAP_CAP, TTC_CAP
+            for p, dx, rel in followers:
+                if driving.present(p):
+                    gap = min(gap, driving.follower_gap_margin(dx, rel, s.v, t.headway, t.margin, t.braking))
+                    ttc = min(ttc, min(driving.time_to_collision(driving.rear_gap(dx), rel), TTC_CAP) - t.ttc)
+            out["target_rear_gap"], out["target_rear_ttc"] = gap, ttc
+            if not left and self._merging:
                 out.update(self._lane_end(s))
             return out
         out = self._lane_end(s) if self._merging else {}

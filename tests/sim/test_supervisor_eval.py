@@ -134,19 +134,22 @@ def slow_margins(scenario: str, o: np.ndarray, action: int, lanes: int) -> dict[
         else:
             out["road_edge"] = float(lanes - 1 - lane)
         out["change_under_way"] = 2.0 if abs(vy) <= 0.5 else (-offset if vy > 0 else offset)
-        lead, follow = (o[2], o[3]) if action == 0 else (o[4], o[5])
-        if lead[0] > 0.5:
+        leaders, followers = [o[2] if action == 0 else o[4]], [o[3] if action == 0 else o[5]]
+        target = lane - 1 if action == 0 else lane + 1
+        if scenario == "yielding" and target == lanes - 1 and o[6, 0] > 0.5:  # the ramp vehicle merges there
+            (leaders if o[6, 1] > 0 else followers).append(o[6])
+        out["target_front_gap"] = out["target_front_ttc"] = 100.0
+        for lead in (row for row in leaders if row[0] > 0.5):
             gap, closing = lead[1] - 5.0, -lead[3]
-            out["target_front_gap"] = gap - (margin + headway * v + max(closing, 0) ** 2 / (2 * braking))
-            out["target_front_ttc"] = ttc(gap, closing) - ttc_min
-        else:
-            out["target_front_gap"], out["target_front_ttc"] = 100.0, 100.0
-        if follow[0] > 0.5:
+            need = margin + headway * v + max(closing, 0) ** 2 / (2 * braking)
+            out["target_front_gap"] = min(out["target_front_gap"], gap - need)
+            out["target_front_ttc"] = min(out["target_front_ttc"], ttc(gap, closing) - ttc_min)
+        out["target_rear_gap"] = out["target_rear_ttc"] = 100.0
+        for follow in (row for row in followers if row[0] > 0.5):
             gap, closing = -follow[1] - 5.0, follow[3]
-            out["target_rear_gap"] = gap - (margin + headway * (v + closing) + max(closing, 0) ** 2 / (2 * braking))
-            out["target_rear_ttc"] = ttc(gap, closing) - ttc_min
-        else:
-            out["target_rear_gap"], out["target_rear_ttc"] = 100.0, 100.0
+            need = margin + headway * (v + closing) + max(closing, 0) ** 2 / (2 * braking)
+            out["target_rear_gap"] = min(out["target_rear_gap"], gap - need)
+            out["target_rear_ttc"] = min(out["target_rear_ttc"], ttc(gap, closing) - ttc_min)
         if action == 2 and merging:
             out |= lane_end()
         return out

@@ -139,3 +139,14 @@ def test_decode_is_the_inverse_of_the_scaling():
     rows = decode(obs)
     assert rows[0, 1] == pytest.approx(6.0) and rows[0, 3] == pytest.approx(25.0)
     assert rows[1, 1] == pytest.approx(30.0) and rows[1, 3] == pytest.approx(-2.0) and rows.shape == (6, 6)
+
+
+def test_in_yielding_the_ramp_vehicle_counts_as_in_the_lane_it_merges_into():
+    sup = Supervisor("yielding")
+    obs = observation(0, 25.0, {}, slots=7)
+    obs[36:42] = (1.0, 4.0 / OBSERVATION["x_range"], 6.0 / OBSERVATION["y_range"], 0.0, 0.0, 0.0)  # 4 m ahead
+    verdict = sup.check(obs, proposed=RIGHT)
+    assert verdict.rule == "target_front_gap" and verdict.action == KEEP
+    obs[37] = 40.0 / OBSERVATION["x_range"]  # 40 m ahead: room to change in behind it
+    assert not sup.check(obs, proposed=RIGHT).vetoed
+    assert not sup.check(observation(0, 25.0, {}, slots=7), proposed=RIGHT).vetoed  # no ramp vehicle
