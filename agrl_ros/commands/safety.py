@@ -3,11 +3,12 @@
 Runs the shipped policies and the expert on the same episodes of a split, once with the supervisor in
 ``monitor`` mode (it changes nothing, so these are the unsupervised episodes, with the vetoes it would have
 made) and once in ``enforce`` mode. Resumable: each (scenario, policy, mode) keeps its rows in
-``<out>/<split>/<scenario>.<policy>.<mode>.json``, written after every chunk, and a rerun continues where those
-end; chunks go round the combinations, so a stopped run leaves every one with about as many episodes.
+``<out>/<split>-seed<seed>/<scenario>.<policy>.<mode>.json``, written after every chunk, and a rerun continues
+where those end; chunks go round the combinations, so a stopped run leaves every one with about as many
+episodes.
 ``--table`` prints the markdown table from what is there.
 
-    python -m agrl_ros.commands.safety --episodes 1000 --out docs/results/safety
+    python -m agrl_ros.commands.safety --episodes 1000 --seed 1 --out docs/results/safety
 """
 
 from __future__ import annotations
@@ -41,7 +42,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def _path(args: argparse.Namespace, scenario: str, policy: str, mode: str) -> Path:
-    return Path(args.out) / args.split / f"{scenario}.{policy}.{mode}.json"
+    return Path(args.out) / f"{args.split}-seed{args.seed}" / f"{scenario}.{policy}.{mode}.json"
 
 
 def _load(path: Path) -> list[dict[str, Any]]:
@@ -155,7 +156,7 @@ def main(args: argparse.Namespace) -> int:
         run(args)
     text, summary = table(args)
     print(text)
-    path = Path(args.out) / args.split / "summary.json"
+    path = Path(args.out) / f"{args.split}-seed{args.seed}" / "summary.json"
     if summary:
         path.write_text(json.dumps({"engine": args.engine, "seed": args.seed, "rows": summary}, indent=1))
     return 0
