@@ -162,7 +162,8 @@ def describe_method(name: str) -> str:
         net = "MLP" + (", dueling" if spec.dueling else "") + (", double-DQN target" if spec.double else "")
     else:
         net = "KAN, dueling" + ((", gate from the prior" if spec.prior else ", gate at g = 1") if spec.gate else "")
-    explore = "epsilon-greedy" if spec.metric == "random" else f"ASE ({spec.metric})"
+    how = (", sampled" if spec.pick == "sample" else "") + (", shielded" if spec.shield else "")
+    explore = "epsilon-greedy" if spec.metric == "random" else f"ASE ({spec.metric}{how})"
     bonus = f" + {spec.intrinsic.upper()} intrinsic reward" if spec.intrinsic else ""
     return f"{spec.label + ':':<16} {net}; {explore}{bonus}"
 
