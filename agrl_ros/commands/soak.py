@@ -21,7 +21,9 @@ from __future__ import annotations
 import argparse
 import contextlib
 import json
+import os
 import random
+import re
 import signal
 import tempfile
 import time
@@ -74,6 +76,7 @@ class Soak:
         self.resume_checks: list[dict[str, Any]] = []
         self.ends: list[dict[str, Any]] = []
         self.faults: list[tuple[float, str]] = []  # (when, which node was killed)
+        self.loads: list[tuple[float, float]] = []  # (wall time, 1-minute load average)
 
     # ---------------------------------------------------------------------------------------------- processes
     def start(self, name: str) -> None:
@@ -172,7 +175,11 @@ class Soak:
             end = time.monotonic() + seconds
             next_kill = time.monotonic() + self.rng.expovariate(1.0 / kill_every)
             next_perturb = time.monotonic() + 0.5
+            next_load = 0.0
             while time.monotonic() < end:
+                if time.monotonic() >= next_load:  # the machine's load, to set beside each slow step
+                    self.loads.append((time.time(), os.getloadavg()[0]))
+                    next_load = time.monotonic() + 5.0
                 client.executor.spin_once(timeout_sec=0.02)
                 now = time.monotonic()
                 while seen_trainer_status < len(trainer_statuses):
@@ -267,6 +274,29 @@ class Soak:
             )
             self.persisted_lost += 0 if same else n
 
+    def slow_steps(self) -> list[dict[str, float]]:
+        """The bridge's steps that took longer than its timeout plus its SLOW_PERIOD_S, from its log (where the
+        time went; a step across a reset has only its period), each with the machine's 1-minute load average at
+        the nearest sample."""
+        pattern = re.compile(
+            r"\[(\d+\.\d+)\].*?: episode \d+ step \d+: ([\d.]+) s between observations \(waiting for the maneuver "
+            r"([\d.]+) s, env.step ([\d.]+) s, the last step's publishing ([\d.]+) s\)"
+        )
+        reset = re.compile(r"\[(\d+\.\d+)\].*?: episode \d+: ([\d.]+) s between observations \(across the reset\)")
+        log = self.procs.log("sim_bridge_node")
+        slow = []
+        for match in [*pattern.finditer(log), *reset.finditer(log)]:
+            at, period, *parts = (float(x) for x in match.groups())
+            load = min(self.loads, key=lambda sample: abs(sample[0] - at))[1] if self.loads else None
+            slow.append(
+                {
+                    "period_s": period,
+                    **dict(zip(("wait_s", "env_step_s", "publishing_s"), parts, strict=False)),
+                    "load": load,
+                }
+            )
+        return slow
+
     def report(
         self,
         arrivals: list[float],
@@ -335,4 +365,6 @@ class Soak:
             "max_step_gap_after": worst_after,
             "faults": len(self.faults),
             "stalled": period > TIMEOUT_S + STALL_SLACK_S,
+            "slow_steps": self.slow_steps(),
+            "load_1min_median": sorted(load for _, load in self.loads)[len(self.loads) // 2] if self.loads else None,
         }

@@ -66,6 +66,7 @@ from msg_spec import (
 # meanwhile; only a learner that stays behind for longer slows the loop (backpressure).
 REPLAY_OUTBOX = 20_000
 FLUSH_S = 60.0  # before "done": how long the rest of the replay may take to go out
+SLOW_PERIOD_S = 0.5  # a step longer than the decision timeout by this much is logged with where its time went
 
 
 class SimBridgeNode(Node):
@@ -277,6 +278,10 @@ class SimBridgeNode(Node):
         sent = time.perf_counter()
         if self.last_sent is not None:
             self.longest_period = max(self.longest_period, sent - self.last_sent)
+            if step == 0 and sent - self.last_sent > self.timeout_s + SLOW_PERIOD_S:
+                self.get_logger().warning(
+                    f"episode {episode}: {sent - self.last_sent:.3f} s between observations (across the reset)"
+                )
         self.last_sent = sent
         self.pub_obs.publish(self.obs_codec.encode(key, obs))
         return key, sent
@@ -325,6 +330,7 @@ class SimBridgeNode(Node):
         key, sent = self.send_observation(episode, step, obs)
         self.publish_clock()
         while not done:
+            waited = time.perf_counter()
             if self.mode == "lockstep":
                 self.await_answer(executor, time.monotonic() + self.timeout_s)
             else:
@@ -347,11 +353,17 @@ class SimBridgeNode(Node):
             next_obs, reward, terminated, truncated, info = env.step(action)
             env_time += time.perf_counter() - stepped
             done = bool(terminated or truncated)
-            acted = key
+            acted, previous = key, sent
             if not done:
                 # The next observation goes out before this step's bookkeeping: the decision node starts
                 # on it while the step, replay and clock messages are encoded and published.
                 key, sent = self.send_observation(episode, step + 1, next_obs)
+                if sent - previous > self.timeout_s + SLOW_PERIOD_S:  # where a long step went, for a soak
+                    log.warning(
+                        f"episode {episode} step {step}: {sent - previous:.3f} s between observations (waiting "
+                        f"for the maneuver {stepped - waited:.3f} s, env.step {sent - stepped:.3f} s, "
+                        f"the last step's publishing {waited - previous:.3f} s)"
+                    )
             metrics.add(reward, info)
             self.pub_step.publish(self.step_codec.encode_step(acted, reward, info, terminated, truncated, action))
             if self.publish_replay:
