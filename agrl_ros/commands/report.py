@@ -74,7 +74,8 @@ def main(args: argparse.Namespace) -> int:
         grid = load_grid(args.grid)  # a GridError is one line at the CLI boundary
         if dirs or args.label or args.apart:
             raise UsageError("--grid reports the grid's own runs: give no directories, --label or --apart with it")
-        expected = [(r.scenario, r.method, r.seed) for r in grid.runs]
+        # a [variants] run is reported under its own name (its run.json's method), not the method it trains
+        expected = [(r.scenario, r.variant or r.method, r.seed) for r in grid.runs]
         dirs = [str(r.out) for r in grid.runs if r.out.exists()]
         out = out or (str(grid.report_out) if grid.report_out else None)
         reference = reference or ([str(grid.reference)] if grid.reference else [])

@@ -58,8 +58,9 @@ def test_an_unfinished_run_is_left_out_and_named(tmp_path: Path, capsys: pytest.
 def test_a_grid_report_names_missing_and_unevaluated_runs(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
     grid = tmp_path / "grid.toml"
     grid.write_text(
-        'out = "runs"\nscenarios = ["lane-change"]\nmethods = ["agrl", "agrl-cosdir", "agrl-topk"]\n'
+        'out = "runs"\nscenarios = ["lane-change"]\nmethods = ["agrl", "agrl-cosdir", "agrl-topk", "agrl-fast"]\n'
         'seeds = [0, 1, 2]\n[budget.lane-change]\nepisodes = 4\n[report]\nout = "report"\n'
+        '[variants.agrl-fast]\nmethod = "agrl"\ntrain = {lr = 0.001}\n'
     )
     for seed in (0, 1, 2):
         make_run(tmp_path / "runs" / "lane-change" / f"agrl-s{seed}", "agrl", seed, [1.0, 2, 3, 4], episodes=4)
@@ -72,6 +73,7 @@ def test_a_grid_report_names_missing_and_unevaluated_runs(tmp_path: Path, capsys
     assert "| AGRL | 3: 0-2 | — | — |" in coverage
     assert "| AGRL-CosDir | 2: 0-1 | 2 (trained, not evaluated yet) | — |" in coverage
     assert "| AGRL-TopK | 0 | — | 0-2 |" in coverage  # a method of the grid with no run at all is named
+    assert "| agrl-fast | 0 | — | 0-2 |" in coverage  # a [variants] name, not AGRL's own runs
     assert "not evaluated yet" in capsys.readouterr().err
     figures = sorted(p.name for p in (tmp_path / "report").glob("fig*.png"))
     assert figures == ["fig8_signal_ablation_lane-change.png"]  # Fig. 7 needs two of its methods: only AGRL here
