@@ -136,6 +136,9 @@ class RunLog:
         self.csv_path = out / "episodes.csv"
         self.exploration = ExplorationLog(out / EXPLORATION, kept_episodes)
         self.rows: list[dict[str, Any]] = [r for r in read_rows(self.csv_path) if int(r["episode"]) < kept_episodes]
+        if kept_episodes and "code" in meta:  # a resumed run lists every code version it ran under, oldest first
+            meta["code"] = [*_started_under(out / "run.json"), *meta["code"]]
+            meta["code"] = list(dict.fromkeys(meta["code"]))
         atomic_write(out / "run.json", lambda f: f.write(json.dumps(meta, indent=2) + "\n"), text=True)
         atomic_write(self.csv_path, self._write_all, text=True)
         self.writer = None
@@ -196,3 +199,11 @@ class RunLog:
         if self.bar is not None:
             self.bar.total = self.bar.n  # a run that spent its decision budget ends before its episode count
             self.bar.close()
+
+
+def _started_under(path: Path) -> list[str]:
+    """The code versions an earlier start of this run recorded in its run.json (none for a run from before them)."""
+    try:
+        return list(json.loads(path.read_text()).get("code", []))
+    except (OSError, ValueError, AttributeError):
+        return []

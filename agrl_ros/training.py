@@ -12,6 +12,7 @@ Episode e of run seed s is reset with ``seeds.episode_seed(s, e)``, so episodes 
 from __future__ import annotations
 
 import os
+import subprocess
 import sys
 import time
 from pathlib import Path
@@ -142,7 +143,32 @@ def run_meta(
     }
     if variant:
         meta["variant_of"] = method
+    meta["code"] = [code_version()]
     return meta
+
+
+def code_version() -> str:
+    """The commit this package runs from, ``+dirty`` when its tracked files differ from it (``agrl report`` must
+    never pool runs of different code unknowingly); the package version outside a git checkout."""
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"], capture_output=True, text=True, check=True
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no", "--", "agrl_ros", "sim_bridge"],
+            capture_output=True,
+            text=True,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.CalledProcessError):
+        from importlib.metadata import PackageNotFoundError, version
+
+        try:
+            return f"agrl_ros {version('agrl_ros')}"
+        except PackageNotFoundError:
+            return "unknown"
+    return commit + ("+dirty" if dirty else "")
 
 
 def run_summary(out: Path, log: RunLog, agent: Agent) -> dict[str, Any]:

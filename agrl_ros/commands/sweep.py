@@ -179,14 +179,11 @@ def main(args: argparse.Namespace) -> int:
     if grid.report_out and not args.no_report:
         from agrl_ros.commands import report
 
-        finished = [str(r.out) for r in grid.runs if is_done(r)]  # a run still under way is not a result
-        if not finished:
+        if not any(is_done(r) for r in grid.runs):  # a run still under way is not a result
             print("agrl sweep: no finished run to report yet", file=sys.stderr)
             return 1 if failed else 0
-        # the grid file names its report folder, so writing there (docs/results for grids/paper.toml) is asked for
-        argv = [*finished, "--out", str(grid.report_out), "--update-docs", "--env"]  # the heatmap state: stock engine
-        argv += ["--heatmap", str(grid.heatmap)] if grid.heatmap else []
-        argv += ["--reference", str(grid.reference)] if grid.reference else []
+        # --grid: the grid's finished runs, its [report] folder and reference, and coverage.md naming what is missing
+        argv = ["--grid", str(grid.path)]
         parser = argparse.ArgumentParser(prog="agrl report")
         report.add_arguments(parser)
         report.main(parser.parse_args(argv))

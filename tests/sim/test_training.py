@@ -10,7 +10,7 @@ import torch
 from agrl_ros import report
 from agrl_ros.checkpoint import load_checkpoint, save_prior
 from agrl_ros.evaluation import run_episodes, summarise
-from agrl_ros.training import CSV_COLUMNS, train
+from agrl_ros.training import CSV_COLUMNS, code_version, train
 
 FAST = {"buffer_size": 2_000, "batch_size": 16, "learning_starts": 16}
 ENV = {"road_engine": "fast"}
@@ -74,6 +74,9 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path, smoke):
     )
     with open(part / "episodes.csv", "a") as f:  # an episode written after the checkpoint, then a crash
         f.write("2,999,0,0,0,0,0,0,1,1,0,0,0,0,,0\n")
+    meta = json.loads((part / "run.json").read_text())
+    assert meta["code"] == [code_version()]
+    (part / "run.json").write_text(json.dumps({**meta, "code": ["older-commit"]}))  # as if started by older code
     train(
         "lane-change",
         "kan-idrl",
@@ -91,6 +94,7 @@ def test_resume_reproduces_an_uninterrupted_run(tmp_path, smoke):
     assert [r["episode"] for r in b] == ["0", "1", "2", "3"]
     for key in ("return", "steps", "total_steps", "updates", "explored"):
         assert [r[key] for r in a] == [r[key] for r in b], key
+    assert json.loads((part / "run.json").read_text())["code"] == ["older-commit", code_version()]
 
 
 def test_agrl_uses_the_prior_and_max_steps_budget(tmp_path, smoke):
