@@ -274,28 +274,28 @@ class Soak:
             )
             self.persisted_lost += 0 if same else n
 
-    def slow_steps(self) -> list[dict[str, float]]:
+    def slow_steps(self) -> list[dict[str, Any]]:
         """The bridge's steps that took longer than its timeout plus its SLOW_PERIOD_S, from its log (where the
-        time went; a step across a reset has only its period), each with the machine's 1-minute load average at
-        the nearest sample."""
+        time went, and each publish of the step before; a step across a reset has only its period), each with the
+        machine's 1-minute load average at the nearest sample."""
         pattern = re.compile(
             r"\[(\d+\.\d+)\].*?: episode \d+ step \d+: ([\d.]+) s between observations \(waiting for the maneuver "
-            r"([\d.]+) s, env.step ([\d.]+) s, the last step's publishing ([\d.]+) s\)"
+            r"([\d.]+) s, env.step ([\d.]+) s, the last step's publishing ([\d.]+) s: ([^)]*)\)"
         )
         reset = re.compile(r"\[(\d+\.\d+)\].*?: episode \d+: ([\d.]+) s between observations \(across the reset\)")
         log = self.procs.log("sim_bridge_node")
-        slow = []
-        for match in [*pattern.finditer(log), *reset.finditer(log)]:
-            at, period, *parts = (float(x) for x in match.groups())
-            load = min(self.loads, key=lambda sample: abs(sample[0] - at))[1] if self.loads else None
-            slow.append(
-                {
-                    "period_s": period,
-                    **dict(zip(("wait_s", "env_step_s", "publishing_s"), parts, strict=False)),
-                    "load": load,
-                }
-            )
+        slow: list[dict[str, Any]] = []
+        for match in pattern.finditer(log):
+            at, period, wait, env, publishing = (float(x) for x in match.groups()[:5])
+            slow.append({"period_s": period, "wait_s": wait, "env_step_s": env, "publishing_s": publishing})
+            slow[-1].update({"publishes_s": match.group(6), "load": self.load_at(at)})
+        for match in reset.finditer(log):
+            at, period = (float(x) for x in match.groups())
+            slow.append({"period_s": period, "across_reset": True, "load": self.load_at(at)})
         return slow
+
+    def load_at(self, when: float) -> float | None:
+        return min(self.loads, key=lambda sample: abs(sample[0] - when))[1] if self.loads else None
 
     def report(
         self,

@@ -186,6 +186,7 @@ class SimBridgeNode(Node):
         self.rejected = 0
         self.last_sent: float | None = None  # when the last observation went out, over episodes
         self.longest_period = 0.0  # the longest time between two observations since the last "end"
+        self.publishing: dict[str, float] = {}  # seconds each publish of the last step took (slow steps' log)
 
     # ------------------------------------------------------------------------------------------------
     def on_maneuver(self, msg: Any) -> None:
@@ -284,6 +285,7 @@ class SimBridgeNode(Node):
                 )
         self.last_sent = sent
         self.pub_obs.publish(self.obs_codec.encode(key, obs))
+        self.publishing["observation"] = time.perf_counter() - sent
         return key, sent
 
     # ------------------------------------------------------------------------------------------------
@@ -327,6 +329,7 @@ class SimBridgeNode(Node):
         )
         step, done = 0, False
         next_tick = time.monotonic()
+        self.publishing = {}
         key, sent = self.send_observation(episode, step, obs)
         self.publish_clock()
         while not done:
@@ -353,7 +356,7 @@ class SimBridgeNode(Node):
             next_obs, reward, terminated, truncated, info = env.step(action)
             env_time += time.perf_counter() - stepped
             done = bool(terminated or truncated)
-            acted, previous = key, sent
+            acted, previous, published = key, sent, dict(self.publishing)
             if not done:
                 # The next observation goes out before this step's bookkeeping: the decision node starts
                 # on it while the step, replay and clock messages are encoded and published.
@@ -362,10 +365,14 @@ class SimBridgeNode(Node):
                     log.warning(
                         f"episode {episode} step {step}: {sent - previous:.3f} s between observations (waiting "
                         f"for the maneuver {stepped - waited:.3f} s, env.step {sent - stepped:.3f} s, "
-                        f"the last step's publishing {waited - previous:.3f} s)"
+                        f"the last step's publishing {waited - previous:.3f} s: "
+                        + ", ".join(f"{name} {seconds:.3f}" for name, seconds in published.items())
+                        + ")"
                     )
             metrics.add(reward, info)
+            started_publishing = time.perf_counter()
             self.pub_step.publish(self.step_codec.encode_step(acted, reward, info, terminated, truncated, action))
+            self.publishing["step"] = time.perf_counter() - started_publishing
             if self.publish_replay:
                 transition = self.transition_codec.encode_transition(
                     acted, obs, action, reward, next_obs, terminated, truncated
@@ -373,7 +380,9 @@ class SimBridgeNode(Node):
                 if self.fleet_key is not None:
                     signatures.append(transition_hmac(self.fleet_key, transition))
                 backpressure_s += self.replay_out.put(transition)
+            started_publishing = time.perf_counter()
             self.publish_clock()
+            self.publishing["clock"] = time.perf_counter() - started_publishing
             obs, step = next_obs, step + 1
         wall = time.perf_counter() - started
         self.longest_period, period_max = 0.0, self.longest_period
