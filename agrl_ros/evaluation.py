@@ -57,7 +57,8 @@ def run_episodes(
     first_episode: int = 0,
 ) -> list[dict[str, Any]]:
     """Episodes ``first_episode`` .. ``first_episode + episodes - 1`` of ``split``; one metrics row each
-    (sim_bridge.metrics.EpisodeMetrics, plus ``episode`` and, when supervised, ``vetoes`` and ``vetoes_by_rule``).
+    (sim_bridge.metrics.EpisodeMetrics, plus ``episode`` and, when supervised, ``vetoes``, ``vetoes_by_rule`` and
+    ``no_lane``: lane changes into no lane, which the ego ignores, that passed as lane keep and are no vetoes).
 
     ``policy``: a Q-network (greedy), a callable obs → action, or a reference policy's name
     (``sim_bridge.reference``: keep, random, expert). A supervisor ranks a Q-network's replacements by its
@@ -94,6 +95,7 @@ def run_episodes(
             obs, _ = env.reset(seed=reset_seed(seed, episode))
             metrics = EpisodeMetrics()
             vetoes: dict[str, int] = {}
+            no_lane = 0
             while True:
                 if check is None:
                     action = act(obs)
@@ -103,13 +105,15 @@ def run_episodes(
                     action = verdict.action
                     if verdict.vetoed:
                         vetoes[verdict.rule] = vetoes.get(verdict.rule, 0) + 1
+                    elif verdict.no_lane:
+                        no_lane += 1
                 obs, reward, terminated, truncated, info = env.step(action)
                 metrics.add(reward, info)
                 if terminated or truncated:
                     break
             row = {"episode": episode, **metrics.summary()}
             if check is not None:
-                row |= {"vetoes": sum(vetoes.values()), "vetoes_by_rule": vetoes}
+                row |= {"vetoes": sum(vetoes.values()), "vetoes_by_rule": vetoes, "no_lane": no_lane}
             rows.append(row)
     finally:
         env.close()
@@ -117,7 +121,8 @@ def run_episodes(
 
 
 def supervisor_summary(rows: Sequence[dict[str, Any]], mode: str) -> dict[str, Any]:
-    """Vetoes over all episodes: the count, per 1,000 decisions, by rule, and the collisions beside them."""
+    """Vetoes over all episodes: the count, per 1,000 decisions, by rule, the lane changes into no lane that
+    passed as lane keep (``no_lane``, no vetoes), and the collisions beside them."""
     decisions = sum(int(r["steps"]) for r in rows)
     vetoes = sum(int(r.get("vetoes", 0)) for r in rows)
     by_rule: dict[str, int] = {}
@@ -130,6 +135,7 @@ def supervisor_summary(rows: Sequence[dict[str, Any]], mode: str) -> dict[str, A
         "vetoes": vetoes,
         "vetoes_per_1000": 1000.0 * vetoes / decisions if decisions else float("nan"),
         "vetoes_by_rule": dict(sorted(by_rule.items())),
+        "no_lane": sum(int(r.get("no_lane", 0)) for r in rows),
         "collisions": sum(int(bool(r["collision"])) for r in rows),
     }
 

@@ -9,6 +9,9 @@ margins' units, how the thresholds were tuned, and what the supervisor cannot se
 Each rule's margin is > 0 when it is satisfied and <= 0 when violated. A maneuver is checked only against the
 rules that apply to it (``Verdict.margins`` holds those), and an empty slot or a gap that is not closing
 gives a capped margin, so every margin is finite.
+
+A lane change into no lane is ignored by the ego (``sim_bridge.vehicles.EgoVehicle.command``): it is judged as
+what the ego does with it, lane keep, and is no veto when lane keep passes (``Verdict.no_lane``).
 """
 
 from __future__ import annotations
@@ -27,7 +30,6 @@ from msg_spec.topics import ACTION_NAMES, SAFE_ACTION, SCENARIOS, action_names
 MODES = ("off", "monitor", "enforce")
 # Each rule with its margin's unit, in the order they are checked: Verdict.rule names the first one failed.
 UNITS: dict[str, str] = {
-    "road_edge": "lanes",  # lanes beyond the current one in the maneuver's direction (0: none to change into)
     "change_under_way": "m",  # how far a lane change under way is past the halfway line (before it: unobserved)
     "target_front_gap": "m",  # bumper gap to the target lane's leader minus the safe gap behind it
     "target_front_ttc": "s",  # time-to-collision with the target lane's leader minus the minimum
@@ -41,10 +43,6 @@ RULES: tuple[str, ...] = tuple(UNITS)
 LANE_LEFT, LANE_KEEP, LANE_RIGHT, ACCELERATE, DECELERATE = range(len(ACTION_NAMES))
 # The fixed ranking when no Q-values are given: keep, slow down, speed up, then lane changes.
 SAFE_ORDER = (SAFE_ACTION, DECELERATE, ACCELERATE, LANE_LEFT, LANE_RIGHT)
-# A maneuver the vehicle cannot make is replaced by what the vehicle makes of it (the ego ignores a lane change
-# into no lane: sim_bridge.vehicles.EgoVehicle.command), when that passes; other failures by the best-ranked
-# passing maneuver.
-EQUIVALENT = {"road_edge": SAFE_ACTION}
 TTC_CAP = 100.0  # [s] the time-to-collision of a gap that is not closing, or of an empty slot
 GAP_CAP = 100.0  # [m] the gap margin of an empty slot (the sensors' reach)
 # Rules whose failure ends the task rather than risks a collision: a safest maneuver is chosen by the other
@@ -70,7 +68,8 @@ class Verdict:
     proposed: int  # the policy's maneuver
     action: int  # the maneuver to send: == proposed unless mode == "enforce" and proposed failed
     rule: str  # "" if proposed passed, else the first rule it failed
-    margins: dict[str, float]  # per rule that applies to `proposed`: > 0 satisfied, <= 0 violated
+    margins: dict[str, float]  # per rule that applies to `proposed` (lane keep's if no_lane): > 0 satisfied
+    no_lane: bool = False  # proposed is a lane change into no lane, which the ego ignores: judged as lane keep
 
     @property
     def vetoed(self) -> bool:
@@ -151,11 +150,7 @@ class Supervisor:
         t = self.t
         if action in (LANE_LEFT, LANE_RIGHT):
             left = action == LANE_LEFT
-            if left:
-                lanes = 0 if self._merging and driving.on_ramp(s.left, self.lanes) else s.lane
-            else:
-                lanes = self.lanes - 1 - s.lane
-            out = {"road_edge": float(lanes), "change_under_way": self._past_halfway(s)}
+            out = {"change_under_way": self._past_halfway(s)}
             leaders, followers = [s.slots[1 if left else 3]], [s.slots[2 if left else 4]]
             if s.ramp is not None and s.lane + (-1 if left else 1) == self.lanes - 1 and driving.present(s.ramp[0]):
                 (leaders if s.ramp[1] > 0 else followers).append(s.ramp)  # it merges into that lane
@@ -187,6 +182,25 @@ class Supervisor:
                 out["front_ttc"], out["front_headway"] = TTC_CAP, TTC_CAP
         return out
 
+    def into_no_lane(self, s: Scene, action: int) -> bool:
+        """``action`` is a lane change the ego ignores: no lane lies beyond the one it is in or heading for in
+        that direction (from the merging ramp: none either way; the ego cannot change right onto the
+        acceleration lane). A lane change under way that has not passed the halfway line heads for the next
+        lane, so from there the way back is a lane change."""
+        if action not in (LANE_LEFT, LANE_RIGHT):
+            return False
+        if self._merging and driving.on_ramp(s.left, self.lanes):
+            return True
+        heading = s.lane
+        if abs(s.vy) > self.t.moving:
+            offset = driving.lane_offset(s.left)
+            heading += 1 if s.vy > 0 and offset > 0 else -1 if s.vy < 0 and offset < 0 else 0
+        return heading <= 0 if action == LANE_LEFT else heading >= self.lanes - 1
+
+    def judged(self, s: Scene, action: int) -> dict[str, float]:
+        """The margins ``action`` is judged by: its own, or lane keep's for a lane change into no lane."""
+        return self.margins(s, LANE_KEEP if self.into_no_lane(s, action) else action)
+
     def _past_halfway(self, s: Scene) -> float:
         """A lane change under way that has not passed the halfway line still has the old lane's neighbours in
         the slots, not those of the lane a further change would enter: negative until it passes."""
@@ -214,29 +228,27 @@ class Supervisor:
         if self.mode == "off":
             return Verdict(proposed, proposed, "", {})
         s = self.scene(obs)
-        margins = self.margins(s, proposed)
+        no_lane = self.into_no_lane(s, proposed)
+        margins = self.margins(s, LANE_KEEP if no_lane else proposed)
         rule = _first_failed(margins)
         if not rule or self.mode == "monitor":
-            return Verdict(proposed, proposed, rule, margins)
-        same = EQUIVALENT.get(rule)
-        if same is not None and not _first_failed(self.margins(s, same)):
-            return Verdict(proposed, same, rule, margins)
-        return Verdict(proposed, self._replacement(s, ranked), rule, margins)
+            return Verdict(proposed, proposed, rule, margins, no_lane)
+        return Verdict(proposed, self._replacement(s, ranked), rule, margins, no_lane)
 
     def allowed(self, obs: np.ndarray) -> np.ndarray:
         """bool[n_actions]: which maneuvers pass every rule in ``obs`` (whatever the mode)."""
         s = self.scene(obs)
-        return np.array([not _first_failed(self.margins(s, a)) for a in range(self.n_actions)])
+        return np.array([not _first_failed(self.judged(s, a)) for a in range(self.n_actions)])
 
     def _replacement(self, s: Scene, q: list[float] | None) -> int:
-        """The best-ranked maneuver that passes every rule, else the safest one that exists."""
+        """The best-ranked maneuver that passes every rule, else the safest one. A lane change into no lane is
+        never chosen: lane keep, always a candidate, is what the ego would make of it."""
         order = self.safe_order if q is None else sorted(range(len(q)), key=lambda a: -q[a])  # stable: ties by index
-        every = [(a, self.margins(s, a)) for a in order]
+        every = [(a, self.margins(s, a)) for a in order if not self.into_no_lane(s, a)]
         for a, m in every:
             if not _first_failed(m):
                 return a
-        possible = [(a, m) for a, m in every if m.get("road_edge", 1.0) > 0] or every
-        return max(possible, key=lambda am: self._safety(s, am[1]))[0]
+        return max(every, key=lambda am: self._safety(s, am[1]))[0]
 
     def _safety(self, s: Scene, margins: dict[str, float]) -> tuple[float, float]:
         """(worst collision margin, worst task margin), metres turned into seconds at the ego's speed: larger is

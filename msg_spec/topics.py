@@ -219,8 +219,9 @@ STATUS = Topic(
     "decision_node",
     'JSON: {"observations", "decisions", "fallbacks", "dropped", "reasons", "last_fallback", '
     '"refused_checkpoints", "last_refusal", "supervisor": {"mode", "checked", "vetoes", "replaced", "by_rule", '
-    '"failures"}}: counts since '
-    f"start, republished within {STATUS_PERIOD_S} s of a change (fallback = answered with lane keep)",
+    '"no_lane", "failures"}}: counts since '
+    f"start, republished within {STATUS_PERIOD_S} s of a change (fallback = answered with lane keep; no_lane = "
+    "lane changes into no lane, which the ego ignores, passed as lane keep: no vetoes)",
 )
 # decision/supervisor: one JSON object per vetoed decision (monitor or enforce). The step's header as the
 # maneuver's, flat under these names, so a subscriber joins it to the maneuver and the attribution arrays.

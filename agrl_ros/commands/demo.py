@@ -84,7 +84,8 @@ def summarise(ends: list[dict[str, Any]]) -> dict[str, Any]:
 
 
 def supervisor_line(counts: dict[str, Any]) -> str:
-    """``supervisor enforce: 2 vetoes, 2 replaced (target_front_gap 2)``, from decision/status's ``supervisor``."""
+    """``supervisor enforce: 2 vetoes, 2 replaced (target_front_gap 2), 40 into no lane``, from decision/status's
+    ``supervisor`` (``no_lane``: lane changes into no lane that passed as lane keep, no vetoes)."""
     if counts.get("mode", "off") == "off" or "vetoes" not in counts:
         return f"supervisor {counts.get('mode', 'off')}"
     rules = ", ".join(f"{rule} {n}" for rule, n in sorted(counts.get("by_rule", {}).items()))
@@ -92,6 +93,7 @@ def supervisor_line(counts: dict[str, Any]) -> str:
     return (
         f"supervisor {counts['mode']}: {counts['vetoes']} vetoes, {counts['replaced']} replaced"
         + (f" ({rules})" if rules else "")
+        + f", {int(counts.get('no_lane', 0))} into no lane"
         + (f", {failures} checks failed" if failures else "")
     )
 

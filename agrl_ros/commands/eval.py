@@ -98,6 +98,7 @@ def format_metrics(result: dict) -> str:
         rules = ", ".join(f"{rule} {n}" for rule, n in sup["vetoes_by_rule"].items()) or "none"
         lines.append(
             f"  {'supervisor':<15} {sup['mode']}: {sup['vetoes']} vetoes in {sup['decisions']} decisions "
-            f"({sup['vetoes_per_1000']:.1f} per 1,000; {rules}), {sup['collisions']} collisions"
+            f"({sup['vetoes_per_1000']:.1f} per 1,000; {rules}), {sup['collisions']} collisions, "
+            f"{sup.get('no_lane', 0)} lane changes into no lane (kept lane, no veto)"
         )
     return "\n".join(lines)

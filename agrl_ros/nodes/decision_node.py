@@ -70,13 +70,14 @@ class SupervisedDecisions:
     """The node's supervisor (``rules``; None when off) and what ``decision/status`` reports of it.
 
     ``vetoes``: decisions whose proposed maneuver failed a rule (monitor and enforce); ``replaced``: those
-    sent as another maneuver (enforce only); ``by_rule``: vetoes by the rule that fired; ``failures``: checks
-    that raised."""
+    sent as another maneuver (enforce only); ``by_rule``: vetoes by the rule that fired; ``no_lane``: lane changes
+    into no lane that passed as lane keep (the ego ignores them; no vetoes, sent as they are); ``failures``:
+    checks that raised."""
 
     def __init__(self, mode: str, scenario: str) -> None:
         self.mode = mode
         self.rules = None if mode == "off" else Supervisor(scenario, mode)
-        self.checked = self.vetoes = self.replaced = self.failures = 0
+        self.checked = self.vetoes = self.replaced = self.no_lane = self.failures = 0
         self.by_rule: dict[str, int] = {}
 
     def check(self, state: Any, action: int, q_values: Callable[[Any], Any]) -> Verdict:
@@ -88,6 +89,8 @@ class SupervisedDecisions:
             self.vetoes += 1
             self.by_rule[verdict.rule] = self.by_rule.get(verdict.rule, 0) + 1
             self.replaced += int(verdict.action != verdict.proposed)
+        elif verdict.no_lane:
+            self.no_lane += 1
         return verdict
 
     def status(self) -> dict[str, Any]:
@@ -97,6 +100,7 @@ class SupervisedDecisions:
             "vetoes": self.vetoes,
             "replaced": self.replaced,
             "by_rule": dict(self.by_rule),
+            "no_lane": self.no_lane,
             "failures": self.failures,
         }
 
@@ -454,7 +458,7 @@ class DecisionNode(Node):
             f"{self.decisions} decisions, {self.fallbacks} lane-keep fallbacks {self.reasons}, "
             f"{self.gaps.lost} observations lost to a full queue, {self.reloads} reloads, supervisor "
             f"{self.supervisor.mode}: {self.supervisor.vetoes} vetoes, {self.supervisor.replaced} replaced "
-            f"{self.supervisor.by_rule}"
+            f"{self.supervisor.by_rule}, {self.supervisor.no_lane} lane changes into no lane"
         )
 
 

@@ -84,15 +84,15 @@ UNSAFE_STATE = observation(
 )
 # The same ego on an empty road: nothing to hit.
 SAFE_STATE = observation(ego__presence=1, ego__x=6.0, ego__y=10.0, ego__vx=25.2)
-# Where exploration is switched on: the ego in the rightmost lane, a slower car 18 m ahead in the lane to its
-# left. The node's exploratory picks here include a change to the right, into no lane.
+# Where exploration is switched on: the ego in the rightmost lane, a car 12 m ahead in the lane to its left and
+# 7 m/s slower. The node's exploratory picks here include a change to the left, closing on it (target_front_ttc).
 EXPLORE_STATE = observation(
     ego__presence=1,
     ego__x=14.0,
     ego__y=2.0,
     ego__vx=25.0,
     left_leader__presence=1,
-    left_leader__x=18.0,
+    left_leader__x=12.0,
     left_leader__y=-4.0,
     left_leader__vx=-7.0,
 )
@@ -241,6 +241,7 @@ def test_the_arrays_describe_the_policys_choice_and_status_counts_vetoes(nodes, 
         "vetoes": len(vetoed),
         "replaced": len(vetoed) if mode == "enforce" else 0,
         "by_rule": by_rule,
+        "no_lane": sum(verdicts[k].no_lane and not verdicts[k].vetoed for k in checked),
         "failures": 0,
     }
     assert json.loads(got["policy"][-1].data)["supervisor"] == mode
@@ -270,6 +271,8 @@ def test_the_demo_enforces_by_default_and_its_summary_shows_the_counts():
     assert summary["collision_rate"] == 0.0 and counts["replaced"] >= 1 and counts["failures"] == 0
     rules = ", ".join(f"{rule} {n}" for rule, n in sorted(counts["by_rule"].items()))
     line = (
-        f"collision rate 0.00, supervisor enforce: {counts['vetoes']} vetoes, {counts['replaced']} replaced ({rules})"
+        f"collision rate 0.00, supervisor enforce: {counts['vetoes']} vetoes, {counts['replaced']} replaced ({rules}), "
+        f"{counts['no_lane']} into no lane"
     )
+    assert "road_edge" not in counts["by_rule"]
     assert line in proc.stdout, proc.stdout

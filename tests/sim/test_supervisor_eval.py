@@ -128,11 +128,6 @@ def slow_margins(scenario: str, o: np.ndarray, action: int, lanes: int) -> dict[
 
     out: dict[str, float] = {}
     if action in (0, 2):
-        if action == 0:
-            on_ramp = merging and left > 4.0 * (lanes + 0.5) + 0.5
-            out["road_edge"] = 0.0 if on_ramp else float(lane)
-        else:
-            out["road_edge"] = float(lanes - 1 - lane)
         out["change_under_way"] = 2.0 if abs(vy) <= 0.5 else (-offset if vy > 0 else offset)
         leaders, followers = [o[2] if action == 0 else o[4]], [o[3] if action == 0 else o[5]]
         target = lane - 1 if action == 0 else lane + 1
@@ -164,31 +159,50 @@ def slow_margins(scenario: str, o: np.ndarray, action: int, lanes: int) -> dict[
     return out
 
 
+def slow_no_lane(scenario: str, o: np.ndarray, action: int, lanes: int) -> bool:
+    """A lane change into no lane beyond the lane the ego is in, or heads for while a change is under way."""
+    if action not in (0, 2):
+        return False
+    v_y, left = o[0, 4], o[0, 1]
+    if scenario == "merging" and left > 4.0 * (lanes + 0.5) + 0.5:  # on the ramp
+        return True
+    lane = round((left - 2.0) / 4.0)
+    offset = (left - 2.0) - 4.0 * lane
+    if v_y > 0.5 and offset > 0:
+        lane += 1
+    elif v_y < -0.5 and offset < 0:
+        lane -= 1
+    return lane <= 0 if action == 0 else lane >= lanes - 1
+
+
 @pytest.mark.parametrize("scenario", ["lane-change", "yielding", "merging"])
 def test_the_check_equals_the_slow_explicit_rules_on_real_observations(scenario):
     sup = Supervisor(scenario)
     rng = np.random.default_rng(0)
     states = _driven_observations(scenario, {"lane-change": 5, "yielding": 8, "merging": 12}[scenario])
     assert len(states) > 400
-    vetoes = 0
+    vetoes = ignored = 0
     for obs, _ in states:
         o = decode(obs)
-        slow = {a: slow_margins(scenario, o, a, sup.lanes) for a in range(sup.n_actions)}
+        no_lane = {a: slow_no_lane(scenario, o, a, sup.lanes) for a in range(sup.n_actions)}
+        slow = {a: slow_margins(scenario, o, 1 if no_lane[a] else a, sup.lanes) for a in range(sup.n_actions)}
         passing = [a for a in range(sup.n_actions) if all(m > 0 for m in slow[a].values())]
         for a in range(sup.n_actions):
-            fast = sup.margins(sup.scene(obs), a)
-            assert fast.keys() == slow[a].keys()
+            fast = sup.judged(sup.scene(obs), a)
+            assert fast.keys() == slow[a].keys() and sup.into_no_lane(sup.scene(obs), a) == no_lane[a]
             np.testing.assert_allclose([fast[k] for k in fast], [slow[a][k] for k in fast], rtol=1e-9, atol=1e-9)
         assert sup.allowed(obs).tolist() == [a in passing for a in range(sup.n_actions)]
         q = rng.standard_normal(sup.n_actions)
         verdict = sup.check(obs, q)
         first = next((rule for rule in RULES if slow[verdict.proposed].get(rule, 1.0) <= 0), "")
-        assert verdict.rule == first
-        if first and passing:
-            expected = 1 if first == "road_edge" and 1 in passing else max(passing, key=lambda a: q[a])
-            assert verdict.action == expected
+        assert verdict.rule == first and verdict.no_lane == no_lane[verdict.proposed]
+        if not first:
+            assert verdict.action == verdict.proposed  # a lane change into no lane too: sent as it is
+        elif any(a in passing for a in range(sup.n_actions) if not no_lane[a]):
+            assert verdict.action == max((a for a in passing if not no_lane[a]), key=lambda a: q[a])
         vetoes += bool(first)
-    assert vetoes > 20  # random proposals: the rules do fire on these states
+        ignored += no_lane[verdict.proposed] and not first
+    assert vetoes > 10 and ignored > 50  # random proposals: the rules fire, and lane changes meet the edge
 
 
 def test_monitor_changes_no_episode_and_enforce_prevents_a_collision():
@@ -199,7 +213,7 @@ def test_monitor_changes_no_episode_and_enforce_prevents_a_collision():
     monitor = run_episodes(model, *args, supervisor="monitor", split="validation", first_episode=40)
     enforce = run_episodes(model, *args, supervisor="enforce", split="validation", first_episode=40)
     assert off[0]["collision"] and off[0]["steps"] == 1
-    assert {k: v for k, v in monitor[0].items() if not k.startswith("vetoes")} == off[0]
+    assert {k: v for k, v in monitor[0].items() if not k.startswith("vetoes") and k != "no_lane"} == off[0]
     assert monitor[0]["vetoes"] >= 1 and all(rule.startswith("target_rear") for rule in monitor[0]["vetoes_by_rule"])
     assert not enforce[0]["collision"] and enforce[0]["steps"] == 4
     assert enforce[0]["vetoes"] >= 1
@@ -219,3 +233,4 @@ def test_agrl_eval_reports_the_supervisor():
     sup = result["supervisor"]
     assert sup["mode"] == "enforce" and sup["decisions"] == result["metrics"]["steps"]["mean"] * 2
     assert sup["vetoes"] == sum(sup["vetoes_by_rule"].values())
+    assert "road_edge" not in sup["vetoes_by_rule"] and isinstance(sup["no_lane"], int)

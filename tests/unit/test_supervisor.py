@@ -33,7 +33,7 @@ def test_a_lane_change_into_a_close_follower_is_vetoed_for_the_best_ranked_passi
     q = np.array([1.0, 0.2, 0.5])  # the policy wants left, then right, then keep
     verdict = sup.check(CLOSE_LEFT_FOLLOWER, q)
     assert verdict.vetoed and verdict.proposed == LEFT and verdict.rule == "target_rear_gap"
-    assert verdict.margins["target_rear_gap"] <= 0 < verdict.margins["road_edge"]
+    assert verdict.margins["target_rear_gap"] <= 0 < verdict.margins["change_under_way"]
     assert verdict.action == RIGHT  # the right lane is empty: the policy's second choice passes
     assert sup.allowed(CLOSE_LEFT_FOLLOWER).tolist() == [False, True, True]
     assert not sup.check(CLOSE_LEFT_FOLLOWER, proposed=verdict.action).vetoed
@@ -57,9 +57,10 @@ def test_speeding_up_behind_a_close_slow_leader_is_vetoed():
     q = np.array([0.8, 0.1, 0.0, 1.0, 0.3])  # accelerate, then left (blocked), then decelerate
     verdict = sup.check(obs, q)
     assert verdict.vetoed and verdict.proposed == FASTER and verdict.rule == "front_ttc"
-    assert verdict.action == SLOWER  # left fails the follower's gap, right is the road edge, keep ranks below
+    assert verdict.action == SLOWER  # left fails the follower's gap, right is no lane (never chosen), keep ranks below
     allowed = sup.allowed(obs)
-    assert allowed[SLOWER] and allowed[KEEP] and not allowed[FASTER] and not allowed[LEFT] and not allowed[RIGHT]
+    assert allowed[SLOWER] and allowed[KEEP] and not allowed[FASTER] and not allowed[LEFT]
+    assert allowed[RIGHT]  # into no lane from the rightmost lane: lane keep, which passes
 
 
 def test_monitor_reports_the_veto_and_changes_nothing():
@@ -76,14 +77,46 @@ def test_off_evaluates_nothing():
     assert not verdict.vetoed
 
 
-def test_a_lane_change_off_the_road_becomes_lane_keep():
+@pytest.mark.parametrize("mode", ["monitor", "enforce"])
+def test_a_lane_change_into_no_lane_is_lane_keep_and_no_veto(mode):
+    sup = Supervisor("lane-change", mode)
+    q = np.array([0.2, 0.5, 1.0])  # the policy presses right in the rightmost lane
+    # Even behind a close, slow leader: lane keep has no leader rule (the ego's IDM keeps its distance).
+    for obs in (observation(3, 25.0, {}), observation(3, 25.0, {"leader": (12.0, -8.0)})):
+        verdict = sup.check(obs, q)
+        assert verdict.no_lane and not verdict.vetoed and verdict.rule == ""
+        assert verdict.action == verdict.proposed == RIGHT  # sent unchanged: the ego ignores it
+        assert verdict.margins == sup.check(obs, proposed=KEEP).margins == {}
+    left = sup.check(observation(0, 25.0, {}), proposed=LEFT)
+    assert left.no_lane and not left.vetoed and left.action == LEFT
+    other = sup.check(observation(0, 25.0, {}), proposed=RIGHT)  # a lane exists to the right
+    assert not other.no_lane and set(other.margins) >= {"change_under_way", "target_rear_gap"}
+
+
+def test_a_lane_change_into_no_lane_fails_with_lane_keep_and_is_replaced_as_any_veto():
+    sup = Supervisor("merging")
+    end = (20.0, -25.0)  # on the acceleration lane, its end 20 m ahead: lane keep fails lane_end
+    obs = observation(2, 25.0, {"leader": end, "left_follower": (-40.0, 0.0), "left_leader": (40.0, 0.0)})
+    verdict = sup.check(obs, np.array([-1.0, 0.5, 1.0, 0.2, 0.1]))  # right: off the acceleration lane
+    assert verdict.no_lane and verdict.vetoed and verdict.rule == "lane_end"
+    assert verdict.margins == sup.check(obs, proposed=KEEP).margins and verdict.action == LEFT
+    monitor = Supervisor("merging", "monitor").check(obs, proposed=RIGHT)
+    assert monitor.vetoed and monitor.rule == "lane_end" and monitor.action == RIGHT
+
+
+def test_no_lane_follows_a_lane_change_under_way():
     sup = Supervisor("lane-change")
-    obs = observation(0, 25.0, {})  # the leftmost lane
-    verdict = sup.check(obs, np.array([1.0, 0.2, 0.5]))  # right ranks above keep
-    assert verdict.rule == "road_edge" and verdict.margins["road_edge"] == 0.0
-    assert verdict.action == KEEP  # what the vehicle makes of a lane change into no lane
-    assert sup.check(observation(3, 25.0, {}), proposed=RIGHT).rule == "road_edge"  # the rightmost of 4
-    assert sup.check(observation(3, 25.0, {}), proposed=LEFT).margins["road_edge"] == 3.0
+    quarter = LANE_WIDTH / 4 / OBSERVATION["boundary_range"]
+    moving_right = 2.0 / OBSERVATION["vy_range"]
+    obs = observation(0, 25.0, {})
+    obs[1] += quarter  # a quarter lane right of lane 0's centre, moving right: heading for lane 1
+    obs[4] = moving_right
+    back = sup.check(obs, proposed=LEFT)  # the way back into lane 0 is a lane change
+    assert not back.no_lane and back.rule == "change_under_way"
+    obs = observation(2, 25.0, {})
+    obs[1] += quarter
+    obs[4] = moving_right  # heading for lane 3, the rightmost of 4: right again is into no lane
+    assert sup.check(obs, proposed=RIGHT).no_lane and not sup.check(obs, proposed=RIGHT).vetoed
 
 
 def test_without_q_the_fixed_safe_order_ranks_the_replacement():
@@ -130,8 +163,8 @@ def test_from_config_reads_the_ranges_and_lanes():
     ranges = {**OBSERVATION, "ego_speed_range": 50.0}
     sup = Supervisor.from_config("lane-change", {"observation": ranges, "lanes_count": 3})
     assert sup.lanes == 3 and sup.ranges == ranges
-    assert sup.check(observation(2, 25.0, {}), proposed=RIGHT).rule == "road_edge"  # lane 2 of 3 is the last
-    assert Supervisor("lane-change").check(observation(2, 25.0, {}), proposed=RIGHT).rule == ""  # of 4: not
+    assert sup.check(observation(2, 25.0, {}), proposed=RIGHT).no_lane  # lane 2 of 3 is the last
+    assert not Supervisor("lane-change").check(observation(2, 25.0, {}), proposed=RIGHT).no_lane  # of 4: not
 
 
 def test_decode_is_the_inverse_of_the_scaling():
