@@ -18,8 +18,10 @@ from highway_env.road.lane import StraightLane
 
 import sim_bridge
 from agrl_ros.checkpoint import load_checkpoint, shipped_policy_path
-from agrl_ros.evaluation import run_episodes
+from agrl_ros.evaluation import greedy_policy, run_episodes
+from agrl_ros.seeds import held_out_seed
 from agrl_ros.supervisor import RULES, Supervisor
+from agrl_ros.training import make_env
 from msg_spec.observation import LANE_WIDTH, OBSERVATION, decode
 from sim_bridge.reference import Expert
 
@@ -203,6 +205,35 @@ def test_the_check_equals_the_slow_explicit_rules_on_real_observations(scenario)
         vetoes += bool(first)
         ignored += no_lane[verdict.proposed] and not first
     assert vetoes > 10 and ignored > 50  # random proposals: the rules fire, and lane changes meet the edge
+
+
+@pytest.mark.parametrize("scenario", ["lane-change", "yielding", "merging"])
+@pytest.mark.parametrize("engine", ["jit", "fast"])
+def test_a_lane_change_into_no_lane_drives_as_lane_keep(scenario, engine):
+    """Why the supervisor passes it unchanged: the same episode with each such change sent, or replaced by lane
+    keep, gives the same observations, rewards and costs, and the change never starts a lane change."""
+    act = greedy_policy(load_checkpoint(shipped_policy_path(scenario)).model)
+    env = make_env(scenario, {"road_engine": engine, "duration": 30})
+    sup = Supervisor.from_config(scenario, env.unwrapped.config, "monitor")
+    runs, no_lane = [], 0
+    try:
+        for replace in (False, True):
+            obs, _ = env.reset(seed=held_out_seed(1, 1))
+            trace = [obs]
+            while True:
+                action = act(obs)
+                ignored = sup.check(obs, proposed=action).no_lane
+                no_lane += ignored and not replace
+                obs, reward, terminated, truncated, info = env.step(1 if replace and ignored else action)
+                assert not (ignored and info["lane_change"])
+                trace += [obs, np.array([reward, info["comfort_cost"], info["acceleration"]])]
+                if terminated or truncated:
+                    break
+            runs.append(trace)
+    finally:
+        env.close()
+    assert no_lane >= 5  # the shipped policy does press into no lane here
+    assert len(runs[0]) == len(runs[1]) and all(np.array_equal(a, b) for a, b in zip(*runs, strict=True))
 
 
 def test_monitor_changes_no_episode_and_enforce_prevents_a_collision():
