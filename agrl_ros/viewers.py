@@ -38,9 +38,6 @@ GAP_PX = 2  # a grey column between two vehicle slots' features
 MARK_PX = 4  # a strip left of the rows: black on the chosen action's row
 GAP_RGB = (128, 128, 128)
 
-# The old names of msg_spec.observation's ranges and decode (tests/ros/test_viewers.py reads them).
-OBSERVATION_SCALE: dict[str, float] = {k: v for k, v in OBSERVATION.items() if k != "perception_range"}
-decode_observation = decode
 VEHICLE_SIZE = (5.0, 2.0, 1.5)  # [m] length, width, height: highway-env's Vehicle.LENGTH, WIDTH
 EDGE_SIZE = (200.0, 0.3, 0.05)  # [m] a road boundary drawn as a flat box, ± x_range around the ego
 EDGE_RGBA = (0.6, 0.6, 0.6, 1.0)

@@ -109,15 +109,15 @@ def _real_observations(n: int) -> list[np.ndarray]:
 
 
 def test_scene_geometry_on_real_observations():
+    from msg_spec import observation as spec
     from sim_bridge.config import OBSERVATION
     from sim_bridge.observation import decode
 
-    ranges = {k: v for k, v in OBSERVATION.items() if k != "perception_range"}
-    assert ranges == viewers.OBSERVATION_SCALE  # the copy that spares the decision node highway-env's import
+    assert spec.OBSERVATION == OBSERVATION  # msg_spec holds the simulator's ranges without importing highway-env
     rng = np.random.default_rng(1)
     seen = set()
     for obs in _real_observations(12):
-        np.testing.assert_allclose(viewers.decode_observation(obs), decode(obs, OBSERVATION))
+        np.testing.assert_allclose(spec.decode(obs), decode(obs, OBSERVATION))
         rows = decode(obs, OBSERVATION)
         relevance = rng.standard_normal((3, 36))
         boxes, labels = scene(obs, relevance, np.array([0.1, -0.2, 0.3]), 2, ACTIONS)
