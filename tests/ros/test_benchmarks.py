@@ -21,6 +21,8 @@ def test_bench_decision_json():
     result = run_json("decision", "--repeats", "50", "--baseline-repeats", "20")
     for key in ("params", "decision_p50_us", "decision_p99_us", "attribution_p50_us", "baseline_attribution_p50_us"):
         assert result[key] > 0
+    for key in ("supervisor_check_p50_us", "supervisor_veto_p50_us", "supervisor_check_vs_greedy_q"):
+        assert result[key] > 0  # the supervisor's cost per decision (issue 24's budget), docs/benchmarks.md
     assert result["params"] == 2436
 
 
