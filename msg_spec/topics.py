@@ -172,7 +172,8 @@ REPLAY_TOPIC = Topic(
     "std_msgs/msg/Float64MultiArray",
     REPLAY,
     "sim_bridge_node",
-    f"{HDR} of s; dim [field: 2F+4] = s (F), action, reward, s' (F), terminated, truncated",
+    f"{HDR} of s; dim [field: 2F+4] = s (F), action, reward, s' (F), terminated, truncated; with a fleet key, "
+    "each row's HMAC-SHA256 of its float64 data travels in the episode's end event",
 )
 EPISODE = Topic(
     "episode",
@@ -182,7 +183,8 @@ EPISODE = Topic(
     "sim_bridge_node",
     'JSON: {"event": "start"|"end"|"done", "episode", "scenario", ...}; "end" adds the paper\'s metrics '
     "(return, success, collision, avg_speed, safety_cost, comfort_cost, merge_cost, steps) and decision "
-    "latency and timeouts",
+    'latency and timeouts; with a fleet key every event carries "hmac" and "end" carries "replay_hmac" '
+    "(one HMAC per step, in step order)",
 )
 SPEC = Topic(
     "spec",

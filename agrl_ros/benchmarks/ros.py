@@ -100,7 +100,7 @@ def closed_loops(policy: Any, env_config: dict[str, Any], episodes: int) -> dict
     from msg_spec import DEFAULT_NAMESPACE
 
     bridge = SimBridgeNode(
-        namespace=DEFAULT_NAMESPACE, parameter_overrides=[Parameter("scenario_config", value=json.dumps(env_config))]
+        namespace=DEFAULT_NAMESPACE, parameter_overrides=[Parameter("env", value=json.dumps(env_config))]
     )
     executor = SingleThreadedExecutor()
     executor.add_node(bridge)

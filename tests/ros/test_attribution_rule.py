@@ -23,7 +23,7 @@ def _run(ns: str, rule: str) -> dict:
         assert client.wait_for_publishers(("relevance", "residual", "policy"), 60.0), procs.log("decision_node")[-3000:]
         bridge = procs.start(
             "sim_bridge_node",
-            {"episodes": 1, "wait_for_subscribers": ["observation:2"], "scenario_config": json.dumps(FAST)},
+            {"episodes": 1, "wait_for_subscribers": ["observation:2"], "env": json.dumps(FAST)},
             namespace=ns,
         )
         client.wait_done(120.0, alive=lambda: bridge.poll() is None)

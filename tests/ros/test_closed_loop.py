@@ -46,7 +46,7 @@ def loop():
             {
                 "episodes": EPISODES,
                 "wait_for_subscribers": ["episode", "step", "replay", "observation:2"],
-                "scenario_config": json.dumps(FAST),
+                "env": json.dumps(FAST),
             },
             namespace=NS,
         )

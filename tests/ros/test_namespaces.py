@@ -33,7 +33,7 @@ def two_loops():
                     {
                         "episodes": 2,
                         "seed": seed,
-                        "scenario_config": json.dumps(FAST),
+                        "env": json.dumps(FAST),
                         "wait_for_subscribers": ["episode", "clock", "observation:2"],
                     },
                     label=f"bridge{ns[-1]}",

@@ -252,7 +252,7 @@ def run(tmp_path_factory):
             "sim_bridge_node",
             {
                 "episodes": 1,
-                "scenario_config": json.dumps(FAST),
+                "env": json.dumps(FAST),
                 "seed": 3,
                 "wait_for_recorder": True,
                 "wait_for_subscribers": ["episode:2", "observation:2"],
