@@ -101,14 +101,13 @@ def run(args: argparse.Namespace) -> None:
 
 def table(args: argparse.Namespace) -> tuple[str, list[dict[str, Any]]]:
     """Markdown table: per scenario and policy, monitor (unsupervised) vs enforce on the episodes both ran.
-    Vetoes are enforce's; ``road_edge`` ones (a lane change into no lane, which the ego ignores) are also
-    left out in brackets, as they change no motion."""
+    Vetoes and lane changes into no lane (no vetoes: the ego ignores them) are enforce's."""
     from agrl_ros.evaluation import summarise, supervisor_summary
 
     lines = [
         "| scenario | policy | episodes | collisions off → enforce | success off → enforce "
-        "| return off → enforce (lost) | vetoes / 1,000 decisions: all (without road_edge) | vetoes by rule |",
-        "|---|---|---|---|---|---|---|---|",
+        "| return off → enforce (lost) | vetoes / 1,000 decisions | into no lane / 1,000 | vetoes by rule |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     out = []
     for scenario in args.scenarios:
@@ -122,13 +121,12 @@ def table(args: argparse.Namespace) -> tuple[str, list[dict[str, Any]]]:
             r_off, r_on = m_off["return"]["mean"], m_on["return"]["mean"]
             s_off, s_on = supervisor_summary(off, "monitor"), supervisor_summary(on, "enforce")
             lost = 100.0 * (r_off - r_on) / abs(r_off)
-            motion = s_on["vetoes"] - s_on["vetoes_by_rule"].get("road_edge", 0)
-            per_1000 = 1000.0 * motion / s_on["decisions"]
+            no_lane = 1000.0 * s_on["no_lane"] / s_on["decisions"]
             rules = ", ".join(f"{k} {v}" for k, v in s_on["vetoes_by_rule"].items()) or "none"
             lines.append(
                 f"| {scenario} | {policy} | {n} | {s_off['collisions']} → {s_on['collisions']} "
                 f"| {100 * m_off['success']['mean']:.1f} % → {100 * m_on['success']['mean']:.1f} % "
-                f"| {r_off:.2f} → {r_on:.2f} ({lost:+.1f} %) | {s_on['vetoes_per_1000']:.1f} ({per_1000:.2f}) "
+                f"| {r_off:.2f} → {r_on:.2f} ({lost:+.1f} %) | {s_on['vetoes_per_1000']:.2f} | {no_lane:.1f} "
                 f"| {rules} |"
             )
             out.append(
@@ -141,7 +139,7 @@ def table(args: argparse.Namespace) -> tuple[str, list[dict[str, Any]]]:
                     "return_lost_percent": lost,
                     "success_off": m_off["success"]["mean"],
                     "success_enforce": m_on["success"]["mean"],
-                    "vetoes_per_1000_without_road_edge": per_1000,
+                    "no_lane_per_1000": no_lane,
                     "off": s_off,
                     "enforce": s_on,
                     "collision_episodes_enforce": [r["episode"] for r in on if r["collision"]],
