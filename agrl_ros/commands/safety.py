@@ -27,17 +27,19 @@ SCENARIOS = ("lane-change", "yielding", "merging")
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS))
+    parser.add_argument("--scenarios", nargs="+", choices=SCENARIOS, default=list(SCENARIOS), help="scenarios to run")
     parser.add_argument(
         "--policies", nargs="+", choices=POLICIES, default=list(POLICIES), help="agrl: the shipped policy"
     )
-    parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES))
+    parser.add_argument("--modes", nargs="+", choices=MODES, default=list(MODES), help="supervisor modes to run")
     parser.add_argument("--episodes", type=int, default=1000, help="episodes per scenario, policy and mode")
     parser.add_argument("--chunk", type=int, default=50, help="episodes run (and saved) at a time")
     parser.add_argument("--seed", type=int, default=0, help="evaluation seed: picks the split's episodes")
-    parser.add_argument("--split", choices=("test", "validation"), default="test")
+    parser.add_argument(
+        "--split", choices=("test", "validation"), default="test", help="held-out test or validation episodes"
+    )
     parser.add_argument("--engine", default="jit", help="road_engine of the env")
-    parser.add_argument("--out", default="docs/results/safety")
+    parser.add_argument("--out", default="docs/results/safety", help="folder of the per-episode JSON")
     parser.add_argument("--table", action="store_true", help="only print the table of what has run")
 
 
