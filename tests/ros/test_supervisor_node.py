@@ -19,6 +19,7 @@ from agrl_ros.exploration import AttributionGuidedPolicy, EpsilonSchedule
 from agrl_ros.nodes.client import AgrlClient
 from agrl_ros.nodes.common import publisher, subscription
 from agrl_ros.nodes.processes import NodeProcesses
+from agrl_ros.seeds import held_out_seed
 from agrl_ros.supervisor import Supervisor
 from msg_spec import (
     TOPICS,
@@ -52,37 +53,34 @@ def observation(**values: float) -> np.ndarray:
     return np.clip(np.array(list(obs.values()), dtype=np.float32), -1.0, 1.0)
 
 
-# The ego in the second of four lanes (6 m from the left boundary, 10 m from the right) at 25 m/s; in the lane to
-# its left a car is alongside, its front bumper 0.2 m behind the ego's rear one and 3.8 m/s faster: changing left
-# cuts it off (a lane-change episode, seed 10, 44 decisions in, rounded: the shipped policy changes left here, and
-# the follower hits it).
+# The ego in the leftmost of four lanes (2 m from the left boundary, 14 m from the right) at 23 m/s, braking; in the
+# lane to its right a car is alongside, its centre 4.4 m behind the ego's (the bodies overlap) and 1.4 m/s slower:
+# changing right cuts into it (lane-change test episode 679 of seed 1, 6 decisions in, as
+# `python -m agrl_ros.commands.safety --seed 1` plays it, rounded: the shipped policy changes right here, and that car
+# hits it; docs/safety.md).
 UNSAFE_STATE = observation(
     ego__presence=1,
-    ego__x=6.0,
-    ego__y=10.0,
-    ego__vx=25.2,
+    ego__x=2.0,
+    ego__y=14.0,
+    ego__vx=23.1,
+    ego__ax=-2.1,
     leader__presence=1,
-    leader__x=68.6,
-    leader__vx=-0.4,
-    left_leader__presence=1,
-    left_leader__x=77.5,
-    left_leader__y=-4.0,
-    left_leader__vx=4.3,
-    left_leader__ax=-0.65,
-    left_follower__presence=1,
-    left_follower__x=-5.2,
-    left_follower__y=-4.0,
-    left_follower__vx=3.8,
+    leader__x=42.5,
+    leader__y=1.2,
+    leader__vx=-0.5,
+    leader__vy=-3.3,
     right_leader__presence=1,
-    right_leader__x=97.5,
-    right_leader__y=4.0,
-    right_leader__vx=-4.6,
+    right_leader__x=98.6,
+    right_leader__y=2.0,
+    right_leader__vx=-0.3,
+    right_leader__vy=-5.0,
     right_follower__presence=1,
-    right_follower__x=-62.2,
+    right_follower__x=-4.4,
     right_follower__y=4.0,
-    right_follower__vx=-4.9,
+    right_follower__vx=-1.4,
+    right_follower__ax=-0.7,
 )
-# The same ego on an empty road: nothing to hit.
+# An ego on an empty road: nothing to hit.
 SAFE_STATE = observation(ego__presence=1, ego__x=6.0, ego__y=10.0, ego__vx=25.2)
 # Where exploration is switched on: the ego in the rightmost lane, a car 12 m ahead in the lane to its left and
 # 7 m/s slower. The node's exploratory picks here include a change to the left, closing on it (target_front_ttc).
@@ -256,10 +254,11 @@ def test_the_mode_is_fixed_at_start_and_a_bad_one_is_refused(nodes):
 
 
 def test_the_demo_enforces_by_default_and_its_summary_shows_the_counts():
-    """Seed 2 is the demo's episode that crashes 9 decisions in without the supervisor (docs/ros.md)."""
+    """The demo's episode of reset seed held_out_seed(1, 679) is UNSAFE_STATE's: without the supervisor it crashes 7
+    decisions in (docs/ros.md)."""
+    demo = ["demo", "--episodes", "1", "--seed", str(held_out_seed(1, 679)), "--env", "duration=12", "--json"]
     proc = subprocess.run(
-        [sys.executable, "-m", "agrl_ros.cli", "demo", "--episodes", "1", "--seed", "2", "--env", "duration=12"]
-        + ["--json"],
+        [sys.executable, "-m", "agrl_ros.cli", *demo],
         capture_output=True,
         text=True,
         timeout=120,

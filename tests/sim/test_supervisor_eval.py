@@ -237,16 +237,17 @@ def test_a_lane_change_into_no_lane_drives_as_lane_keep(scenario, engine):
 
 
 def test_monitor_changes_no_episode_and_enforce_prevents_a_collision():
-    # Validation episode 40 of lane change: the shipped policy changes left into a car 4 m behind, at once.
+    # Test episode 679 of seed 1 of lane change (docs/safety.md; the shipped policy has no collision on 300
+    # validation episodes): 6 decisions in, the policy changes right into a car alongside, 4.4 m behind.
     model = load_checkpoint(shipped_policy_path("lane-change")).model
-    args = ("lane-change", 1, 0, {**ENV, "duration": 4})
-    off = run_episodes(model, *args, split="validation", first_episode=40)
-    monitor = run_episodes(model, *args, supervisor="monitor", split="validation", first_episode=40)
-    enforce = run_episodes(model, *args, supervisor="enforce", split="validation", first_episode=40)
-    assert off[0]["collision"] and off[0]["steps"] == 1
+    args = ("lane-change", 1, 1, {**ENV, "duration": 10})
+    off = run_episodes(model, *args, first_episode=679)
+    monitor = run_episodes(model, *args, supervisor="monitor", first_episode=679)
+    enforce = run_episodes(model, *args, supervisor="enforce", first_episode=679)
+    assert off[0]["collision"] and off[0]["steps"] == 7
     assert {k: v for k, v in monitor[0].items() if not k.startswith("vetoes") and k != "no_lane"} == off[0]
     assert monitor[0]["vetoes"] >= 1 and all(rule.startswith("target_rear") for rule in monitor[0]["vetoes_by_rule"])
-    assert not enforce[0]["collision"] and enforce[0]["steps"] == 4
+    assert not enforce[0]["collision"] and enforce[0]["steps"] == 10
     assert enforce[0]["vetoes"] >= 1
 
 
