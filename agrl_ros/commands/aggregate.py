@@ -15,7 +15,7 @@ from pathlib import Path
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("runs", nargs="+", help="folders holding run directories (with eval.json)")
     parser.add_argument("--reference", nargs="+", required=True, help="reference-policy eval files or folders")
-    parser.add_argument("--out", default="runs/aggregate", help="output folder (default runs/aggregate)")
+    parser.add_argument("--out", default="runs/aggregate", help="output folder")
     parser.add_argument("--focus", default=None, help="P(X > Y) only for this method against each other one")
 
 

@@ -28,10 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("bag", help="rosbag2 directory recorded with the observation topic (agrl record)")
     parser.add_argument("--out", required=True, help=".npz to write")
     parser.add_argument("--policy", help="PAE-KAN checkpoint (default: the one shipped for the bag's scenario)")
-    parser.add_argument(
-        "--namespace", type=ros_namespace, default="/agrl", help="namespace of the recorded loop (default /agrl)"
-    )
-    parser.add_argument("--batch", type=at_least(1), default=4096, help="states per kernel call (default 4096)")
+    parser.add_argument("--namespace", type=ros_namespace, default="/agrl", help="namespace of the recorded loop")
+    parser.add_argument("--batch", type=at_least(1), default=4096, help="states per kernel call")
     parser.add_argument(
         "--attribution",
         choices=("lrp", "lrp-ref"),

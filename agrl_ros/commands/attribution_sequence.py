@@ -16,11 +16,11 @@ from agrl_ros.commands._args import at_least
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--policy", default=None, help="lane-change checkpoint (default: the shipped policy)")
-    parser.add_argument("--sequences", type=at_least(1), default=50, help="approach sequences to find (default 50)")
-    parser.add_argument("--frames", type=at_least(2), default=4, help="frames per sequence (default 4, as Fig. 9)")
-    parser.add_argument("--untrained-seeds", type=at_least(1), default=10, help="untrained networks (default 10)")
-    parser.add_argument("--seed", type=int, default=0, help="evaluation seed of the held-out episodes (default 0)")
-    parser.add_argument("--out", default="runs/table11", help="output folder (default runs/table11)")
+    parser.add_argument("--sequences", type=at_least(1), default=50, help="approach sequences to find")
+    parser.add_argument("--frames", type=at_least(2), default=4, help="frames per sequence (4 as in Fig. 9)")
+    parser.add_argument("--untrained-seeds", type=at_least(1), default=10, help="untrained networks")
+    parser.add_argument("--seed", type=int, default=0, help="evaluation seed of the held-out episodes")
+    parser.add_argument("--out", default="runs/table11", help="output folder")
 
 
 def main(args: argparse.Namespace) -> int:

@@ -29,9 +29,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         metavar="KEY",
         help=f"topic keys (default: the loop's); one of {', '.join(sorted(TOPICS))}",
     )
-    parser.add_argument(
-        "--namespace", type=ros_namespace, default="/agrl", help="namespace of the loop to record (default /agrl)"
-    )
+    parser.add_argument("--namespace", type=ros_namespace, default="/agrl", help="namespace of the loop to record")
     parser.add_argument("--duration", type=float, default=0.0, help="stop after this many seconds (0 = never)")
     parser.add_argument("--until-done", action="store_true", help="stop when the sim bridge reports it is done")
 

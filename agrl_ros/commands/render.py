@@ -48,10 +48,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
     parser.add_argument("bag", help="rosbag2 directory recorded with the image and markers topics")
     parser.add_argument("--out", required=True, help="PNG to write")
-    parser.add_argument(
-        "--namespace", type=ros_namespace, default="/agrl", help="namespace of the recorded loop (default /agrl)"
-    )
-    parser.add_argument("--frames", type=at_least(1), default=4, help="decisions to draw (default 4)")
+    parser.add_argument("--namespace", type=ros_namespace, default="/agrl", help="namespace of the recorded loop")
+    parser.add_argument("--frames", type=at_least(1), default=4, help="decisions to draw")
     parser.add_argument(
         "--around",
         default="lane-change",
