@@ -307,7 +307,7 @@ class Soak:
         decision: list[dict[str, Any]],
     ) -> dict[str, Any]:
         from agrl_ros.checkpoint import CheckpointError, load_checkpoint
-        from agrl_ros.recording import read_bag
+        from agrl_ros.recording import RecordingError, read_bag
 
         gaps = [b - a for a, b in zip(arrivals, arrivals[1:], strict=False)]
         worst = max(range(len(gaps)), key=gaps.__getitem__) if gaps else None
@@ -320,10 +320,14 @@ class Soak:
                 load_checkpoint(path)
             except CheckpointError:
                 unloadable += 1
-        bags = {}
+        bags, empty_bags = {}, []
         for i in range(self.bags):
             path = self.root / f"bag{i}"
-            bags[path.name] = sum(1 for m in read_bag(path) if m.topic.endswith("/replay")) if path.exists() else 0
+            try:
+                bags[path.name] = sum(1 for m in read_bag(path) if m.topic.endswith("/replay")) if path.exists() else 0
+            except RecordingError:  # a recorder killed before it had written the MCAP header: an empty file
+                bags[path.name] = 0
+                empty_bags.append(path.name)
         signal_exits = [
             label
             for label, code in self.exits.items()
@@ -356,6 +360,7 @@ class Soak:
             "checkpoints_unloadable": unloadable,
             "bag_replay_messages": bags,
             "bag_replay_total": sum(bags.values()),
+            "bags_killed_before_their_header": empty_bags,
             "trainer_restarts_checked": len(self.resume_checks) - self.resumes_unverified,
             "trainer_restarts_unverified": self.resumes_unverified,
             "persisted_lost": self.persisted_lost,

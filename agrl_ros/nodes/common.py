@@ -280,12 +280,14 @@ class Outbox:
     releases the GIL during the call.
 
     ``put`` waits only while ``capacity`` messages are queued (backpressure from a learner that stays behind,
-    as before, at a larger margin). Nothing is dropped: what ``close`` finds unpublished is returned.
+    as before, at a larger margin). Nothing is dropped: what ``close`` finds unpublished is returned. ``put(msg,
+    other)`` publishes on another publisher of the same node, in the same order as the rest: the bridge sends its
+    lock-step topics through one Outbox (a Fast DDS call can also block for seconds after a peer was SIGKILLed).
     """
 
     def __init__(self, node: Node, pub: Any, capacity: int, why: str) -> None:
         self.node, self.pub, self.capacity, self.why = node, pub, capacity, why
-        self.queue: collections.deque[bytes] = collections.deque()
+        self.queue: collections.deque[tuple[Any, bytes]] = collections.deque()
         self.busy = False  # the thread holds a message it has not yet published
         self.stopping = False
         self.most_queued = 0  # since the last ``take_most_queued``
@@ -299,11 +301,12 @@ class Outbox:
         self.thread = threading.Thread(target=self._run, name=f"outbox {pub.topic_name}", daemon=True)
         self.thread.start()
 
-    def put(self, msg: Any) -> float:
-        """Queue ``msg``; the seconds it waited for room (0 unless ``capacity`` messages were queued)."""
+    def put(self, msg: Any, pub: Any = None) -> float:
+        """Queue ``msg`` for ``pub`` (default: this Outbox's); the seconds it waited for room (0 unless
+        ``capacity`` messages were queued)."""
         from rclpy.serialization import serialize_message
 
-        data = serialize_message(msg)
+        data = (self.pub if pub is None else pub, serialize_message(msg))
         waited = 0.0
         with self.cond:
             while len(self.queue) >= self.capacity and not self.stopping:
@@ -349,8 +352,8 @@ class Outbox:
                 self.cond.wait_for(lambda: self.queue or self.stopping)
                 if self.stopping:
                     return
-                data, self.busy = self.queue[0], True
-            while not self._publish_once(data):
+                (pub, data), self.busy = self.queue[0], True
+            while not self._publish_once(pub, data):
                 if self.stopping or not self.node.context.ok():
                     with self.cond:
                         self.busy = False
@@ -360,11 +363,11 @@ class Outbox:
                 self.busy = False
                 self.cond.notify_all()
 
-    def _publish_once(self, data: bytes) -> bool:
+    def _publish_once(self, pub: Any, data: bytes) -> bool:
         message = _SerializedMessage(data, len(data), len(data))
         try:
-            with self.pub.handle:  # the publisher cannot be destroyed during the call
-                code = self._publish(self.pub.handle.pointer, ctypes.byref(message), None)
+            with pub.handle:  # the publisher cannot be destroyed during the call
+                code = self._publish(pub.handle.pointer, ctypes.byref(message), None)
         except Exception:  # noqa: BLE001 - InvalidHandle: the node is being destroyed
             return False
         if code == 0:
@@ -372,7 +375,7 @@ class Outbox:
         self._reset_error()  # rcl's error state is per thread: this one's is ours to clear
         if self.node.context.ok():
             self.node.get_logger().warning(
-                f"backpressure on {self.pub.topic_name}: {self.why} (rcl returned {code}); waiting",
+                f"backpressure on {pub.topic_name}: {self.why} (rcl returned {code}); waiting",
                 throttle_duration_sec=5.0,
             )
         return False

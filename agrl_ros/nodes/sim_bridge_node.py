@@ -8,7 +8,12 @@ at ``rate_hz`` and applies the answer that arrived in time, lane keep otherwise.
 Publishes observations, per-step rewards and info, episode events with the paper's metrics, ``clock`` in
 simulation time, the spec of its layout (latched), and transitions on the replay topic for the trainer, all
 under the node's namespace. Transitions go out through an ``Outbox`` thread, so the loop never waits for a
-replay reader (a killed one holds the writer up until its lease ends); "done" follows the last of them. With
+replay reader (a killed one holds the writer up until its lease ends); "done" follows the last of them. The
+loop makes no DDS call of its own while it runs: observations, steps, clock and events go out, in order, through
+a second Outbox, and maneuvers are taken (and the executor served) by a receiver thread that hands the answer
+over on an Event, so the loop's wait ends at its deadline whatever a DDS call does. A Fast DDS publish or wait
+can hold for seconds after a peer was SIGKILLed (measured in ``agrl soak``: a step publish of 2.0 s, maneuver
+waits 0.5-1.1 s past their deadline, while the killed decision node was still matched). With
 ``fleet_key_file`` every transition is signed (its HMAC in the episode's "end" event) and so is every event.
 Simulation time runs on over the whole run: an episode starts one decision period after the last one ended, so
 a ``use_sim_time`` node never sees time go back (the headers name the episode).
@@ -19,11 +24,12 @@ a ``use_sim_time`` node never sees time go back (the headers name the episode).
 
 from __future__ import annotations
 
+import threading
 import time
 from typing import Any
 
 import numpy as np
-from rclpy.executors import SingleThreadedExecutor
+from rclpy.executors import ExternalShutdownException, SingleThreadedExecutor
 from rclpy.node import Node
 from rosgraph_msgs.msg import Clock
 
@@ -65,6 +71,8 @@ from msg_spec import (
 # writer's history (5,000) until its lease ends (20 s by default), and the Outbox holds what the loop makes
 # meanwhile; only a learner that stays behind for longer slows the loop (backpressure).
 REPLAY_OUTBOX = 20_000
+LOOP_OUTBOX = 1_000  # observations, steps, clock and events queued for their thread (a few unless DDS holds it)
+RECEIVER_POLL_S = 0.05  # the receiver's longest wait: how soon it serves the executor and sees a request to stop
 FLUSH_S = 60.0  # before "done": how long the rest of the replay may take to go out
 SLOW_PERIOD_S = 0.5  # a step longer than the decision timeout by this much is logged with where its time went
 
@@ -171,12 +179,17 @@ class SimBridgeNode(Node):
         self.pub_step = publisher(self, "step")
         self.pub_replay = publisher(self, "replay")
         self.replay_out = Outbox(self, self.pub_replay, REPLAY_OUTBOX, "the learner is behind")
+        # the loop's own topics, in the order they were put: no publish call on the loop's path
+        self.loop_out = Outbox(self, self.pub_obs, LOOP_OUTBOX, "DDS holds the bridge's writers")
         self.pub_episode = publisher(self, "episode")
         self.pub_spec = publisher(self, "spec")
         self.pub_clock = publisher(self, "clock")
         self.sub_maneuver = subscription(self, "maneuver", self.on_maneuver)
         self.maneuver_wait = LockstepWait(self, self.sub_maneuver)
         self.recorders = RecorderWatch(self)
+        self.receiver = ManeuverReceiver(self, self.maneuver_wait)
+        self.lock = threading.Lock()  # pending, answer and rejected: the loop's and the receiver's
+        self.answered = threading.Event()  # set by the receiver once the pending step has its answer
         self.pub_spec.publish(encode_json(spec_payload(self.scenario, self.feature_names, self.action_names)))
         self.clock_msg = Clock()
         self.episode_start_time = 0.0  # simulation time at this episode's reset
@@ -190,33 +203,39 @@ class SimBridgeNode(Node):
 
     # ------------------------------------------------------------------------------------------------
     def on_maneuver(self, msg: Any) -> None:
+        """The maneuver subscription's callback (the receiver's thread): the answer to the pending step, if it is."""
         try:
             key, action, explored = self.maneuver_codec.decode(msg)
         except SpecError as err:
             # A malformed answer to the pending step is still an answer: apply lane keep rather than wait.
-            self.rejected += 1
             try:
-                answered = decode_header(msg) == self.pending
+                header = decode_header(msg)
             except SpecError:
-                answered = False
+                header = None
+            with self.lock:
+                self.rejected += 1
+                answered = header is not None and header == self.pending
+                if answered and self.answer is None:
+                    self.answer = (SAFE_ACTION, False)
+                    self.answered.set()
             self.get_logger().error(f"malformed maneuver: {err}; " + ("applying lane keep" if answered else "ignored"))
-            if answered:
-                self.answer = (SAFE_ACTION, False)
             return
-        reason = check_answer(self.pending, key)
+        with self.lock:
+            reason = check_answer(self.pending, key)
+            if reason is not None:
+                self.rejected += 1
+            elif self.answer is None:
+                self.answer = (action, explored)
+                self.answered.set()
         if reason is not None:
-            self.rejected += 1
             self.get_logger().warning(f"not applied: {reason}")
-            return
-        if self.answer is None:
-            self.answer = (action, explored)
 
     def publish_event(self, event: dict[str, Any]) -> None:
         """An episode event; with a fleet key signed like a checkpoint announcement (its "hmac"), so that a trainer
         takes no "end" (its count, its replay HMACs) or "done" from anyone else."""
         if self.fleet_key is not None:
             event["hmac"] = announcement_hmac(event, self.fleet_key)
-        self.pub_episode.publish(encode_json(event))
+        self.loop_out.put(encode_json(event), self.pub_episode)
 
     def sim_time(self) -> float:
         """Simulation time of the run: the episode's start plus the env's own time, which restarts at 0."""
@@ -229,7 +248,7 @@ class SimBridgeNode(Node):
             sec,
             min(int(round((sim_time - sec) * 1e9)), 999_999_999),
         )
-        self.pub_clock.publish(self.clock_msg)
+        self.loop_out.put(self.clock_msg, self.pub_clock)
 
     def wait_for_decider(self, executor: SingleThreadedExecutor) -> None:
         """Wait until a decision node's subscription and publisher are matched: a reliable, volatile topic
@@ -262,20 +281,27 @@ class SimBridgeNode(Node):
             f"wait_for_subscribers) after {self.wait_for_decider_s} s; starting anyway"
         )
 
-    def await_answer(self, executor: SingleThreadedExecutor, deadline: float) -> None:
-        """Wait for the pending step's maneuver on the lock-step path; the executor (parameter services)
-        gets its turn first, while the decision node is still computing."""
-        executor.spin_once(timeout_sec=0)
-        while self.answer is None:
-            remaining = deadline - time.monotonic()
-            if remaining <= 0:
-                return
-            self.maneuver_wait.spin_once(remaining, self.busy_wait_s)
+    def await_answer(self, deadline: float) -> tuple[int, bool] | None:
+        """The pending step's answer, or None at ``deadline`` (monotonic): the receiver hands it over on an Event,
+        so the wait ends on time whatever a DDS call in another thread does. The first ``busy_wait_s`` poll,
+        yielding the GIL to the receiver, to keep the core warm (docs/ros.md, Lock-step timing)."""
+        busy_end = time.perf_counter() + min(self.busy_wait_s, max(0.0, deadline - time.monotonic()))
+        while not self.answered.is_set() and time.perf_counter() < busy_end:
+            time.sleep(0)
+        self.answered.wait(max(0.0, deadline - time.monotonic()))
+        self.receiver.check()
+        with self.lock:
+            answer, self.pending = self.answer, None
+        return answer
 
     def send_observation(self, episode: int, step: int, obs: np.ndarray) -> tuple[StepKey, float]:
-        """Publish the observation of ``step`` and make it the one a maneuver must answer."""
+        """Queue the observation of ``step`` and make it the one a maneuver must answer."""
         key = StepKey.at(episode, step, self.sim_time())
-        self.pending, self.answer = key, None
+        with self.lock:
+            self.pending, self.answer = key, None
+            self.answered.clear()
+            if self.receiver.error is not None:  # it ended (Ctrl-C) before this clear: the wait must not block
+                self.answered.set()
         sent = time.perf_counter()
         if self.last_sent is not None:
             self.longest_period = max(self.longest_period, sent - self.last_sent)
@@ -284,7 +310,7 @@ class SimBridgeNode(Node):
                     f"episode {episode}: {sent - self.last_sent:.3f} s between observations (across the reset)"
                 )
         self.last_sent = sent
-        self.pub_obs.publish(self.obs_codec.encode(key, obs))
+        self.loop_out.put(self.obs_codec.encode(key, obs))
         self.publishing["observation"] = time.perf_counter() - sent
         return key, sent
 
@@ -295,9 +321,12 @@ class SimBridgeNode(Node):
         period = 1.0 / self.rate_hz
         episode = 0
         total = 0
-        while (self.episodes == 0 or episode < self.episodes) and (self.max_steps == 0 or total < self.max_steps):
-            total += self.run_episode(executor, episode, period)["steps"]
-            episode += 1
+        try:
+            while (self.episodes == 0 or episode < self.episodes) and (self.max_steps == 0 or total < self.max_steps):
+                total += self.run_episode(executor, episode, period)["steps"]
+                episode += 1
+        finally:
+            self.receiver.stop()  # before run_node destroys the wait set the receiver waits on
         # "done" says every transition is out: a trainer counts the run complete on it
         deadline = time.monotonic() + FLUSH_S
         while not self.replay_out.flush(0.05) and time.monotonic() < deadline:
@@ -308,12 +337,15 @@ class SimBridgeNode(Node):
                 "holds the writer up"
             )
         self.publish_event({"event": "done", "episodes": episode, "scenario": self.scenario})
+        while not self.loop_out.flush(0.05) and time.monotonic() < deadline:
+            executor.spin_once(timeout_sec=0)
         drain(executor)
         return 0
 
     def run_episode(self, executor: SingleThreadedExecutor, episode: int, period: float) -> dict[str, Any]:
         """One episode over ROS; its summary, also published as the "end" event."""
         env, log = self.env, self.get_logger()
+        self.receiver.start(executor)  # no-op while it runs (a bench calls run_episode without run)
         if episode > 0:  # the clock runs on: this episode starts one decision period after the last one ended
             self.episode_start_time = self.sim_time() + self.decision_period
         obs, _ = env.reset(seed=self.seed + episode)
@@ -335,13 +367,12 @@ class SimBridgeNode(Node):
         while not done:
             waited = time.perf_counter()
             if self.mode == "lockstep":
-                self.await_answer(executor, time.monotonic() + self.timeout_s)
+                answer = self.await_answer(time.monotonic() + self.timeout_s)
             else:
                 next_tick += period
-                self.await_answer(executor, next_tick)
-                while time.monotonic() < next_tick:  # free-running: keep the rate even after an early answer
-                    executor.spin_once(timeout_sec=max(0.0, next_tick - time.monotonic()))
-            if self.answer is None:
+                answer = self.await_answer(next_tick)
+                time.sleep(max(0.0, next_tick - time.monotonic()))  # free-running: keep the rate after an answer
+            if answer is None:
                 timeouts += 1
                 action = SAFE_ACTION
                 log.warning(
@@ -350,8 +381,7 @@ class SimBridgeNode(Node):
                 )
             else:
                 latencies.append(time.perf_counter() - sent)
-                action = self.answer[0]
-            self.pending = None
+                action = answer[0]
             stepped = time.perf_counter()
             next_obs, reward, terminated, truncated, info = env.step(action)
             env_time += time.perf_counter() - stepped
@@ -371,7 +401,9 @@ class SimBridgeNode(Node):
                     )
             metrics.add(reward, info)
             started_publishing = time.perf_counter()
-            self.pub_step.publish(self.step_codec.encode_step(acted, reward, info, terminated, truncated, action))
+            self.loop_out.put(
+                self.step_codec.encode_step(acted, reward, info, terminated, truncated, action), self.pub_step
+            )
             self.publishing["step"] = time.perf_counter() - started_publishing
             if self.publish_replay:
                 transition = self.transition_codec.encode_transition(
@@ -416,11 +448,58 @@ class SimBridgeNode(Node):
         return summary
 
     def close(self) -> None:
+        self.receiver.stop()
+        if self.context.ok():  # after a shutdown signal nothing can be published
+            self.loop_out.flush(1.0)
+        self.loop_out.close()
         unpublished = self.replay_out.close()
         if unpublished:  # stopped while a replay reader held the writer up: never sent, so never received
             self.get_logger().warning(f"{unpublished} transitions were not published: the node stopped first")
         self.maneuver_wait.destroy()
         self.env.close()
+
+
+class ManeuverReceiver:
+    """A thread that takes the bridge's maneuvers (its callback hands the answer to the loop) and serves the
+    executor (parameter services, recorder status) while an episode runs, so that the loop itself never waits
+    inside DDS. Started by the first episode; ``stop`` joins it. Ctrl-C (the context's shutdown) ends it and
+    wakes the loop, which raises ``ExternalShutdownException`` from ``check``."""
+
+    def __init__(self, node: SimBridgeNode, wait: LockstepWait) -> None:
+        self.node, self.wait = node, wait
+        self.thread: threading.Thread | None = None
+        self.stopping = threading.Event()
+        self.error: BaseException | None = None
+
+    def start(self, executor: SingleThreadedExecutor) -> None:
+        if self.thread is None:
+            self.stopping.clear()
+            self.thread = threading.Thread(target=self._run, args=(executor,), name="maneuvers", daemon=True)
+            self.thread.start()
+
+    def stop(self) -> None:
+        if self.thread is not None:
+            self.stopping.set()
+            self.thread.join()
+            self.thread = None
+
+    def check(self) -> None:
+        """Raise in the loop what ended the receiver (a shutdown: ``ExternalShutdownException``)."""
+        if self.error is not None:
+            raise self.error
+
+    def _run(self, executor: SingleThreadedExecutor) -> None:
+        try:
+            while not self.stopping.is_set():
+                self.wait.spin_once(RECEIVER_POLL_S)
+                executor.spin_once(timeout_sec=0)
+        except BaseException as err:  # noqa: BLE001 - handed to the loop, which raises it
+            self.error = (
+                err
+                if isinstance(err, ExternalShutdownException) or self.node.context.ok()
+                else (ExternalShutdownException())
+            )
+            self.node.answered.set()
 
 
 def main(args: list[str] | None = None) -> int:

@@ -22,7 +22,11 @@ def test_a_short_soak_meets_its_targets(tmp_path):
     assert report["faults"] >= 1 and report["steps_published"] > 0, report
     assert report["signal_exits"] == [] and report["checkpoints_unloadable"] == 0, report
     assert report["persisted_lost"] == 0 and report["transitions_lost"] == 0, report
-    assert all(code in (0, -9) for code in report["exit_codes"].values()), report
+    # 0, or the signal the soak sent: -9, or -2 for a node stopped by SIGINT while still importing (it then dies
+    # by SIGINT's default action, agrl_ros/nodes/__init__.py); signal_exits holds any signal it was not sent
+    assert all(code in (0, -9, -2) for code in report["exit_codes"].values()), report
     assert report["decisions_answered"] > 0 and report["checkpoints_written"] > 0, report
     # the loop hands transitions to the replay Outbox and never waits for a replay reader
     assert report["replay_backpressure_s_max"] == 0.0 and report["replay_queued_max"] >= 1, report
+    # the loop never stops longer than the bridge's timeout (+ an env.step's slack): it makes no DDS call of its own
+    assert not report["stalled"] and report["slow_steps"] == [], report
