@@ -381,6 +381,71 @@ class Outbox:
         return False
 
 
+class _Allocator(ctypes.Structure):
+    """``rcutils_allocator_t``: four function pointers and a state."""
+
+    _fields_ = [("functions", ctypes.c_void_p * 4), ("state", ctypes.c_void_p)]
+
+
+class _TakenMessage(ctypes.Structure):
+    """``rcl_serialized_message_t`` (``rcutils_uint8_array_t``) with its allocator, which rmw uses to grow it."""
+
+    _fields_ = [
+        ("buffer", ctypes.c_void_p),
+        ("buffer_length", ctypes.c_size_t),
+        ("buffer_capacity", ctypes.c_size_t),
+        ("allocator", _Allocator),
+    ]
+
+
+RCL_RET_SUBSCRIPTION_TAKE_FAILED = 401  # rcl/types.h: nothing to take
+
+
+class _RawTake:
+    """``rcl_take_serialized_message`` by ctypes (the GIL released during the call), then ``deserialize_message``.
+    One buffer, reused (rmw grows it); ``free`` releases it."""
+
+    def __init__(self, subscription: Any) -> None:
+        self.subscription = subscription
+        rcl, rcutils = ctypes.CDLL("librcl.so"), ctypes.CDLL("librcutils.so")
+        self._take = rcl.rcl_take_serialized_message
+        self._take.argtypes = [ctypes.c_void_p, ctypes.POINTER(_TakenMessage), ctypes.c_void_p, ctypes.c_void_p]
+        self._take.restype = ctypes.c_int
+        self._reset_error = rcutils.rcutils_reset_error
+        default_allocator = rcutils.rcutils_get_default_allocator
+        default_allocator.restype = _Allocator
+        init = rcutils.rcutils_uint8_array_init
+        init.argtypes = [ctypes.POINTER(_TakenMessage), ctypes.c_size_t, ctypes.POINTER(_Allocator)]
+        self._fini = rcutils.rcutils_uint8_array_fini
+        self._fini.argtypes = [ctypes.POINTER(_TakenMessage)]
+        self.message = _TakenMessage()
+        allocator = default_allocator()
+        if init(ctypes.byref(self.message), 1024, ctypes.byref(allocator)) != 0:
+            raise MemoryError("rcutils_uint8_array_init failed")
+        self.info = ctypes.create_string_buffer(512)  # rmw_message_info_t (under 100 bytes), not read
+        self.alive = True
+
+    def take(self) -> Any:
+        """The next message, or None when there is none."""
+        from rclpy.serialization import deserialize_message
+
+        sub = self.subscription
+        with sub.handle:  # the subscription cannot be destroyed during the call
+            code = self._take(sub.handle.pointer, ctypes.byref(self.message), self.info, None)
+        if code != 0:
+            self._reset_error()  # rcl's error state is per thread
+            if code != RCL_RET_SUBSCRIPTION_TAKE_FAILED:
+                raise RuntimeError(f"rcl_take_serialized_message on {sub.topic_name} returned {code}")
+            return None
+        data = ctypes.string_at(self.message.buffer, self.message.buffer_length)
+        return data if sub.raw else deserialize_message(data, sub.msg_type)
+
+    def free(self) -> None:
+        if self.alive:
+            self.alive = False
+            self._fini(ctypes.byref(self.message))
+
+
 def topic_name(key: str, under: str = "") -> str:
     """The name a node creates for topic ``key``: relative (resolved in its namespace), or under ``under``."""
     topic = TOPICS[key]
@@ -409,11 +474,16 @@ class LockstepWait:
     everything else is served by ``executor.spin_once(timeout_sec=0)`` off that path. The callback is the
     subscription's own, so a message the executor happens to take is handled the same way (docs/ros.md,
     Lock-step timing, has the figures).
+
+    rclpy's wait releases the GIL, its take does not. With ``gil_free_take`` the message is taken serialized
+    through rcl's C call by ctypes (GIL released, as ``Outbox`` publishes) and deserialized after: a take that
+    a Fast DDS lock holds up then stops only this thread, not the process's Python.
     """
 
-    def __init__(self, node: Node, subscription: Any) -> None:
+    def __init__(self, node: Node, subscription: Any, gil_free_take: bool = False) -> None:
         self.subscription = subscription
         self.context = node.context
+        self.raw_take = _RawTake(subscription) if gil_free_take else None
         self.wait_set = one_subscription_wait_set(node.context)
         self.sigint: SignalHandlerGuardCondition | None = SignalHandlerGuardCondition(node.context)  # Ctrl-C wakes
         # run_node destroys it, after rclpy's signal thread has stopped and before the node's entities go
@@ -445,11 +515,15 @@ class LockstepWait:
             raise ExternalShutdownException()
         if sub.handle.pointer not in wait_set.get_ready_entities("subscription"):
             return False
-        with sub.handle:
-            taken = sub.handle.take_message(sub.msg_type, sub.raw)
-        if taken is None:
+        if self.raw_take is not None:
+            msg = self.raw_take.take()
+        else:
+            with sub.handle:
+                taken = sub.handle.take_message(sub.msg_type, sub.raw)
+            msg = None if taken is None else taken[0]
+        if msg is None:
             return False
-        sub.callback(taken[0])
+        sub.callback(msg)
         return True
 
     def destroy(self) -> None:
@@ -457,6 +531,8 @@ class LockstepWait:
         itself is the node's. Idempotent. Safe only while no signal is being handled (see ``run_node``)."""
         if self.sigint is None:
             return
+        if self.raw_take is not None:
+            self.raw_take.free()
         self.wait_set.clear_entities()
         self.wait_set.destroy_when_not_in_use()
         self.sigint.destroy()

@@ -185,7 +185,7 @@ class SimBridgeNode(Node):
         self.pub_spec = publisher(self, "spec")
         self.pub_clock = publisher(self, "clock")
         self.sub_maneuver = subscription(self, "maneuver", self.on_maneuver)
-        self.maneuver_wait = LockstepWait(self, self.sub_maneuver)
+        self.maneuver_wait = LockstepWait(self, self.sub_maneuver, gil_free_take=True)  # its receiver's
         self.recorders = RecorderWatch(self)
         self.receiver = ManeuverReceiver(self, self.maneuver_wait)
         self.lock = threading.Lock()  # pending, answer and rejected: the loop's and the receiver's
