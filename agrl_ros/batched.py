@@ -5,11 +5,14 @@ its own ε schedule, exploration and replay RNGs), its own env and episode seeds
 own run directory, CSV, checkpoints and resume point. What is shared is the per-call cost: the envs are
 stepped together (half of them in a child process when there are two cores), and the updates of every seed
 that is due run in one call (``SeedUpdates``) — for the KAN methods one fused compiled step for all seeds
-(``agrl_ros.kan_update``), for the others each seed's own ``Agent.learn``.
+(``agrl_ros.kan_update``), for DQN, Double DQN, Dueling DQN and SimHash one stacked torch step for all seeds
+(``agrl_ros.mlp_update``), for RND and ICM (whose intrinsic networks train too) each seed's own ``Agent.learn``.
 
 Per seed, the order of work is a single run's: act, env step, observe, learn. Seeds draw from their own RNGs
 only, so interleaving them changes nothing: on the torch update path each seed's episodes and weights equal
-its single run's bit for bit (``tests/sim/test_batched.py``).
+its single run's bit for bit (``tests/sim/test_batched.py``). On the fused path a seed's arithmetic does not
+depend on the other seeds in the call (S seeds equal S batches of one, bit for bit) and stays within float32
+rounding of the torch path (``tests/unit/test_kan_update.py``, ``tests/unit/test_mlp_update.py``).
 """
 
 from __future__ import annotations
@@ -146,22 +149,39 @@ def child_process_wanted(n: int) -> bool:
 
 
 # ---- the updates of all seeds ---------------------------------------------------------------------------------
+MLP_FUSED_INTRINSIC = (None, "simhash")  # SimHash only adds a count bonus; RND and ICM train networks too
+
+
+def fused_kind(method: str) -> str | None:
+    """Which fused step ``method`` has: ``kan`` (``kan_update``), ``mlp`` (``mlp_update``) or None."""
+    spec = method_spec(method)
+    if spec.backbone == "kan":
+        return "kan"
+    if spec.intrinsic in MLP_FUSED_INTRINSIC:
+        return "mlp"
+    return None
+
+
 def resolve_update(update: str, method: str) -> str:
-    """``auto``: the fused step for the KAN methods (where it exists), torch otherwise; ``AGRL_UPDATE`` overrides."""
+    """``auto``: the fused step where the method has one (the KAN methods; DQN, Double DQN, Dueling DQN,
+    SimHash), torch otherwise (RND, ICM); ``AGRL_UPDATE`` overrides."""
     update = os.environ.get("AGRL_UPDATE") or update
     if update not in UPDATE_PATHS:
         raise ValueError(f"unknown update path {update!r}; choose from {UPDATE_PATHS}")
-    kan = method_spec(method).backbone == "kan"
-    if update == "fused" and not kan:
-        raise ValueError(f"the fused update is for the KAN methods, not {method!r}")
+    kind = fused_kind(method)
+    if update == "fused" and kind is None:
+        raise ValueError(f"no fused update for {method!r} (its intrinsic module trains networks of its own)")
     if update == "auto":
-        return "fused" if kan and _fused_available() else "torch"
+        return "fused" if kind is not None and _fused_available(kind) else "torch"
     return update
 
 
-def _fused_available() -> bool:
+def _fused_available(kind: str) -> bool:
     try:
-        import agrl_ros.kan_update  # noqa: F401
+        if kind == "kan":
+            import agrl_ros.kan_update  # noqa: F401
+        else:
+            import agrl_ros.mlp_update  # noqa: F401
     except ImportError:
         return False
     return True
@@ -192,9 +212,12 @@ class SeedUpdates:
         agents' torch parameters and Adam state are views of its arrays, so nothing needs handing back."""
         members = tuple(id(a) for a in due)
         if members != self._members:
-            from agrl_ros.kan_update import FusedKANUpdate
+            if fused_kind(due[0].method) == "kan":
+                from agrl_ros.kan_update import FusedKANUpdate as Fused
+            else:
+                from agrl_ros.mlp_update import StackedMLPUpdate as Fused
 
-            self._fused, self._members = FusedKANUpdate(due), members
+            self._fused, self._members = Fused(due), members
         return self._fused
 
 
@@ -250,7 +273,8 @@ def train_seeds(
     """``training.train`` for every seed at once; ``outs[i]`` is seed ``seeds[i]``'s run directory.
 
     Returns one summary per seed, as ``train`` does. ``update``: ``torch`` (each seed's ``Agent.learn``, the
-    reference), ``fused`` (the KAN methods' compiled step) or ``auto``. A CSV row's ``wall_s`` is the batch's
+    reference), ``fused`` (the KAN methods' compiled step, the MLP methods' stacked step) or ``auto`` (fused
+    where the method has one). A CSV row's ``wall_s`` is the batch's
     wall clock: the seeds share it. ``profile``, if given, receives the seconds spent in ``act``, ``env`` and
     ``update`` (what ``agrl bench train --seeds`` splits a decision into). ``variant``: as ``train``'s.
     """
