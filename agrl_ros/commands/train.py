@@ -40,7 +40,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         "--update",
         choices=("auto", "torch", "fused"),
         default="auto",
-        help="with --seeds: the update path (auto: the fused compiled step for the KAN methods, torch otherwise)",
+        help=(
+            "with --seeds: the update path (auto: one fused step for all seeds of a KAN method or of dqn, ddqn, "
+            "dueling and simhash; torch for rnd and icm)"
+        ),
     )
     parser.add_argument("--episodes", type=at_least(1), default=None, help="default: Table 2's count for the scenario")
     parser.add_argument("--out", required=True, help="run directory")
