@@ -30,11 +30,19 @@ import time
 from pathlib import Path
 from typing import Any
 
+from agrl_ros.commands._args import at_least
+
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--minutes", type=float, default=2.0, help="how long the loop runs under faults (default 2)")
-    parser.add_argument("--kill-every", type=float, default=20.0, help="mean seconds between kills (default 20)")
-    parser.add_argument("--seed", type=int, default=0, help="seed of the fault schedule (default 0)")
+    parser.add_argument("--minutes", type=float, default=2.0, help="how long the loop runs under faults")
+    parser.add_argument("--kill-every", type=float, default=20.0, help="mean seconds between kills")
+    parser.add_argument(
+        "--checkpoint-every",
+        type=at_least(1),
+        default=200,
+        help="the trainer's checkpoint period in transitions (a short soak on a slow machine needs fewer)",
+    )
+    parser.add_argument("--seed", type=int, default=0, help="seed of the fault schedule")
     parser.add_argument("--out", default="", help="directory for logs, checkpoints and bags (default: a temp dir)")
     parser.add_argument("--json", action="store_true", help="print the report as one JSON object")
 
@@ -52,9 +60,8 @@ def main(args: argparse.Namespace) -> int:
     from agrl_ros.nodes.processes import ensure_ros_env
 
     ensure_ros_env()
-    report = Soak(Path(args.out or tempfile.mkdtemp(prefix="agrl-soak-")), args.seed).run(
-        60.0 * args.minutes, args.kill_every
-    )
+    root = Path(args.out or tempfile.mkdtemp(prefix="agrl-soak-"))
+    report = Soak(root, args.seed, args.checkpoint_every).run(60.0 * args.minutes, args.kill_every)
     if args.json:
         print(json.dumps(report, sort_keys=True))
     else:
@@ -65,8 +72,8 @@ def main(args: argparse.Namespace) -> int:
 
 
 class Soak:
-    def __init__(self, root: Path, seed: int) -> None:
-        self.root, self.rng = root, random.Random(seed)
+    def __init__(self, root: Path, seed: int, checkpoint_every: int = 200) -> None:
+        self.root, self.rng, self.checkpoint_every = root, random.Random(seed), checkpoint_every
         self.checkpoints, self.bags = root / "checkpoints", 0
         self.sent: dict[str, list[int]] = {}  # label -> signals this soak sent it
         self.exits: dict[str, int | None] = {}
@@ -89,7 +96,7 @@ class Soak:
         elif name == "trainer_node":
             params = {
                 "checkpoint_dir": str(self.checkpoints),
-                "checkpoint_every": 200,
+                "checkpoint_every": self.checkpoint_every,
                 "resume": True,
                 "settings": json.dumps(SMALL),
             }

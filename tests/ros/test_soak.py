@@ -13,6 +13,7 @@ import sys
 def test_a_short_soak_meets_its_targets(tmp_path):
     run = subprocess.run(
         [sys.executable, "-m", "agrl_ros.cli", "soak", "--minutes", "0.2", "--kill-every", "2", "--seed", "2"]
+        + ["--checkpoint-every", "50"]  # 12 s on a loaded machine can be ~100 decisions in one trainer's life
         + ["--json", "--out", str(tmp_path)],
         capture_output=True,
         text=True,

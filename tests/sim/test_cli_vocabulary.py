@@ -5,6 +5,7 @@ what each option defaults to and what each method is; a default ``agrl train`` t
 from __future__ import annotations
 
 import json
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -79,6 +80,10 @@ def test_every_option_with_a_default_shows_it(name: str) -> None:
         if action.option_strings and action.default not in (None, False, [], "", "==SUPPRESS==") and action.help:
             shown = " ".join(map(str, action.default)) if isinstance(action.default, list) else str(action.default)
             assert f"(default: {shown})" in text, (name, action.option_strings)
-            assert f"(default {shown}" not in action.help, (name, action.option_strings, "says its default twice")
+            assert not re.search(r"\(default [^:]", action.help), (
+                name,
+                action.option_strings,
+                "says its default twice",
+            )
         if action.option_strings and action.dest != "help":
             assert action.help, (name, action.option_strings)  # without help argparse prints no default either
