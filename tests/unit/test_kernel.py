@@ -8,6 +8,7 @@ a hidden activation is ~1e-3 (LRP divides by it), so it is compared with looser 
 
 from __future__ import annotations
 
+import copy
 import logging
 import subprocess
 import sys
@@ -23,6 +24,7 @@ from agrl_ros.exploration import (
     argmax_random_ties,
     attribution_change,
     perturb,
+    perturb_with,
     perturbation_noise,
 )
 from agrl_ros.inference import NumpyPAEKAN, make_engine
@@ -50,11 +52,27 @@ def states_for(model: PAEKAN, n: int = 256, seed: int = 0) -> np.ndarray:
     return states
 
 
-def clear_of_zero(model: PAEKAN, states: np.ndarray, bound: float = 1e-3) -> np.ndarray:
-    """States whose hidden activations are all |h_k| > bound (LRP divides by them)."""
+def clear_of_zero(
+    model: PAEKAN, states: np.ndarray, bound: float = 1e-3, reference: np.ndarray | None = None
+) -> np.ndarray:
+    """States whose LRP denominators are all > bound: the hidden activations |h_k| (the paper's rule), or their
+    differences from the reference's, |h_k(s) − h_k(x₀)| (``lrp-ref``). LRP divides by them."""
+    rows = np.asarray(states, np.float64).reshape(-1, model.n_features)
+    if reference is not None:
+        rows = np.vstack([rows, reference])
     with torch.no_grad():
-        hidden = model.trace(torch.from_numpy(np.asarray(states, np.float64)).to(torch.float32)).hidden
-    return hidden.abs().min(-1).values.numpy() > bound
+        hidden = model.trace(torch.from_numpy(rows).to(torch.float32)).hidden.numpy()
+    if reference is not None:
+        hidden = hidden[:-1] - hidden[-1]
+    return np.abs(hidden).min(-1) > bound
+
+
+def next_perturbed_state(policy: AttributionGuidedPolicy, state: np.ndarray) -> np.ndarray:
+    """The s̃ that ``policy.decide(state, ...)`` will use: its draws (explore, then noise) on a copy of its RNG."""
+    rng = copy.deepcopy(policy.rng)
+    rng.random()
+    noise = rng.standard_normal((1, state.size), dtype=np.float32)
+    return perturb_with(state.reshape(1, -1), noise, policy.sigma, policy.perturbation)
 
 
 def assert_relevance_close(fast: np.ndarray, slow: np.ndarray, rtol: float) -> None:
@@ -142,9 +160,7 @@ def test_reference_rule_equals_the_numpy_reference(model):
         states[at_reference] = np.broadcast_to(x0, states.shape)[at_reference]
         out, ref = fused(states, x0), reference(states.astype(np.float64), x0)
         np.testing.assert_array_equal(out.q, fused(states).q)
-        with torch.no_grad():
-            hidden = model.trace(torch.from_numpy(np.vstack([states, x0]))).hidden.numpy()
-        clear = np.abs(hidden[:-1] - hidden[-1]).min(-1) > 1e-3
+        clear = clear_of_zero(model, states, 1e-3, reference=x0)
         assert clear.sum() > 100
         assert_relevance_close(out.relevance[clear], ref.relevance[clear], 1e-5)
         np.testing.assert_allclose(out.residual[clear], ref.residual[clear], rtol=1e-4, atol=1e-4)
@@ -222,21 +238,20 @@ def test_fused_decision_equals_the_reference_at_s_and_s_tilde(metric, form):
     ],
     ids=["agrl", "topk", "lrp-ref", "multiplicative", "sample-pick"],
 )
-@pytest.mark.xfail(
-    reason="open defect (2026-12-22, fresh venv): nondeterministic, a few perturbed-relevance cells differ by up to "
-    "8.6 % between kernel and NumPy in some runs; s~ is not checked clear of zero activations",
-    strict=False,
-)
 def test_policy_decisions_and_draws_are_the_same_on_both_paths(metric, rule, settings):
+    torch.manual_seed(0)  # the model must not depend on what ran before in this process
     model = trained_like(PAEKAN(36, 3), 4)
     fast = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11, attribution=rule, **settings)
     slow = AttributionGuidedPolicy(model, NAMES, metric=metric, seed=11, attribution=rule, **settings)
     slow.engine = NumpyPAEKAN(model)
     assert isinstance(fast.engine, kernel.FusedPAEKAN)
     states = states_for(model, 96, seed=5)
-    clear = clear_of_zero(model, states, 1e-2)
-    explored = 0
+    # compare relevances only where every LRP denominator is clear of 0: at s (against x₀ under lrp-ref) and at s̃
+    clear = clear_of_zero(model, states, 1e-2) & clear_of_zero(model, states, 1e-2, fast.reference)
+    explored = compared = 0
     for s, ok in zip(states, clear, strict=True):
+        ok = ok and clear_of_zero(model, next_perturbed_state(fast, s), 1e-2)[0]
+        compared += ok
         a, b = fast.decide(s, epsilon=0.5), slow.decide(s, epsilon=0.5)
         assert (a.action, a.explored) == (b.action, b.explored)
         np.testing.assert_allclose(a.q, b.q, rtol=1e-5, atol=1e-5)
@@ -246,6 +261,7 @@ def test_policy_decisions_and_draws_are_the_same_on_both_paths(metric, rule, set
             np.testing.assert_allclose(a.residual, b.residual, rtol=1e-4, atol=1e-4)
         explored += a.explored
     assert 20 < explored < 76, "both kinds of step were exercised"
+    assert compared >= 24, f"relevances compared on {compared} of 96 states"
     assert fast.rng.bit_generator.state == slow.rng.bit_generator.state, "the same draws, in the same order"
 
 
