@@ -4,12 +4,9 @@
 ``agrl_ros.kan_update_kernel.update_kernel`` (what it computes, and to which precision, is described there):
 per seed what ``Agent.learn`` does in torch, which the tests hold it to.
 
-Memory: per seed, the parameters, the target's parameters and both Adam moments are one float32 vector
-each, in the order of ``model.parameters()``, and the torch modules are given views of them (parameter
-``.data``, the optimiser's ``exp_avg`` / ``exp_avg_sq`` / ``step``): torch and the kernel share one copy.
-So ``Agent.save``, ``Agent.learn``, the decision kernel and checkpoints see every fused step as it lands,
-with nothing to copy back. One seed's vectors are separate allocations, so a seed's checkpoint holds only
-its own tensors.
+Memory: each seed's parameters, target and Adam state are flat float32 vectors that its torch modules share
+(``agrl_ros.seed_vectors.take_over``): torch and the kernel hold one copy, so ``Agent.save``, ``Agent.learn``,
+the decision kernel and checkpoints see every fused step as it lands, with nothing to copy back.
 """
 
 from __future__ import annotations
@@ -24,9 +21,9 @@ import torch
 from numba import float32
 
 from agrl_ros.agents import Agent
-from agrl_ros.inference import make_engine
 from agrl_ros.kan_update_kernel import N_TENSORS, update_kernel
 from agrl_ros.models import PAEKAN
+from agrl_ros.seed_vectors import take_over
 
 
 @dataclass
@@ -145,43 +142,16 @@ class FusedKANUpdate:
     def n_seeds(self) -> int:
         return len(self.agents)
 
-    def _views(self, vector: np.ndarray) -> list[torch.Tensor]:
-        """Torch views of one seed's vector, one per parameter tensor in model.parameters() order."""
-        base = torch.from_numpy(vector)
+    def _views(self, vector: torch.Tensor) -> list[torch.Tensor]:
+        """Views of one seed's vector, one per parameter tensor in model.parameters() order."""
         return [
-            base[self._bounds[slot] : self._bounds[slot + 1]].view(shape)
+            vector[self._bounds[slot] : self._bounds[slot + 1]].view(shape)
             for slot, shape in zip(self._slots, self.shapes, strict=True)
         ]
 
     def _adopt(self, agent: Agent) -> None:
-        """Copy the agent's parameters, target and Adam state into new vectors, then point torch at them."""
-        params, targets = list(agent.model.parameters()), list(agent.target.parameters())
-        vectors = {key: np.zeros(self.n_params, np.float32) for key in ("p", "t", "m", "v")}
-        steps = np.zeros(N_TENSORS, np.float32)  # one per slot: torch keeps a step tensor per parameter
-        states = [agent.optimizer.state.get(q) for q in params]
-        if len({float(state["step"]) if state else 0.0 for state in states}) != 1:
-            raise ValueError(f"seed {agent.seed}: Adam's parameters have taken different numbers of steps")
-        views = {key: self._views(vector) for key, vector in vectors.items()}
-        for k, (param, target, state) in enumerate(zip(params, targets, states, strict=True)):
-            views["p"][k].copy_(param.detach())
-            views["t"][k].copy_(target.detach())
-            if state:
-                views["m"][k].copy_(state["exp_avg"])
-                views["v"][k].copy_(state["exp_avg_sq"])
-                steps[:] = float(state["step"])
-        step_views = torch.from_numpy(steps)
-        for k, (param, target) in enumerate(zip(params, targets, strict=True)):
-            param.data, target.data = views["p"][k], views["t"][k]
-            agent.optimizer.state[param] = {
-                "step": step_views[self._slots[k]],
-                "exp_avg": views["m"][k],
-                "exp_avg_sq": views["v"][k],
-            }
-        if agent.policy.engine is not None:  # the decision engine held views of the old parameter storage
-            agent.policy.engine = make_engine(agent.model)
-        for key, vector in vectors.items():
+        for key, vector in take_over(agent, self.n_params, self._views, self._slots, N_TENSORS).items():
             self._vectors[key].append(vector)
-        self._vectors["step"].append(steps)
 
     def stack(self, batches: Any) -> StackedBatch:
         """obs [S, B, F], action [S, B], reward [S, B], next_obs [S, B, F], terminated [S, B] as the kernel's

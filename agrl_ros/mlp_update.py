@@ -13,11 +13,9 @@ batch neighbours: S seeds in one call equal S one-seed calls bit for bit (``test
 Against ``Agent.learn`` the backward pass is written out by hand (the same products, summed in other orders
 than autograd's), so the two agree within float32 rounding, not bit for bit.
 
-Memory: as in ``agrl_ros.kan_update``, per seed the parameters, the target's parameters and both Adam moments
-are one float32 vector each, in the order of ``model.parameters()``, and the torch modules are given views of
-them (parameter ``.data``, the optimiser's ``exp_avg`` / ``exp_avg_sq`` / ``step``). ``Agent.save``,
-``Agent.learn`` and checkpoints see every step as it lands; one seed's vectors are separate allocations, so a
-seed's checkpoint holds only its own tensors. Each call copies the S parameter (and target) vectors into one
+Memory: as in ``agrl_ros.kan_update``, each seed's parameters, target and Adam state are flat float32 vectors
+that its torch modules share (``agrl_ros.seed_vectors.take_over``), so ``Agent.save``, ``Agent.learn`` and
+checkpoints see every step as it lands. Each call copies the S parameter (and target) vectors into one
 stacked buffer for the batched products: a memory copy, small beside the products.
 """
 
@@ -34,6 +32,7 @@ from agrl_ros.agents import Agent
 from agrl_ros.intrinsic import SimHash
 from agrl_ros.models import MLPQNetwork
 from agrl_ros.replay import Batch
+from agrl_ros.seed_vectors import take_over
 
 CLIP_EPS = 1e-6  # clip_grad_norm_'s max_norm / (total_norm + 1e-6)
 
@@ -136,27 +135,9 @@ class StackedMLPUpdate:
         return {layer: (parts["weight"], parts["bias"]) for layer, parts in out.items()}
 
     def _adopt(self, agent: Agent) -> None:
-        """Copy the agent's parameters, target and Adam state into new vectors, then point torch at them."""
-        params, targets = list(agent.model.parameters()), list(agent.target.parameters())
-        vectors = {key: torch.zeros(self.n_params) for key in ("p", "t", "m", "v")}
-        steps = torch.zeros(len(params))  # float32, as torch's Adam keeps its step: one per parameter tensor
-        states = [agent.optimizer.state.get(q) for q in params]
-        if len({float(state["step"]) if state else 0.0 for state in states}) != 1:
-            raise ValueError(f"seed {agent.seed}: Adam's parameters have taken different numbers of steps")
-        views = {key: self._split(vector) for key, vector in vectors.items()}
-        for k, (param, target, state) in enumerate(zip(params, targets, states, strict=True)):
-            views["p"][k].copy_(param.detach())
-            views["t"][k].copy_(target.detach())
-            if state:
-                views["m"][k].copy_(state["exp_avg"])
-                views["v"][k].copy_(state["exp_avg_sq"])
-                steps[k] = float(state["step"])
-        for k, (param, target) in enumerate(zip(params, targets, strict=True)):
-            param.data, target.data = views["p"][k], views["t"][k]
-            agent.optimizer.state[param] = {"step": steps[k], "exp_avg": views["m"][k], "exp_avg_sq": views["v"][k]}
-        for key, vector in vectors.items():
-            self._vectors[key].append(vector)
-        self._vectors["step"].append(steps)
+        slots = range(len(self.shapes))  # one Adam step per parameter tensor, as torch keeps them
+        for key, vector in take_over(agent, self.n_params, self._split, slots, len(self.shapes)).items():
+            self._vectors[key].append(torch.from_numpy(vector))
 
     def gather(self, slots: Sequence[np.ndarray]) -> StackedBatch:
         """Seed s's batch at ``slots[s]`` of its agent's replay (what ``replay.gather`` takes), stacked."""
