@@ -17,7 +17,7 @@ import numpy as np
 from gymnasium.vector import AutoresetMode
 from gymnasium.vector.utils import batch_space
 
-from sim_bridge.jit_kernels import observe_batch, step_batch
+from sim_bridge.jit_kernels import observe_batch, step_batch, step_scratch
 from sim_bridge.jit_state import (
     I_COLLISION,
     I_FAILURE,
@@ -52,6 +52,7 @@ class JitEngine:
         self.bands = np.zeros((1, 2))
         self.batch: Batch | None = None
         self.rngs: Any = None
+        self.scratch: tuple[np.ndarray, ...] = ()
 
     def load(self, k: int) -> np.ndarray:
         """Import env ``k``'s freshly reset scene; returns its observation (a view into the batch)."""
@@ -64,6 +65,7 @@ class JitEngine:
             self.params, self.bands = params, bands
             capacity = int(env.config["vehicles_count"]) + SPARE
             self.batch = Batch(len(self.envs), capacity, env.observation_space.shape[0])
+            self.scratch = step_scratch(self.tables.as_tuple()[0].shape[0], capacity)
             self.rngs = List([e.np_random for e in self.envs])
         elif not (np.array_equal(params, self.params, equal_nan=True) and np.array_equal(bands, self.bands)):
             raise ValueError("the envs of one jit engine must share their scenario and config")
@@ -97,6 +99,7 @@ class JitEngine:
             b.obs,
             b.reward,
             b.info,
+            self.scratch,
         )
 
     def info(self, k: int) -> dict[str, Any]:

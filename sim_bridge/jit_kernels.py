@@ -1021,14 +1021,22 @@ def env_step(tables, params, bands, f, iv, env_f, env_i, rng, action, obs, info,
     return reward
 
 
+def step_scratch(n_lanes: int, capacity: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """``step_batch``'s scratch arrays (pa, pb, fz, checkers), made by its caller, who holds them for the call."""
+    return np.empty((5, 2)), np.empty((5, 2)), np.empty((3 * n_lanes + 2, capacity)), np.empty(capacity, np.int64)
+
+
 @njit(cache=True)
-def step_batch(tables, params, bands, f, iv, env_f, env_i, rngs, actions, active, obs, rewards, info):
-    """env_step for every k with active[k]."""
-    pa_owner, pb_owner = np.empty((5, 2)), np.empty((5, 2))
-    fz_owner = np.empty((3 * tables[0].shape[0] + 2, f.shape[2]))
-    # Every array is borrowed for the loop (see _borrowed): this call holds them all until it returns.
-    checkers_owner = np.empty(f.shape[2], dtype=np.int64)
-    pa, pb, fz, checkers = _borrowed(pa_owner), _borrowed(pb_owner), _borrowed(fz_owner), _borrowed(checkers_owner)
+def step_batch(tables, params, bands, f, iv, env_f, env_i, rngs, actions, active, obs, rewards, info, scratch):
+    """env_step for every k with active[k]; ``scratch`` is ``step_scratch(len(lanes), capacity)``.
+
+    Every array is borrowed for the loop (see _borrowed), so each must be held by the caller for the whole
+    call: an argument is. An array made in here would not be: numba frees a local once its last use has
+    passed, which for an array only borrowed from is before the loop, and the loop would then write into
+    freed heap (the merging crash, "malloc(): invalid size", of 2026-12-22)."""
+    if scratch[2].shape != (3 * tables[0].shape[0] + 2, f.shape[2]) or scratch[3].shape[0] != f.shape[2]:
+        raise ValueError("scratch does not fit these tables and this capacity: make it with step_scratch")
+    pa, pb, fz, checkers = _borrowed(scratch[0]), _borrowed(scratch[1]), _borrowed(scratch[2]), _borrowed(scratch[3])
     t = (
         _borrowed(tables[0]),
         _borrowed(tables[1]),

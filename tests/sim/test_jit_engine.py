@@ -135,3 +135,64 @@ def test_bad_engine_and_arguments() -> None:
     with pytest.raises(ValueError, match="road_engine must be one of"):
         sim_bridge.make("lane-change", road_engine="warp")
     assert main(["--episodes", "1"]) == 2
+
+
+def _borrowed_arguments() -> list[tuple[str, str, set[str]]]:
+    """(function, what it borrows, its parameters) for every ``_borrowed(...)`` call in the jit kernels."""
+    import ast
+    import inspect
+
+    import sim_bridge.jit_kernels as kernels
+
+    found = []
+    for node in ast.walk(ast.parse(inspect.getsource(kernels))):
+        if isinstance(node, ast.FunctionDef):
+            params = {a.arg for a in node.args.args}
+            for call in ast.walk(node):
+                if isinstance(call, ast.Call) and getattr(call.func, "id", "") == "_borrowed":
+                    found.append((node.name, ast.unparse(call.args[0]), params))
+    return found
+
+
+def test_kernels_borrow_only_what_their_caller_holds() -> None:
+    """A borrowed array has no reference count, so it must outlive the call: an argument (or a part of one)
+    does; an array made in the kernel does not (next test), and the loop would write into freed heap."""
+    found = _borrowed_arguments()
+    assert len(found) >= 20, "the step kernel's borrows were found"
+    for function, argument, params in found:
+        root = argument.split("[", 1)[0]
+        assert root in params, f"{function} borrows {argument}, which is not one of its arguments"
+
+
+def test_numba_frees_a_borrowed_local_at_its_last_use() -> None:
+    """Why the rule above: the next allocation gets the memory of a local that was only borrowed from."""
+    from numba import njit
+
+    from sim_bridge.jit_kernels import _borrowed
+
+    @njit
+    def reused(n: int) -> bool:
+        owner = np.empty(n)
+        view = _borrowed(owner)
+        other = np.empty(n)
+        return view.ctypes.data == other.ctypes.data
+
+    @njit
+    def held(n: int) -> bool:
+        owner = np.empty(n)
+        view = _borrowed(owner)
+        other = np.empty(n)
+        owner[0] = 0.0  # a use after the allocation keeps the owner alive
+        return view.ctypes.data == other.ctypes.data
+
+    assert reused(64) and not held(64)
+
+
+def test_step_rejects_scratch_of_another_size() -> None:
+    vector = JitVectorEnv("merging", 2)
+    vector.reset(seed=1)
+    engine = vector.engine
+    engine.scratch = tuple(a[:-1] if a.ndim == 1 else a for a in engine.scratch)
+    with pytest.raises(ValueError, match="scratch does not fit"):
+        engine.step(np.zeros(2, np.int64), np.ones(2, np.bool_))
+    vector.close()
