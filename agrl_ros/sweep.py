@@ -9,7 +9,8 @@ prior start once it exists.
 A run directory ``OUT/<scenario>/<method>-s<seed>`` holds what ``agrl train`` writes plus ``eval.json`` (the
 held-out test episodes) and ``done.json`` (written last: the run is finished). A run with a complete checkpoint
 (policy, learner state and replay buffer) is resumed exactly; one without (e.g. a fresh clone, where replay
-buffers are not committed) is started again from scratch. Re-running a finished grid does nothing.
+buffers are not committed) is started again from scratch, unless its training had finished (its checkpoint holds
+its last episode): then only its evaluation is run. Re-running a finished grid does nothing.
 
 ``batch_seeds = N`` (N > 1) packs the runs that share scenario, method and settings into jobs of up to N seeds,
 each trained by the seed-batched learner (``agrl_ros.batched``; ``update`` picks its update path); every run keeps
@@ -272,6 +273,38 @@ def resumable(run: RunSpec) -> bool:
     return all((run.out / name).exists() for name in ("last.pt", "last.state.pt", "last.replay.npz"))
 
 
+def trained(run: RunSpec) -> dict[str, Any] | None:
+    """The training summary of a run whose training finished but whose evaluation did not, else None.
+
+    Finished: ``last.pt`` was written after the run's last episode (its episode count, or the one that spent
+    ``max_steps``), so the policy to evaluate is final and the learner state and replay buffer are not needed.
+    The summary is ``training.run_summary``'s, read back from the CSV (each row holds the counters after it)."""
+    from agrl_ros.run_log import read_rows
+    from agrl_ros.training import agent_extra
+
+    last = run.out / "last.pt"
+    if is_done(run) or not last.exists():
+        return None
+    rows = read_rows(run.out / "episodes.csv")
+    try:
+        saved_after = int(agent_extra(last).get("episodes_done", -1))
+    except Exception:  # an unreadable checkpoint: the run starts again (``_prepare``)
+        return None
+    if not rows or saved_after != len(rows):
+        return None
+    steps = int(rows[-1]["total_steps"])
+    if len(rows) < run.episodes and (run.max_steps is None or steps < run.max_steps):
+        return None
+    return {
+        "out": str(run.out),
+        "episodes": len(rows),
+        "collisions": sum(int(r["collision"]) for r in rows),
+        "checkpoint": str(last),
+        "steps": steps,
+        "updates": int(rows[-1]["updates"]),
+    }
+
+
 def _prepare(run: RunSpec) -> bool:
     """Whether ``run`` resumes; a partial run without its replay buffer cannot be continued exactly: removed."""
     resume = resumable(run)
@@ -311,11 +344,13 @@ def train_and_evaluate(run: RunSpec) -> dict[str, Any]:
     from agrl_ros.training import train
 
     torch.set_num_threads(1)
+    start = time.perf_counter()
+    if (summary := trained(run)) is not None:
+        return _finish(run, summary, True, start)
     # Local workers: the env also gets a child process of its own (overlap.loop_env), even with a run on every
     # core; each episode runs on whichever copy has been faster lately. Ray tasks hold one CPU each and keep the
     # env in-process (commands/sweep.py sets AGRL_ENV_PROCESS=0 for them); the caller's setting still decides.
     resume = _prepare(run)
-    start = time.perf_counter()
     with (
         (run.out / "train.log").open("a") as log,
         contextlib.redirect_stderr(log),
@@ -347,35 +382,44 @@ def train_and_evaluate_batch(runs: list[RunSpec], update: str = "auto") -> list[
 
     import torch
 
+    torch.set_num_threads(1)
+    start = time.perf_counter()
+    summaries = {run.name: summary for run in runs if (summary := trained(run)) is not None}
+    todo = [run for run in runs if run.name not in summaries]
+    resumes = {run.name: run.name in summaries or _prepare(run) for run in runs}
+    if todo:
+        first = todo[0]
+        with (
+            (first.out / "train.log").open("a") as log,
+            contextlib.redirect_stderr(log),
+            contextlib.redirect_stdout(io.StringIO()),
+        ):
+            fresh = _train_batch(todo, update)
+        summaries.update(zip([run.name for run in todo], fresh, strict=True))
+    return [_finish(run, summaries[run.name], resumes[run.name], start) for run in runs]
+
+
+def _train_batch(runs: list[RunSpec], update: str) -> list[dict[str, Any]]:
     from agrl_ros.batched import train_seeds
 
-    torch.set_num_threads(1)
     first = runs[0]
-    resumes = [_prepare(run) for run in runs]
-    start = time.perf_counter()
-    with (
-        (first.out / "train.log").open("a") as log,
-        contextlib.redirect_stderr(log),
-        contextlib.redirect_stdout(io.StringIO()),
-    ):
-        summaries = train_seeds(
-            first.scenario,
-            first.method,
-            [run.seed for run in runs],
-            [run.out for run in runs],
-            variant=first.variant or None,
-            episodes=first.episodes,
-            prior=first.prior,
-            resume=True,  # each seed resumes from its own checkpoint where _prepare kept one
-            env_config=first.env,
-            checkpoint_every=first.checkpoint_every,
-            max_steps=first.max_steps,
-            progress=False,
-            tensorboard=False,
-            update=update,
-            **first.train,
-        )
-    return [_finish(r, s, resume, start) for r, s, resume in zip(runs, summaries, resumes, strict=True)]
+    return train_seeds(
+        first.scenario,
+        first.method,
+        [run.seed for run in runs],
+        [run.out for run in runs],
+        variant=first.variant or None,
+        episodes=first.episodes,
+        prior=first.prior,
+        resume=True,  # each seed resumes from its own checkpoint where _prepare kept one
+        env_config=first.env,
+        checkpoint_every=first.checkpoint_every,
+        max_steps=first.max_steps,
+        progress=False,
+        tensorboard=False,
+        update=update,
+        **first.train,
+    )
 
 
 def batch_key(run: RunSpec) -> tuple:

@@ -2,8 +2,9 @@
 
 Example: ``agrl sweep grids/paper.toml`` (local worker processes, one per core) or ``agrl sweep grids/paper.toml
 --backend ray [--address auto]``. Every run not yet finished is run (interrupted ones resume exactly when their
-replay buffer is there, else restart); a finished grid only rewrites its report. Ctrl-C stops cleanly: rerun the
-same command to go on. The grid file format is in docs/training.md.
+replay buffer is there, else restart, except that one whose training finished is only evaluated); a finished grid
+only rewrites its report. Ctrl-C stops cleanly: rerun the same command to go on.
+The grid file format is in docs/training.md.
 """
 
 from __future__ import annotations
@@ -121,13 +122,13 @@ def _episodes(run: Any) -> int:
 def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from agrl_ros.sweep import is_done, load_grid, resumable, run_grid
+    from agrl_ros.sweep import is_done, load_grid, resumable, run_grid, trained
 
     grid = with_overrides(load_grid(args.grid), args.env, args.set)  # a GridError is one line at the CLI boundary
     todo = [r for r in grid.runs if not is_done(r)]
     if args.dry_run:
         for run in grid.runs:
-            state = "done" if is_done(run) else "resume" if resumable(run) else "new"
+            state = "done" if is_done(run) else "eval" if trained(run) else "resume" if resumable(run) else "new"
             print(f"{state:7s} {run.name}  episodes {run.episodes}  max_steps {run.max_steps}")
         return 0
     failed: dict[str, str] = {}

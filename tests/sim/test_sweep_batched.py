@@ -4,6 +4,7 @@ run's directory holds exactly what its own job would have written."""
 from __future__ import annotations
 
 import csv
+import json
 import subprocess
 import sys
 from pathlib import Path
@@ -74,3 +75,44 @@ def test_batched_grid_equals_one_job_per_run(tmp_path):
         assert len(runs) == 6 and all((r / "done.json").exists() and (r / "eval.json").exists() for r in runs)
         results[name] = {r.name: _rows(r / "episodes.csv") for r in runs}
     assert results["batched"] == results["apart"]
+
+
+def test_a_trained_run_without_its_replay_buffer_is_only_evaluated(tmp_path):
+    """A fresh clone of a run whose training finished but whose evaluation did not (done.json, eval.json and the
+    uncommitted learner state are gone) is evaluated, not trained again; a checkpoint older than the CSV's last
+    episode is not final, so that run starts again."""
+
+    def sweep(*args: str) -> subprocess.CompletedProcess:
+        done = subprocess.run(
+            [sys.executable, "-m", "agrl_ros.cli", "sweep", "g.toml", "--workers", "1", "--no-report", *args],
+            capture_output=True,
+            text=True,
+            timeout=600,
+            cwd=tmp_path,
+        )
+        assert done.returncode == 0, done.stderr[-2000:]
+        return done
+
+    (tmp_path / "g.toml").write_text(GRID.format(extra="batch_seeds = 3"))
+    sweep()
+    runs = tmp_path / "grid" / "lane-change"
+    trained, stale = runs / "dueling-s0", runs / "dueling-s1"
+    before = {name: (trained / name).read_bytes() for name in ("episodes.csv", "eval.json", "last.pt")}
+    summary, stale_rows = json.loads((trained / "done.json").read_text()), _rows(stale / "episodes.csv")
+    for run in (trained, stale):
+        for name in ("done.json", "eval.json", "last.state.pt", "last.replay.npz"):
+            (run / name).unlink()
+    rows = (stale / "episodes.csv").read_text().splitlines(keepends=True)
+    (stale / "episodes.csv").write_text("".join([*rows, rows[-1]]))  # one episode more than the checkpoint holds
+
+    states = dict(line.split()[:2][::-1] for line in sweep("--dry-run").stdout.splitlines())
+    assert states["lane-change/dueling-s0"] == "eval" and states["lane-change/dueling-s1"] == "new"
+    assert states["lane-change/dueling-s2"] == "done"
+
+    sweep()
+    assert {name: (trained / name).read_bytes() for name in before} == before
+    again = json.loads((trained / "done.json").read_text())
+    assert {k: again[k] for k in ("episodes", "collisions", "steps", "updates")} == {
+        k: summary[k] for k in ("episodes", "collisions", "steps", "updates")
+    }
+    assert (stale / "done.json").exists() and _rows(stale / "episodes.csv") == stale_rows  # trained again
