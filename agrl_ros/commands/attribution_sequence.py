@@ -48,7 +48,9 @@ def main(args: argparse.Namespace) -> int:
     seqs = find_sequences(ckpt.model.eval(), args.sequences, args.frames, args.seed)
     if len(seqs.states) == 0:
         raise UsageError(f"no approach sequence of {args.frames} frames in {seqs.episodes} held-out episodes")
-    result = {"policy": str(args.policy or shipped_policy_path("lane-change")), **table11(ckpt.model, untrained, seqs)}
+    # the shipped policy by its file name, not this checkout's absolute path: the output is committed and compared
+    policy = str(args.policy) if args.policy else f"shipped: {shipped_policy_path('lane-change').name}"
+    result = {"policy": policy, **table11(ckpt.model, untrained, seqs)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     (out / "table11.json").write_text(json.dumps(result, indent=1) + "\n")

@@ -42,6 +42,7 @@ def test_command_writes_table_and_figure(tmp_path):
     assert done.returncode == 0, done.stderr
     result = json.loads((tmp_path / "table11.json").read_text())
     assert result["sequences"] == 3 and result["untrained_seeds"] == 2
+    assert result["policy"] == "shipped: lane_change_agrl.pt"  # no checkout path in a committed output
     for kind in ("trained", "untrained"):
         stats = result[kind]
         assert stats["euclidean"]["mean"] >= 0 and -1 <= stats["cosine"]["mean"] <= 1
