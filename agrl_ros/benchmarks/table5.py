@@ -8,6 +8,12 @@ as the paper deploys AGRL with exploration off), at batch 1. AGRL's exploratory 
 s and s̃, LRP-KAN for every action, D_a) is timed beside it. One torch thread; the latencies are interleaved
 over rounds so every method sees the same machine; ratios are against ``--baseline`` in the same run.
 
+``--train-decisions N`` adds the training cost measured side by side: per method, the seed-batched learner on the
+jit engine (as the study's grids train) runs ``--train-seeds`` fresh lane-change seeds for N decisions each, the
+methods interleaved over ``--train-rounds`` rounds; the figure is seed-decisions per CPU-second (process plus env
+children, so machine load that takes the CPU away does not count), median over rounds, and its ratio against
+``--baseline``. It covers a run's first N decisions (ε near 1, so AGRL's exploratory path dominates), not a whole run.
+
 ``--runs DIR...`` adds the training time of finished runs: the training loop's own clock (episodes.csv ``wall_s``
 at the last episode; runs that resumed are left out, their clock may miss a segment), grouped by method, road
 engine and learner (one-seed loop or seed-batched), so that only runs of one engine and learner are compared.
@@ -31,6 +37,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--baseline", default="dueling", help="the method every ratio is against")
     parser.add_argument("--repeats", type=int, default=2000, help="timed decisions per method (after warm-up)")
     parser.add_argument("--updates", type=int, default=100, help="timed learner updates per method")
+    parser.add_argument(
+        "--train-decisions", type=int, default=0, help="decisions per seed of the side-by-side training rows (0: none)"
+    )
+    parser.add_argument("--train-seeds", type=int, default=4, help="seeds per batch of the training rows")
+    parser.add_argument("--train-rounds", type=int, default=3, help="interleaved rounds of the training rows")
     parser.add_argument("--runs", nargs="*", default=[], help="folders of finished runs for the training-time rows")
     parser.add_argument("--json", action="store_true", help="end with one JSON line")
 
@@ -69,6 +80,20 @@ def update_ms(agents: dict, updates: int, rounds: int = 5) -> dict[str, float]:
                 agent.learn()
                 samples[key].append(1e3 * (time.perf_counter() - start))
     return {key: float(np.median(v)) for key, v in samples.items()}
+
+
+def training_rates(methods: list[str], decisions: int, seeds: int, rounds: int) -> dict[str, float]:
+    """Median seed-decisions per CPU-second of each method's seed-batched training (lane change, jit engine, fresh
+    seeds, ``decisions`` each), the methods interleaved over ``rounds`` rounds so that drift hits them alike."""
+    from agrl_ros.benchmarks.train import run_batched
+
+    for method in methods:  # compile (or load) the jit engine and each update path before any clock
+        run_batched(method, "lane-change", 300, 2, "jit")
+    samples: dict[str, list[float]] = {method: [] for method in methods}
+    for _ in range(rounds):
+        for method in methods:
+            samples[method].append(run_batched(method, "lane-change", decisions, seeds, "jit")["per_cpu_s"])
+    return {method: float(np.median(v)) for method, v in samples.items()}
 
 
 def _training_clock(csv_path: Path) -> float | None:
@@ -177,6 +202,19 @@ def main(args: argparse.Namespace) -> int:
         )
         update_text = f"{update:10.2f} {update / base_update:6.2f}" if update is not None else f"{'':>10} {'':>6}"
         print(f"{key:<26} {params:>10,} {update_text} {us:12.1f} {us / base_latency:6.2f}")
+    rates = (
+        training_rates(methods, args.train_decisions, args.train_seeds, args.train_rounds)
+        if args.train_decisions
+        else {}
+    )
+    if rates:
+        print(
+            f"\ntraining, side by side: {args.train_seeds} fresh seeds x {args.train_decisions} decisions, "
+            "seed-batched, "
+            f"jit; median of {args.train_rounds} interleaved rounds"
+        )
+        for method, rate in rates.items():
+            print(f"  {method:<16} {rate:8.1f} seed-decisions per CPU-second  {rates[args.baseline] / rate:6.2f}x time")
     training = training_times(args.runs) if args.runs else []
     if training:
         print("\ntraining time of finished runs (the training clock; resumed runs left out)")
@@ -187,5 +225,20 @@ def main(args: argparse.Namespace) -> int:
                 + (f"{r['decisions_per_s']:7.0f} decisions/s" if r["decisions_per_s"] else "batch not finished")
             )
     if args.json:
-        print(json.dumps({"baseline": args.baseline, "methods": rows, "training": training}))
+        side_by_side = {
+            "decisions_per_seed": args.train_decisions,
+            "seeds": args.train_seeds,
+            "rounds": args.train_rounds,
+            "per_cpu_s": rates,
+        }
+        print(
+            json.dumps(
+                {
+                    "baseline": args.baseline,
+                    "methods": rows,
+                    "training_side_by_side": side_by_side,
+                    "training": training,
+                }
+            )
+        )
     return 0
