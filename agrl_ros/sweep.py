@@ -85,6 +85,9 @@ class Grid:
     report_out: Path | None = None
     reference: Path | None = None
     heatmap: Path | None = None  # checkpoint whose Fig. 9-style attribution heatmap the report draws
+    # [report] with: grid files whose runs the report sets beside this grid's (e.g. the baselines beside AGRL);
+    # they are reported and listed in coverage.md, never trained by this grid's sweep
+    report_with: tuple[Path, ...] = ()
     batch_seeds: int = 1  # > 1: runs of one (scenario, method, settings) trained together, up to this many
     update: str = "auto"  # the batched learner's update path (agrl_ros.batched.UPDATE_PATHS)
 
@@ -147,16 +150,20 @@ def load_grid(path: str | Path) -> Grid:
     if eval_episodes < 1 or checkpoint_every < 1:
         raise GridError(f"{path}: eval_episodes and checkpoint_every must be at least 1")
     report = _table(raw, "report", path)
-    unknown = sorted(set(report) - {"out", "reference", "heatmap"})
+    unknown = sorted(set(report) - {"out", "reference", "heatmap", "with"})
     if unknown:
-        raise GridError(f"{path}: [report] {', '.join(unknown)}: not report settings (out, reference, heatmap)")
+        raise GridError(f"{path}: [report] {', '.join(unknown)}: not report settings (out, reference, heatmap, with)")
     paths = {key: (base / report[key]).resolve() if key in report else None for key in ("out", "reference", "heatmap")}
+    beside = report.get("with", [])
+    if not isinstance(beside, list) or not all(isinstance(g, str) and (base / g).is_file() for g in beside):
+        raise GridError(f"{path}: [report] with must list grid files (relative to this one); got {beside!r}")
     batch_seeds, update = raw.get("batch_seeds", 1), raw.get("update", "auto")
     from agrl_ros.batched import UPDATE_PATHS
 
     if not isinstance(batch_seeds, int) or batch_seeds < 1 or update not in UPDATE_PATHS:
         raise GridError(f"{path}: batch_seeds must be an integer >= 1 and update one of {list(UPDATE_PATHS)}")
     grid = Grid(path, out, [], report_out=paths["out"], reference=paths["reference"], heatmap=paths["heatmap"])
+    grid.report_with = tuple((base / g).resolve() for g in beside)
     grid.batch_seeds, grid.update = batch_seeds, update
 
     def env_for(scenario: str) -> dict[str, Any]:

@@ -12,9 +12,10 @@ shipped tables and figures) needs ``--update-docs``.
 A run that has not reached its budget (episodes, or its decision cap) is still under way: it is left out and
 named, never pooled with the finished seeds of its method (``--unfinished`` shows such runs under a label of
 their own). ``agrl report --grid grids/study_ablation.toml`` reports a grid file's runs into its ``[report]`` folder
-with its references, and ``coverage.md`` says which of the grid's (method, seed) runs are reported, unfinished or
-missing. Besides the tables and curves: §5.4's Fig. 7 and Fig. 8 where their methods have runs, and rliable's
-IQM and P(X > Y) (``aggregate.md``) where the references include random and expert.
+with its references (and the runs of the grids its ``[report] with`` lists), and ``coverage.md`` says which of
+the grid's (method, seed) runs are reported, unfinished or missing. Besides the tables and curves: §5.4's Fig. 7
+and Fig. 8 where their methods have runs, and rliable's IQM and P(X > Y) (``aggregate.md``) where the references
+include random and expert.
 """
 
 from __future__ import annotations
@@ -74,9 +75,11 @@ def main(args: argparse.Namespace) -> int:
         grid = load_grid(args.grid)  # a GridError is one line at the CLI boundary
         if dirs or args.label or args.apart:
             raise UsageError("--grid reports the grid's own runs: give no directories, --label or --apart with it")
-        # a [variants] run is reported under its own name (its run.json's method), not the method it trains
-        expected = [(r.scenario, r.variant or r.method, r.seed) for r in grid.runs]
-        dirs = [str(r.out) for r in grid.runs if r.out.exists()]
+        # a [variants] run is reported under its own name (its run.json's method), not the method it trains;
+        # [report] with: the runs of those grids are reported beside this one's (one level: theirs are not followed)
+        specs = [r for g in [grid, *map(load_grid, grid.report_with)] for r in g.runs]
+        expected = list(dict.fromkeys((r.scenario, r.variant or r.method, r.seed) for r in specs))
+        dirs = list(dict.fromkeys(str(r.out) for r in specs if r.out.exists()))
         out = out or (str(grid.report_out) if grid.report_out else None)
         reference = reference or ([str(grid.reference)] if grid.reference else [])
         docs_asked = docs_asked or out == str(grid.report_out)  # the grid file names its report folder

@@ -149,3 +149,26 @@ def test_bootstrap_band_against_an_explicit_loop() -> None:
         means = [np.nanmean(values[i, col]) for i in idx]
         assert np.isclose(lo[col], np.nanquantile(means, 0.025)) and np.isclose(hi[col], np.nanquantile(means, 0.975))
     assert np.all(lo <= np.nanmean(values, 0)) and np.all(np.nanmean(values, 0) <= hi)
+
+
+def test_a_grid_reports_the_runs_of_the_grids_it_names_beside_its_own(tmp_path: Path) -> None:
+    """[report] with: the baselines' grid sets AGRL's runs (another grid's) beside its own, in every table and in
+    coverage.md; a name that is not a grid file is one clear error."""
+
+    def common(method: str) -> str:
+        head = f'out = "runs"\nscenarios = ["lane-change"]\nmethods = ["{method}"]\nseeds = [0, 1]\n'
+        return head + "[budget.lane-change]\nepisodes = 4\n"
+
+    (tmp_path / "main.toml").write_text(common("agrl"))
+    grid = tmp_path / "baselines.toml"
+    grid.write_text(common("dqn") + '[report]\nout = "report"\nwith = ["main.toml"]\n')
+    for method in ("agrl", "dqn"):
+        for seed in (0, 1):
+            returns = [1.0, 2, 3, 4] if method == "agrl" else [0.0, 0, 1, 2]
+            make_run(tmp_path / "runs" / "lane-change" / f"{method}-s{seed}", method, seed, returns, episodes=4)
+    assert agrl(["report", "--grid", str(grid)]) == 0
+    coverage = (tmp_path / "report" / "coverage.md").read_text()
+    assert "| AGRL | 2: 0-1 | — | — |" in coverage and "| DQN | 2: 0-1 | — | — |" in coverage
+    assert "| DQN |" in (tmp_path / "report" / "comparison.md").read_text()  # AGRL − DQN
+    grid.write_text(common("dqn") + '[report]\nout = "report"\nwith = ["nothing.toml"]\n')
+    assert agrl(["report", "--grid", str(grid)]) == 2
