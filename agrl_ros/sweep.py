@@ -286,6 +286,7 @@ def trained(run: RunSpec) -> dict[str, Any] | None:
     Finished: ``last.pt`` was written after the run's last episode (its episode count, or the one that spent
     ``max_steps``), so the policy to evaluate is final and the learner state and replay buffer are not needed.
     The summary is ``training.run_summary``'s, read back from the CSV (each row holds the counters after it)."""
+    from agrl_ros.checkpoint import CheckpointError
     from agrl_ros.run_log import read_rows
     from agrl_ros.training import agent_extra
 
@@ -295,7 +296,7 @@ def trained(run: RunSpec) -> dict[str, Any] | None:
     rows = read_rows(run.out / "episodes.csv")
     try:
         saved_after = int(agent_extra(last).get("episodes_done", -1))
-    except Exception:  # an unreadable checkpoint: the run starts again (``_prepare``)
+    except (CheckpointError, TypeError, ValueError):  # an unreadable checkpoint: the run starts again (_prepare)
         return None
     if not rows or saved_after != len(rows):
         return None
@@ -393,7 +394,7 @@ def train_and_evaluate_batch(runs: list[RunSpec], update: str = "auto") -> list[
     start = time.perf_counter()
     summaries = {run.name: summary for run in runs if (summary := trained(run)) is not None}
     todo = [run for run in runs if run.name not in summaries]
-    resumes = {run.name: run.name in summaries or _prepare(run) for run in runs}
+    resumes = {**dict.fromkeys(summaries, True), **{run.name: _prepare(run) for run in todo}}
     if todo:
         first = todo[0]
         with (

@@ -1033,7 +1033,7 @@ def step_batch(tables, params, bands, f, iv, env_f, env_i, rngs, actions, active
     Every array is borrowed for the loop (see _borrowed), so each must be held by the caller for the whole
     call: an argument is. An array made in here would not be: numba frees a local once its last use has
     passed, which for an array only borrowed from is before the loop, and the loop would then write into
-    freed heap (the merging crash, "malloc(): invalid size", of 2026-12-22)."""
+    freed heap."""
     if scratch[2].shape != (3 * tables[0].shape[0] + 2, f.shape[2]) or scratch[3].shape[0] != f.shape[2]:
         raise ValueError("scratch does not fit these tables and this capacity: make it with step_scratch")
     pa, pb, fz, checkers = _borrowed(scratch[0]), _borrowed(scratch[1]), _borrowed(scratch[2]), _borrowed(scratch[3])

@@ -210,8 +210,7 @@ def main(args: argparse.Namespace) -> int:
     if rates:
         print(
             f"\ntraining, side by side: {args.train_seeds} fresh seeds x {args.train_decisions} decisions, "
-            "seed-batched, "
-            f"jit; median of {args.train_rounds} interleaved rounds"
+            f"seed-batched, jit; median of {args.train_rounds} interleaved rounds"
         )
         for method, rate in rates.items():
             print(f"  {method:<16} {rate:8.1f} seed-decisions per CPU-second  {rates[args.baseline] / rate:6.2f}x time")
