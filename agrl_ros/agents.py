@@ -155,14 +155,13 @@ class Agent:
                 return None
             slots = self.replay.draw(cfg.batch_size)
         batch = self.replay.gather(slots)
-        bonus = self.intrinsic.bonus(batch) if self.intrinsic is not None else None
+        bonus, aux = self.intrinsic.bonus_and_loss(batch) if self.intrinsic is not None else (None, None)
         y = td_target(self.model, self.target, batch, cfg.gamma, self.spec.double, bonus)
         q = online_q
         if q is None:
             q = self.model(batch.obs).gather(-1, batch.action.unsqueeze(-1)).squeeze(-1)
         td_loss = F.mse_loss(q, y)  # eq. 3
         loss = td_loss
-        aux = self.intrinsic.loss(batch) if self.intrinsic is not None else None
         if aux is not None:
             loss = loss + aux
         self.optimizer.zero_grad(set_to_none=True)

@@ -41,7 +41,9 @@ def _mlp(sizes: list[int]) -> nn.Sequential:
 
 
 class IntrinsicModule(nn.Module):
-    """Interface: ``observe`` sees each new state, ``bonus`` gives β·r_int for a batch, ``loss`` trains."""
+    """Interface: ``observe`` sees each new state, ``bonus`` gives β·r_int for a batch, ``loss`` trains, and
+    ``bonus_and_loss`` gives both from one forward pass (what ``Agent.learn`` calls: the bonus and the loss are
+    taken at the same parameters, before the step, so the pass they share gives each of them the same bits)."""
 
     name = "none"
     lr = 0.0  # 0: the module has no trainable parameters
@@ -54,6 +56,9 @@ class IntrinsicModule(nn.Module):
 
     def loss(self, batch: Batch) -> Tensor | None:
         return None
+
+    def bonus_and_loss(self, batch: Batch) -> tuple[Tensor, Tensor | None]:
+        return self.bonus(batch), self.loss(batch)
 
     def extra_state(self) -> dict[str, Any]:
         return {}
@@ -116,9 +121,14 @@ class RND(IntrinsicModule):
         return self.beta * self.error(batch.next_obs) / max(self.return_std.std, 1e-8)
 
     def loss(self, batch: Batch) -> Tensor:
-        per_sample = (self.predictor(batch.next_obs) - self.target(batch.next_obs)).pow(2).mean(-1)
+        return self.bonus_and_loss(batch)[1]
+
+    def bonus_and_loss(self, batch: Batch) -> tuple[Tensor, Tensor]:
+        squared = (self.predictor(batch.next_obs) - self.target(batch.next_obs)).pow(2)
+        bonus = self.beta * squared.detach().sum(-1) / max(self.return_std.std, 1e-8)
+        per_sample = squared.mean(-1)
         mask = (torch.rand(per_sample.shape, generator=self.generator) < self.update_proportion).float()
-        return (per_sample * mask).sum() / mask.sum().clamp(min=1.0)
+        return bonus, (per_sample * mask).sum() / mask.sum().clamp(min=1.0)
 
     def extra_state(self) -> dict[str, Any]:
         s = self.return_std
@@ -158,9 +168,13 @@ class ICM(IntrinsicModule):
         return self.eta * self._forward_error(batch)[0]
 
     def loss(self, batch: Batch) -> Tensor:
+        return self.bonus_and_loss(batch)[1]
+
+    def bonus_and_loss(self, batch: Batch) -> tuple[Tensor, Tensor]:
         forward_error, phi, phi_next = self._forward_error(batch)
         inverse = F.cross_entropy(self.inverse(torch.cat([phi, phi_next], -1)), batch.action)
-        return (1 - self.forward_weight) * inverse + self.forward_weight * forward_error.mean()
+        loss = (1 - self.forward_weight) * inverse + self.forward_weight * forward_error.mean()
+        return self.eta * forward_error.detach(), loss
 
 
 class SimHash(IntrinsicModule):

@@ -143,6 +143,34 @@ def test_learn_step_updates_online_and_soft_updates_target(method):
         assert stats["intrinsic"] > 0
 
 
+@pytest.mark.parametrize("method", ["rnd", "icm"])
+def test_one_forward_pass_gives_the_bonus_and_the_loss_their_own_passes_give(method):
+    # Agent.learn takes both from one pass (bonus_and_loss); written here as separate passes, the definitions
+    agent = build_agent(method, FEATURES, ACTIONS, "lane-change", 0, **SMALL)
+    _random_transitions(agent, 40)
+    module, batch = agent.intrinsic, agent.replay.gather(agent.replay.draw(8))
+    params = [p for p in module.parameters() if p.requires_grad]
+    rng = module.generator.get_state() if method == "rnd" else None
+    bonus, loss = module.bonus_and_loss(batch)
+    if method == "rnd":
+        module.generator.set_state(rng)
+        per_sample = (module.predictor(batch.next_obs) - module.target(batch.next_obs)).pow(2).mean(-1)
+        mask = (torch.rand(per_sample.shape, generator=module.generator) < module.update_proportion).float()
+        explicit = (per_sample * mask).sum() / mask.sum().clamp(min=1.0)
+    else:
+        phi, phi_next = module.encoder(batch.obs), module.encoder(batch.next_obs)
+        onehot = nn.functional.one_hot(batch.action, module.n_actions).float()
+        forward_error = 0.5 * (module.forward_model(torch.cat([phi, onehot], -1)) - phi_next.detach()).pow(2).sum(-1)
+        logits = module.inverse(torch.cat([phi, phi_next], -1))
+        inverse = nn.functional.cross_entropy(logits, batch.action)
+        explicit = (1 - module.forward_weight) * inverse + module.forward_weight * forward_error.mean()
+    assert not bonus.requires_grad and torch.equal(bonus, module.bonus(batch)) and bool((bonus > 0).all())
+    assert torch.equal(loss, explicit)
+    grads = torch.autograd.grad(loss, params, retain_graph=True)
+    for a, b in zip(grads, torch.autograd.grad(explicit, params), strict=True):
+        assert torch.equal(a, b)
+
+
 def test_soft_update_is_polyak():
     a, b = nn.Linear(2, 2), nn.Linear(2, 2)
     expected = 0.9 * b.weight.detach() + 0.1 * a.weight.detach()
