@@ -24,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from msg_spec import driving
-from msg_spec.observation import LANE_WIDTH, OBSERVATION
+from msg_spec.observation import LANE_WIDTH, OBSERVATION, ranges_of
 from msg_spec.topics import ACTION_NAMES, SAFE_ACTION, SCENARIOS, action_names
 
 MODES = ("off", "monitor", "enforce")
@@ -125,9 +125,7 @@ class Supervisor:
     @classmethod
     def from_config(cls, scenario: str, config: Mapping[str, Any], mode: str = "enforce") -> Supervisor:
         """The supervisor for an env with this config (its observation ranges and number of lanes)."""
-        return cls(
-            scenario, mode, ranges={**OBSERVATION, **config.get("observation", {})}, lanes=config.get("lanes_count")
-        )
+        return cls(scenario, mode, ranges=ranges_of(config), lanes=config.get("lanes_count"))
 
     # ---- the observation
     def scene(self, obs: np.ndarray) -> Scene:

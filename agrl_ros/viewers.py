@@ -136,10 +136,15 @@ def scene(
     explored: bool = False,
     ranges: Mapping[str, float] = OBSERVATION,
     rule: str = "lrp",
+    veto: tuple[str, int] | None = None,
 ) -> tuple[list[Box], list[Label]]:
     """The ego and every present vehicle as boxes coloured by their summed relevance for ``action``, the two
     road boundaries, and one label per action's Q-value (the chosen one highlighted) plus the maneuver's name
     and the relevance rule (``lrp`` or ``lrp-ref``: what the colours mean differs).
+
+    ``action`` is the policy's choice, which the relevance describes. ``veto`` is (the rule it failed, the maneuver
+    sent) when the supervisor vetoed it: the maneuver label then says so and names what was sent, which under
+    enforce is another maneuver.
 
     The observation's lateral offsets are highway-env's (y grows to the right); the ego frame's y grows to
     the left, so a left-lane vehicle has y > 0. The ego's own x, y features are its distances to the left
@@ -173,6 +178,8 @@ def scene(
         for a, name in enumerate(action_names[: len(q)])
     ]
     maneuver = action_names[action] + (" (explored)" if explored else "")
+    if veto is not None:
+        maneuver += f"  vetoed: {veto[0]}, sent {action_names[veto[1]]}"
     labels.append(Label("maneuver", 0.0, 0.0, height + 1.5, maneuver, CHOSEN_RGBA))
     labels.append(Label("rule", 0.0, 0.0, height + 1.5 + 1.5 * TEXT_HEIGHT, f"relevance: {rule}", TEXT_RGBA))
     return boxes, labels

@@ -17,11 +17,12 @@ from __future__ import annotations
 import array
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any, NamedTuple
 
 import numpy as np
 
+from msg_spec.observation import OBSERVATION
 from msg_spec.topics import (
     HEADER_FIELDS,
     HEADER_SIZE,
@@ -380,9 +381,17 @@ def decode_json(msg: Any, required: Sequence[str] = ()) -> dict[str, Any]:
     return payload
 
 
-def spec_payload(scenario: str, feature_names: Sequence[str], action_names: Sequence[str]) -> dict[str, Any]:
-    """What the bridge latches on ``spec``: enough for any subscriber to label every array."""
-    return {
+def spec_payload(
+    scenario: str,
+    feature_names: Sequence[str],
+    action_names: Sequence[str],
+    observation: Mapping[str, float] | None = None,
+    lanes_count: int | None = None,
+) -> dict[str, Any]:
+    """What the bridge latches on ``spec``: enough for any subscriber to label every array and, with its env's
+    ``observation`` ranges and ``lanes_count`` (optional: a reader without them takes ``msg_spec``'s defaults
+    for the scenario), to decode the observation into metres and lanes as the supervisor does."""
+    payload: dict[str, Any] = {
         "version": SPEC_VERSION,
         "scenario": scenario,
         "feature_names": list(feature_names),
@@ -390,14 +399,33 @@ def spec_payload(scenario: str, feature_names: Sequence[str], action_names: Sequ
         "header_fields": list(HEADER_FIELDS),
         "step_fields": list(STEP_FIELDS),
     }
+    if observation is not None:
+        payload["observation"] = {key: float(value) for key, value in observation.items()}
+    if lanes_count is not None:
+        payload["lanes_count"] = int(lanes_count)
+    return payload
 
 
 def decode_spec(msg: Any) -> dict[str, Any]:
-    """The bridge's ``spec`` JSON; SpecError unless it names a scenario and lists feature and action names."""
+    """The bridge's ``spec`` JSON; SpecError unless it names a scenario and lists feature and action names, and
+    any ``observation`` ranges it gives are ``msg_spec.observation.OBSERVATION``'s keys with finite values > 0
+    and any ``lanes_count`` is an integer >= 1."""
     spec = decode_json(msg, ("scenario", "feature_names", "action_names"))
     for key in ("feature_names", "action_names"):
         if not isinstance(spec[key], list) or not all(isinstance(n, str) for n in spec[key]):
             raise SpecError(f"spec {key} is not a list of strings")
+    ranges = spec.get("observation", {})
+    if not isinstance(ranges, dict):
+        raise SpecError("spec observation is not a JSON object of ranges")
+    unknown = sorted(set(ranges) - set(OBSERVATION))
+    if unknown:
+        raise SpecError(f"spec observation has unknown ranges {unknown} (known: {', '.join(OBSERVATION)})")
+    for key, value in ranges.items():
+        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
+            raise SpecError(f"spec observation {key}={value!r} is not a finite number > 0")
+    lanes = spec.get("lanes_count", 1)
+    if isinstance(lanes, bool) or not isinstance(lanes, int) or lanes < 1:
+        raise SpecError(f"spec lanes_count={lanes!r} is not an integer >= 1")
     return spec
 
 

@@ -12,6 +12,7 @@ vehicle's own longitudinal acceleration. Each value is divided by its range and 
 from __future__ import annotations
 
 from collections.abc import Mapping
+from typing import Any
 
 import numpy as np
 
@@ -30,6 +31,11 @@ OBSERVATION: dict[str, float] = {
     "vy_range": 5.0,  # [m/s] vy (ego's own, others' relative)
     "acc_range": 6.0,  # [m/s2] longitudinal acceleration (IDM ACC_MAX)
 }
+
+
+def ranges_of(config: Mapping[str, Any]) -> dict[str, float]:
+    """The ranges an env config or a bridge's spec scales by: its ``observation`` entries over the defaults."""
+    return {**OBSERVATION, **config.get("observation", {})}
 
 
 def scales(ranges: Mapping[str, float]) -> tuple[tuple[float, ...], tuple[float, ...]]:

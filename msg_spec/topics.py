@@ -192,7 +192,9 @@ SPEC = Topic(
     "std_msgs/msg/String",
     LATCHED,
     "sim_bridge_node",
-    'JSON: {"version", "scenario", "feature_names", "action_names", "header_fields", "step_fields"}',
+    'JSON: {"version", "scenario", "feature_names", "action_names", "header_fields", "step_fields", '
+    '"observation", "lanes_count"}: the last two (the env\'s observation ranges, msg_spec.observation\'s keys, and '
+    "its lane count) are optional; without them a reader takes msg_spec's defaults for the scenario",
 )
 CHECKPOINT = Topic(
     "checkpoint",
@@ -220,10 +222,11 @@ STATUS = Topic(
     LATCHED,
     "decision_node",
     'JSON: {"observations", "decisions", "fallbacks", "dropped", "reasons", "last_fallback", '
-    '"refused_checkpoints", "last_refusal", "supervisor": {"mode", "checked", "vetoes", "replaced", "by_rule", '
-    '"no_lane", "failures"}}: counts since '
+    '"refused_checkpoints", "last_refusal", "supervisor": {"mode", "ranges", "checked", "vetoes", "replaced", '
+    '"by_rule", "no_lane", "failures"}}: counts since '
     f"start, republished within {STATUS_PERIOD_S} s of a change (fallback = answered with lane keep; no_lane = "
-    "lane changes into no lane, which the ego ignores, passed as lane keep: no vetoes)",
+    "lane changes into no lane, which the ego ignores, passed as lane keep: no vetoes; ranges = spec once the "
+    "rules decode with the observation ranges and lane count of the bridge's spec, else default)",
 )
 # decision/supervisor: one JSON object per vetoed decision (monitor or enforce). The step's header as the
 # maneuver's, flat under these names, so a subscriber joins it to the maneuver and the attribution arrays.

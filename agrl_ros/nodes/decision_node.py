@@ -60,6 +60,7 @@ from msg_spec import (
     spec_mismatch,
     supervisor_payload,
 )
+from msg_spec.observation import ranges_of
 
 
 class SupervisorFailure(RuntimeError):
@@ -75,10 +76,23 @@ class SupervisedDecisions:
     checks that raised."""
 
     def __init__(self, mode: str, scenario: str) -> None:
-        self.mode = mode
+        self.mode, self.scenario = mode, scenario
         self.rules = None if mode == "off" else Supervisor(scenario, mode)
+        self.ranges = "default"  # whose observation ranges and lane count the rules decode with: default or spec
         self.checked = self.vetoes = self.replaced = self.no_lane = self.failures = 0
         self.by_rule: dict[str, int] = {}
+
+    def follow(self, spec: dict[str, Any]) -> bool:
+        """Decode with the observation ranges and lane count of the bridge's ``spec`` (a fitting one: its scenario
+        is the rules'); a spec without them means the defaults. True when the rules or ``ranges`` changed."""
+        if self.rules is None:
+            return False
+        ranges = "spec" if "observation" in spec or "lanes_count" in spec else "default"
+        rules = Supervisor.from_config(self.scenario, spec, self.mode)
+        if ranges == self.ranges and (rules.ranges, rules.lanes) == (self.rules.ranges, self.rules.lanes):
+            return False
+        self.rules, self.ranges = rules, ranges
+        return True
 
     def check(self, state: Any, action: int, q_values: Callable[[Any], Any]) -> Verdict:
         """The verdict on ``action``; the policy's Q-values (``q_values(state)``) rank the replacements, so only
@@ -96,6 +110,7 @@ class SupervisedDecisions:
     def status(self) -> dict[str, Any]:
         return {
             "mode": self.mode,
+            "ranges": self.ranges,
             "checked": self.checked,
             "vetoes": self.vetoes,
             "replaced": self.replaced,
@@ -363,7 +378,8 @@ class DecisionNode(Node):
             self.pub_residual.publish(self.residual_codec.encode(key, decision.residual))
             self.pub_q.publish(self.q_codec.encode(key, decision.q))
         if self.viewers is not None:  # last: what a person watches must not delay what the loop needs
-            self.viewers.publish(key, state, decision, self.checkpoint.action_names)
+            veto = (verdict.rule, verdict.action) if verdict is not None and verdict.vetoed else None
+            self.viewers.publish(key, state, decision, self.checkpoint.action_names, veto)
 
     def _supervise(self, state: Any, action: int) -> Verdict | None:
         """The supervisor's verdict on the policy's ``action`` (None when off). A rule that raises must not
@@ -451,6 +467,15 @@ class DecisionNode(Node):
             if problem != self.spec_mismatch:
                 self.get_logger().error(f"{problem}: its observations will be answered with lane keep")
         self.spec_mismatch = problem
+        if problem is None and self.viewers is not None:
+            self.viewers.ranges = ranges_of(spec)
+        if problem is None and self.supervisor.follow(spec):
+            rules = self.supervisor.rules
+            self.get_logger().info(
+                f"supervisor: decoding observations with the {self.supervisor.ranges} ranges {rules.ranges} and "
+                f"{rules.lanes} lanes"
+            )
+            self.status_out.changed()
 
     def close(self) -> None:
         self.status_out.close()

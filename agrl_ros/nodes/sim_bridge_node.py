@@ -190,7 +190,10 @@ class SimBridgeNode(Node):
         self.receiver = ManeuverReceiver(self, self.maneuver_wait)
         self.lock = threading.Lock()  # pending, answer and rejected: the loop's and the receiver's
         self.answered = threading.Event()  # set by the receiver once the pending step has its answer
-        self.pub_spec.publish(encode_json(spec_payload(self.scenario, self.feature_names, self.action_names)))
+        spec = spec_payload(
+            self.scenario, self.feature_names, self.action_names, env.config["observation"], env.config["lanes_count"]
+        )
+        self.pub_spec.publish(encode_json(spec))
         self.clock_msg = Clock()
         self.episode_start_time = 0.0  # simulation time at this episode's reset
         self.decision_period = 1.0 / float(env.config["policy_frequency"])

@@ -8,7 +8,7 @@ lock step never waits for one. Markers are in the frame ``<namespace>/ego`` ("ag
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -20,6 +20,7 @@ from visualization_msgs.msg import Marker, MarkerArray
 from agrl_ros.nodes.viewer_cdr import image_cdr, marker_array_cdr
 from agrl_ros.viewers import TEXT_HEIGHT, Box, Label, relevance_image, scene
 from msg_spec import TOPICS, StepKey, message_class, qos_profile
+from msg_spec.observation import OBSERVATION
 
 
 def frame_id(namespace: str) -> str:
@@ -83,11 +84,20 @@ class ViewerPublisher:
 
     def __init__(self, node: Node, rule: str = "lrp") -> None:
         self.frame, self.rule = frame_id(node.get_namespace()), rule
+        self.ranges: Mapping[str, float] = OBSERVATION  # the bridge's, once its spec says (the decision node sets it)
         self.pub_image = _publisher(node, "image")
         self.pub_markers = _publisher(node, "markers")
 
-    def publish(self, key: StepKey, state: np.ndarray, decision: Any, action_names: Sequence[str]) -> bool:
+    def publish(
+        self,
+        key: StepKey,
+        state: np.ndarray,
+        decision: Any,
+        action_names: Sequence[str],
+        veto: tuple[str, int] | None = None,
+    ) -> bool:
         """``decision``: an ``exploration.Decision`` with its relevance; stamped with the observation's time.
+        ``veto``: (rule, maneuver sent) when the supervisor vetoed the decision (``viewers.scene``).
 
         A stream nobody subscribes to (no viewer, no recorder) is not rendered: asking costs ~1 µs, rendering
         and publishing both ~0.3 ms. True if anything was published.
@@ -99,7 +109,15 @@ class ViewerPublisher:
             self.pub_image.publish(image_cdr(pixels, stamp, self.frame))
         if markers:
             boxes, labels = scene(
-                state, decision.relevance, decision.q, decision.action, action_names, decision.explored, rule=self.rule
+                state,
+                decision.relevance,
+                decision.q,
+                decision.action,
+                action_names,
+                decision.explored,
+                ranges=self.ranges,
+                rule=self.rule,
+                veto=veto,
             )
             self.pub_markers.publish(marker_array_cdr(boxes, labels, stamp, self.frame))
         return image or markers

@@ -26,10 +26,13 @@ from msg_spec import (
     ManeuverCodec,
     ObservationCodec,
     StepKey,
+    action_names,
     decode_json,
     decode_supervisor,
+    encode_json,
     feature_names,
     per_action_codec,
+    spec_payload,
 )
 from msg_spec.observation import OBSERVATION
 
@@ -235,6 +238,7 @@ def test_the_arrays_describe_the_policys_choice_and_status_counts_vetoes(nodes, 
         by_rule[v.rule] = by_rule.get(v.rule, 0) + 1
     assert decode_json(got["status"][-1])["supervisor"] == {
         "mode": mode,
+        "ranges": "default",  # no bridge has latched a spec here
         "checked": len(checked),
         "vetoes": len(vetoed),
         "replaced": len(vetoed) if mode == "enforce" else 0,
@@ -243,6 +247,39 @@ def test_the_arrays_describe_the_policys_choice_and_status_counts_vetoes(nodes, 
         "failures": 0,
     }
     assert json.loads(got["policy"][-1].data)["supervisor"] == mode
+
+
+def test_the_rules_decode_with_the_observation_ranges_of_the_bridges_spec():
+    """A bridge whose env scales x by 50 m, not 100, latches that in its spec: the monitor's veto has the margins the
+    rules give with the spec's ranges (the right follower 2.2 m behind the ego, not 4.4), decision/status says
+    whose ranges they are, and the scene markers draw the follower there and label the veto."""
+    ranges = {**OBSERVATION, "x_range": 50.0}
+    spec = spec_payload(SCENARIO, feature_names(SCENARIO), action_names(SCENARIO), ranges, 4)
+    ns = "/t_sup_spec"
+    with AgrlClient("/", name="t_sup_spec_client") as client, NodeProcesses() as procs:
+        got = {key: [] for key in ("supervisor", "status", "markers")}
+        procs.start("decision_node", {"supervisor": "monitor"}, namespace=ns, label="spec")
+        for key, received in got.items():
+            subscription(client.node, key, received.append, under=ns)
+        publisher(client.node, "spec", under=ns).publish(encode_json(spec))  # latched, as the bridge's
+        observations = publisher(client.node, "observation", under=ns)
+
+        def following() -> bool:
+            status = got["status"]
+            return bool(status) and decode_json(status[-1])["supervisor"]["ranges"] == "spec"
+
+        log = lambda: procs.log("spec")[-2000:]  # noqa: E731
+        assert client.spin_until(lambda: following() and observations.get_subscription_count() > 0, 120.0), log()
+        observations.publish(ObservationCodec(len(UNSAFE_STATE)).encode(UNSAFE, UNSAFE_STATE, fresh=True))
+        assert client.spin_until(lambda: bool(got["supervisor"] and got["markers"]), 20.0), log()
+    key, veto = decode_supervisor(got["supervisor"][0], 3)
+    markers = {m.ns: m for m in got["markers"][0].markers}
+    assert markers["right_follower"].pose.position.x == pytest.approx(-4.4 / OBSERVATION["x_range"] * 50.0)
+    assert markers["maneuver"].text == f"{veto['proposed_name']}  vetoed: {veto['rule']}, sent {veto['sent_name']}"
+    spec_rules = Supervisor.from_config(SCENARIO, spec, "monitor").check(UNSAFE_STATE, proposed=veto["proposed"])
+    default_rules = Supervisor(SCENARIO, "monitor").check(UNSAFE_STATE, proposed=veto["proposed"])
+    assert key == UNSAFE and veto["rule"] == spec_rules.rule and veto["margins"] == pytest.approx(spec_rules.margins)
+    assert spec_rules.margins != pytest.approx(default_rules.margins)
 
 
 def test_the_mode_is_fixed_at_start_and_a_bad_one_is_refused(nodes):

@@ -31,6 +31,7 @@ from msg_spec import (
     ManeuverCodec,
     ObservationCodec,
     StepKey,
+    decode_supervisor,
     message_class,
     per_action_codec,
     qos_profile,
@@ -137,6 +138,12 @@ def test_scene_geometry_on_real_observations():
         assert [lb.text for lb in labels] == [*texts, "relevance: lrp"]
         _, labels = scene(obs, relevance, np.array([0.1, -0.2, 0.3]), 2, ACTIONS, rule="lrp-ref")
         assert labels[-1].text == "relevance: lrp-ref"  # the viewer says which rule the colours follow
+        _, labels = scene(obs, relevance, np.array([0.1, -0.2, 0.3]), 2, ACTIONS, veto=("target_rear_gap", 1))
+        assert labels[-2].text == "lane_right  vetoed: target_rear_gap, sent lane_keep"  # enforce replaced it
+        wide = {**OBSERVATION, "x_range": 200.0}  # the bridge's spec may scale x by 200 m: boxes twice as far
+        boxes_wide = {b.name: b for b in scene(obs, relevance, np.array([0.1, -0.2, 0.3]), 2, ACTIONS, ranges=wide)[0]}
+        for name in present - {"ego"}:
+            assert boxes_wide[name].x == pytest.approx(2 * by_name[name].x)
     assert {"leader", "left_leader", "left_follower"} <= seen
 
 
@@ -219,7 +226,8 @@ FAST = {"road_engine": "fast", "duration": 8, "vehicles_count": 20}
 def run(tmp_path_factory):
     root = tmp_path_factory.mktemp("viewers")
     with AgrlClient(NS, name="t_view_client") as client, NodeProcesses() as procs:
-        store = {k: client.collect(k) for k in ("image", "markers", "relevance", "q_values", "maneuver", "observation")}
+        topics = ("image", "markers", "relevance", "q_values", "maneuver", "observation", "supervisor")
+        store = {k: client.collect(k) for k in topics}
         procs.start("decision_node", namespace=NS)
         procs.start("decision_node", {"publish_viewers": False}, label="decision_off", namespace=NS_OFF)
         assert client.wait_for_publishers(("image", "markers", "relevance", "maneuver"), 60.0), procs.log(
@@ -275,6 +283,7 @@ def test_decision_node_publishes_image_and_markers(run):
     q = {(k.sec, k.nanosec): v for k, v in (per_action_codec(3).decode(m) for m in run["q_values"])}
     chosen = {(k.sec, k.nanosec): a for k, a, _ in (ManeuverCodec(3).decode(m) for m in run["maneuver"])}
     observed = {(k.sec, k.nanosec): s for k, s in (ObservationCodec(36).decode(m) for m in run["observation"])}
+    vetoes = {(k.sec, k.nanosec): v for k, v in (decode_supervisor(m, 3) for m in run["supervisor"])}
     assert len(relevance) == run["steps"] and len(chosen) == run["steps"]
     # best effort on loopback, a lightly loaded lock step: expect nearly every frame, require half
     assert run["steps"] // 2 <= len(run["image"]) <= run["steps"] and run["steps"] // 2 <= len(run["markers"])
@@ -299,7 +308,9 @@ def test_decision_node_publishes_image_and_markers(run):
                 assert (cube.color.r > cube.color.b) == (total > 0), (name, total, cube.color)
                 colours["red" if total > 0 else "blue"] += 1
         texts = {m.ns: m.text for m in markers if m.type == Marker.TEXT_VIEW_FACING}
-        assert texts["maneuver"] == ACTIONS[action]
+        veto = vetoes.get(stamp)  # monitor (the node's default): the policy's maneuver is sent, the veto shown
+        shown = ACTIONS[action] + (f"  vetoed: {veto['rule']}, sent {veto['sent_name']}" if veto else "")
+        assert texts["maneuver"] == shown
         for a, name in enumerate(ACTIONS):
             assert texts[f"q/{name}"] == f"{'> ' if a == action else ''}{name}  Q {q[stamp][a]:+.3f}"
     assert colours["red"] and colours["blue"], colours  # both signs occur in a real episode

@@ -108,6 +108,25 @@ def test_spec_mismatch_names_scenario_features_and_actions():
     assert problem == "scenario 'lane-change' vs 'merging', 3 vs 5 actions"
 
 
+def test_a_spec_carries_the_envs_observation_ranges_and_lanes_and_bad_ones_are_spec_errors():
+    names = msg_spec.feature_names("lane-change"), msg_spec.action_names("lane-change")
+    spec = spec_payload("lane-change", *names, {"x_range": 50}, 5)
+    decoded = msg_spec.decode_spec(encode_json(spec))
+    assert decoded["observation"] == {"x_range": 50.0} and decoded["lanes_count"] == 5
+    assert "observation" not in spec_payload("lane-change", *names)  # optional: readers take the defaults
+    bad = [
+        ("observation", [50], "not a JSON object of ranges"),
+        ("observation", {"x_rnage": 50}, r"unknown ranges \['x_rnage'\]"),
+        ("observation", {"x_range": -1}, "x_range=-1 is not a finite number > 0"),
+        ("observation", {"x_range": "50"}, "x_range='50' is not a finite number > 0"),
+        ("lanes_count", 0, "lanes_count=0 is not an integer >= 1"),
+        ("lanes_count", True, "lanes_count=True is not an integer >= 1"),
+    ]
+    for key, value, message in bad:
+        with pytest.raises(SpecError, match=message):
+            msg_spec.decode_spec(encode_json({**spec, key: value}))
+
+
 def test_gap_counter_counts_only_lost_steps():
     gaps = GapCounter()
     seen = [gaps.see(0, s) for s in (0, 1, 2, 9, 10)]  # 3..8 lost
