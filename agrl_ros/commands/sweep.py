@@ -4,7 +4,8 @@ Example: ``agrl sweep grids/paper.toml`` (local worker processes, one per core) 
 --backend ray [--address auto]``. Every run not yet finished is run (interrupted ones resume exactly when their
 replay buffer is there, else restart, except that one whose training finished is only evaluated); a finished grid
 only rewrites its report. Ctrl-C stops cleanly: rerun the same command to go on.
-The grid file format is in docs/training.md.
+``--only yielding/dqn merging/*`` runs part of a grid (one command per core or machine, each with its own part);
+``--batch-seeds 5`` splits a grid's batches. The grid file format is in docs/training.md.
 """
 
 from __future__ import annotations
@@ -34,6 +35,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--address", default=None, help="ray: cluster to join ('auto' = the running one)")
     parser.add_argument("--dry-run", action="store_true", help="list the runs and their state, run nothing")
     parser.add_argument("--no-report", action="store_true", help="skip the report at the end")
+    parser.add_argument(
+        "--only",
+        nargs="+",
+        metavar="PATTERN",
+        default=None,
+        help="run only these runs: SCENARIO/METHOD or SCENARIO/METHOD-sSEED, shell patterns allowed (merging/*, "
+        "'yielding/dqn-s[0-4]'); the runs whose prior they wait for come too",
+    )
+    parser.add_argument(
+        "--batch-seeds",
+        type=at_least(1),
+        default=None,
+        help="seeds per batch job instead of the grid's batch_seeds (a seed's run does not depend on its batch), "
+        "e.g. 5 to train a 10-seed method on two cores",
+    )
     add_env_argument(parser)  # on top of the grid's [env], for every run
     add_set_argument(parser)  # on top of the grid's [train], for every run
 
@@ -111,6 +127,29 @@ def with_overrides(grid: Any, env: list[str], settings: list[str]) -> Any:
     return grid
 
 
+def only(grid: Any, patterns: list[str]) -> Any:
+    """The grid restricted to the runs ``patterns`` name (``fnmatch`` on ``scenario/method`` and on the run's
+    name), with only the priors they need and, for a prior not yet made, the runs it is made from."""
+    from fnmatch import fnmatchcase
+
+    def named(run: Any) -> bool:
+        return any(fnmatchcase(f"{run.scenario}/{run.reported}", p) or fnmatchcase(run.name, p) for p in patterns)
+
+    chosen = [r for r in grid.runs if named(r)]
+    if not chosen:
+        raise UsageError(
+            f"--only {' '.join(patterns)}: no run of {grid.path} matches (runs are named like {grid.runs[0].name})"
+        )
+    wanted = {r.prior for r in chosen if r.prior is not None}
+    priors = {s: p for s, p in grid.priors.items() if p[1] in wanted}
+    variant_priors = {f: p for f, p in grid.variant_priors.items() if f in wanted}
+    sources = {out for p in priors.values() if not p[1].exists() for out in p[0]}
+    sources |= {out for f, p in variant_priors.items() if not f.exists() for out in p[1]}
+    grid.runs = [r for r in grid.runs if r in chosen or r.out in sources]
+    grid.priors, grid.variant_priors = priors, variant_priors
+    return grid
+
+
 def _episodes(run: Any) -> int:
     try:
         with (run.out / "episodes.csv").open() as f:
@@ -122,14 +161,22 @@ def _episodes(run: Any) -> int:
 def main(args: argparse.Namespace) -> int:
     from tqdm import tqdm
 
-    from agrl_ros.sweep import is_done, load_grid, resumable, run_grid, trained
+    from agrl_ros.sweep import is_done, load_grid, pack, resumable, run_grid, trained
 
     grid = with_overrides(load_grid(args.grid), args.env, args.set)  # a GridError is one line at the CLI boundary
+    report_grid = grid.path  # the report covers the whole grid, whatever --only ran
+    if args.only:
+        grid = only(grid, args.only)
+    if args.batch_seeds is not None:
+        grid.batch_seeds = args.batch_seeds
     todo = [r for r in grid.runs if not is_done(r)]
     if args.dry_run:
         for run in grid.runs:
             state = "done" if is_done(run) else "eval" if trained(run) else "resume" if resumable(run) else "new"
             print(f"{state:7s} {run.name}  episodes {run.episodes}  max_steps {run.max_steps}")
+        if grid.batch_seeds > 1:  # which of the runs to do train together, one process each
+            for job in pack(todo, grid.batch_seeds):
+                print(f"batch   {' '.join(run.name for run in job)}")
         return 0
     failed: dict[str, str] = {}
     signal.signal(signal.SIGTERM, signal.default_int_handler)  # `kill` stops the grid like Ctrl-C does
@@ -184,9 +231,13 @@ def main(args: argparse.Namespace) -> int:
             print("agrl sweep: no finished run to report yet", file=sys.stderr)
             return 1 if failed else 0
         # --grid: the grid's finished runs, its [report] folder and reference, and coverage.md naming what is missing
-        argv = ["--grid", str(grid.path)]
+        argv = ["--grid", str(report_grid)]
         parser = argparse.ArgumentParser(prog="agrl report")
         report.add_arguments(parser)
         report.main(parser.parse_args(argv))
-    print(f"agrl sweep: {sum(is_done(r) for r in grid.runs)}/{len(grid.runs)} runs finished, {len(failed)} failed")
+    selected = " selected" if args.only else ""
+    print(
+        f"agrl sweep: {sum(is_done(r) for r in grid.runs)}/{len(grid.runs)}{selected} runs finished, "
+        f"{len(failed)} failed"
+    )
     return 1 if failed else 0

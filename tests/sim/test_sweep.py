@@ -148,3 +148,35 @@ def test_env_and_set_apply_to_every_run_but_never_change_a_started_one(
     assert agrl(["sweep", str(grid_file), "--dry-run"]) == 0
     assert agrl(["sweep", str(grid_file), "--dry-run", "--set", "lr=0.001"]) == 2
     assert f"{started.name} was started with" in capsys.readouterr().err
+
+
+def test_only_and_batch_seeds_select_and_pack_part_of_a_grid(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from agrl_ros.cli import main as agrl
+
+    grid_file = tmp_path / "tiny.toml"
+    grid_file.write_text(TINY.replace("seeds = [0]\n", "seeds = [0, 1, 2]\nbatch_seeds = 2\n"))
+
+    def dry_run(*args: str) -> tuple[list[str], list[list[str]]]:
+        assert agrl(["sweep", str(grid_file), "--dry-run", *args]) == 0
+        lines = [line.split() for line in capsys.readouterr().out.splitlines()]
+        return [words[1] for words in lines if words[0] != "batch"], [
+            words[1:] for words in lines if words[0] == "batch"
+        ]
+
+    agrl_runs = ["lane-change/agrl-s0", "lane-change/agrl-s1", "lane-change/agrl-s2"]
+    # AGRL waits for the prior made from KAN-IDRL seed 0, so that run comes too, but not KAN-IDRL's other seeds
+    runs, batches = dry_run("--only", "lane-change/agrl")
+    assert runs == ["lane-change/kan-idrl-s0", *agrl_runs]
+    assert batches == [["lane-change/kan-idrl-s0"], agrl_runs[:2], agrl_runs[2:]]
+    assert dry_run("--only", "lane-change/agrl", "--batch-seeds", "3")[1] == [["lane-change/kan-idrl-s0"], agrl_runs]
+    prior = load_grid(grid_file).priors["lane-change"][1]
+    prior.parent.mkdir(parents=True)
+    prior.write_bytes(b"")  # once the prior is made, its source run is no longer needed
+    assert dry_run("--only", "lane-change/agrl")[0] == agrl_runs
+    runs, batches = dry_run("--only", "lane-change/kan-idrl-s[12]", "--batch-seeds", "1")
+    assert runs == ["lane-change/kan-idrl-s1", "lane-change/kan-idrl-s2"] and batches == []
+    assert agrl(["sweep", str(grid_file), "--dry-run", "--only", "merging/*"]) == 2
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "--only merging/*: no run of" in err and "lane-change/kan-idrl-s0" in err
