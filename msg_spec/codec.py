@@ -421,8 +421,12 @@ def decode_spec(msg: Any) -> dict[str, Any]:
     if unknown:
         raise SpecError(f"spec observation has unknown ranges {unknown} (known: {', '.join(OBSERVATION)})")
     for key, value in ranges.items():
-        if isinstance(value, bool) or not isinstance(value, int | float) or not math.isfinite(value) or value <= 0:
-            raise SpecError(f"spec observation {key}={value!r} is not a finite number > 0")
+        try:  # an integer too large for a float (JSON allows one) is an OverflowError, not a non-finite float
+            number = float(value) if isinstance(value, int | float) and not isinstance(value, bool) else math.nan
+        except OverflowError:
+            number = math.inf
+        if not math.isfinite(number) or number <= 0:
+            raise SpecError(f"spec observation {key}={value!r:.20} is not a finite number > 0")
     lanes = spec.get("lanes_count", 1)
     if isinstance(lanes, bool) or not isinstance(lanes, int) or lanes < 1:
         raise SpecError(f"spec lanes_count={lanes!r} is not an integer >= 1")

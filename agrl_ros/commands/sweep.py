@@ -129,7 +129,7 @@ def with_overrides(grid: Any, env: list[str], settings: list[str]) -> Any:
 
 def only(grid: Any, patterns: list[str]) -> Any:
     """The grid restricted to the runs ``patterns`` name (``fnmatch`` on ``scenario/method`` and on the run's
-    name), with only the priors they need and, for a prior not yet made, the runs it is made from."""
+    name), with the priors they wait for that are not yet made and the runs those are made from."""
     from fnmatch import fnmatchcase
 
     def named(run: Any) -> bool:
@@ -137,14 +137,12 @@ def only(grid: Any, patterns: list[str]) -> Any:
 
     chosen = [r for r in grid.runs if named(r)]
     if not chosen:
-        raise UsageError(
-            f"--only {' '.join(patterns)}: no run of {grid.path} matches (runs are named like {grid.runs[0].name})"
-        )
-    wanted = {r.prior for r in chosen if r.prior is not None}
-    priors = {s: p for s, p in grid.priors.items() if p[1] in wanted}
-    variant_priors = {f: p for f, p in grid.variant_priors.items() if f in wanted}
-    sources = {out for p in priors.values() if not p[1].exists() for out in p[0]}
-    sources |= {out for f, p in variant_priors.items() if not f.exists() for out in p[1]}
+        example = f" (runs are named like {grid.runs[0].name})" if grid.runs else ""
+        raise UsageError(f"--only {' '.join(patterns)}: no run of {grid.path} matches{example}")
+    unmade = {r.prior for r in chosen if r.prior is not None and not r.prior.exists()}
+    priors = {s: p for s, p in grid.priors.items() if p[1] in unmade}
+    variant_priors = {f: p for f, p in grid.variant_priors.items() if f in unmade}
+    sources = {out for p in priors.values() for out in p[0]} | {out for p in variant_priors.values() for out in p[1]}
     grid.runs = [r for r in grid.runs if r in chosen or r.out in sources]
     grid.priors, grid.variant_priors = priors, variant_priors
     return grid
@@ -163,10 +161,11 @@ def main(args: argparse.Namespace) -> int:
 
     from agrl_ros.sweep import is_done, load_grid, pack, resumable, run_grid, trained
 
-    grid = with_overrides(load_grid(args.grid), args.env, args.set)  # a GridError is one line at the CLI boundary
-    report_grid = grid.path  # the report covers the whole grid, whatever --only ran
+    grid = load_grid(args.grid)  # a GridError is one line at the CLI boundary
+    report_grid, any_done = grid.path, any(is_done(r) for r in grid.runs)  # the report covers the whole grid
     if args.only:
         grid = only(grid, args.only)
+    grid = with_overrides(grid, args.env, args.set)  # after --only: the runs it leaves out are not checked
     if args.batch_seeds is not None:
         grid.batch_seeds = args.batch_seeds
     todo = [r for r in grid.runs if not is_done(r)]
@@ -227,7 +226,7 @@ def main(args: argparse.Namespace) -> int:
     if grid.report_out and not args.no_report:
         from agrl_ros.commands import report
 
-        if not any(is_done(r) for r in grid.runs):  # a run still under way is not a result
+        if not (any_done or any(is_done(r) for r in grid.runs)):  # a run still under way is not a result
             print("agrl sweep: no finished run to report yet", file=sys.stderr)
             return 1 if failed else 0
         # --grid: the grid's finished runs, its [report] folder and reference, and coverage.md naming what is missing

@@ -453,12 +453,16 @@ class DecisionNode(Node):
         self.get_logger().error(reason)
 
     def on_spec(self, msg: Any) -> None:
-        """The bridge's latched contract: until it names the policy's scenario, features and actions, every
-        observation is answered with lane keep (one error line now, one per fallback after)."""
+        """The bridge's latched contract: while its last spec is unreadable or names another scenario, features or
+        actions than the policy's, every observation is answered with lane keep (one error line now, one per
+        fallback after); a fitting spec lifts that and sets the ranges and lanes the supervisor and viewers use."""
         try:
             spec = decode_spec(msg)
-        except SpecError as err:
-            self.get_logger().error(f"unreadable spec message: {err}")
+        except SpecError as err:  # the bridge's contract is unknown: no observation may be trusted until it is
+            problem = f"the bridge's spec is unreadable ({err})"
+            if problem != self.spec_mismatch:
+                self.get_logger().error(f"{problem}: its observations will be answered with lane keep")
+            self.spec_mismatch = problem
             return
         ck = self.checkpoint
         problem = spec_mismatch(spec, ck.scenario, ck.feature_names, ck.action_names)

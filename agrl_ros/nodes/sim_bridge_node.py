@@ -61,6 +61,7 @@ from msg_spec import (
     announcement_hmac,
     check_answer,
     decode_header,
+    decode_spec,
     encode_json,
     feature_names,
     spec_mismatch,
@@ -190,10 +191,20 @@ class SimBridgeNode(Node):
         self.receiver = ManeuverReceiver(self, self.maneuver_wait)
         self.lock = threading.Lock()  # pending, answer and rejected: the loop's and the receiver's
         self.answered = threading.Event()  # set by the receiver once the pending step has its answer
-        spec = spec_payload(
-            self.scenario, self.feature_names, self.action_names, env.config["observation"], env.config["lanes_count"]
+        spec = encode_json(
+            spec_payload(
+                self.scenario,
+                self.feature_names,
+                self.action_names,
+                env.config["observation"],
+                env.config["lanes_count"],
+            )
         )
-        self.pub_spec.publish(encode_json(spec))
+        try:  # what every reader will check: a bad observation range in env must stop here, not downstream
+            decode_spec(spec)
+        except SpecError as err:
+            raise ParameterError(f"sim_bridge_node: parameter env: {err}") from None
+        self.pub_spec.publish(spec)
         self.clock_msg = Clock()
         self.episode_start_time = 0.0  # simulation time at this episode's reset
         self.decision_period = 1.0 / float(env.config["policy_frequency"])

@@ -15,7 +15,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 from rclpy.serialization import serialize_message
-from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout
+from std_msgs.msg import Float64MultiArray, MultiArrayDimension, MultiArrayLayout, String
 
 import msg_spec
 from agrl_ros.checkpoint import load_checkpoint, save_checkpoint, shipped_policy_path
@@ -116,7 +116,8 @@ def test_a_burst_is_answered_in_part_and_the_drops_are_counted(decider):
 
 
 def test_a_spec_of_another_task_makes_every_answer_a_counted_fallback(decider):
-    """Item 11: merging has lane change's 36 features; only the scenario and the 5 actions tell it apart."""
+    """Item 11: merging has lane change's 36 features; only the scenario and the 5 actions tell it apart. An
+    unreadable spec is answered the same way, and a fitting one lifts either."""
     spec = publisher(decider.client.node, "spec")
     before = decider.status()["reasons"].get("spec mismatch", 0)
     spec.publish(encode_json(_spec("merging")))
@@ -127,6 +128,19 @@ def test_a_spec_of_another_task_makes_every_answer_a_counted_fallback(decider):
     decider.client.spin_until(lambda: False, 0.5)
     decider.ask(ObservationCodec(36).encode(StepKey(41, 1, 0, 0), ZEROS))
     assert decider.status()["reasons"]["spec mismatch"] == before + 1  # the matching spec lifts it
+    # an unreadable spec (a range JSON allows but no float holds) leaves the bridge's contract unknown: lane keep
+    spec.publish(
+        String(data=json.dumps(_spec("lane-change"))[:-1] + ', "observation": {"x_range": 1' + "0" * 400 + "}}")
+    )
+    assert decider.client.spin_until(lambda: "spec is unreadable" in decider.procs.log("decision_node"), 10.0)
+    assert decider.ask(ObservationCodec(36).encode(StepKey(41, 2, 0, 0), ZEROS)) == [41, 2, 0, 0, SAFE_ACTION, 0]
+    assert (
+        decider.status(lambda s: s["reasons"]["spec mismatch"] == before + 2)["reasons"]["spec mismatch"] == before + 2
+    )
+    spec.publish(encode_json(_spec("lane-change")))
+    decider.client.spin_until(lambda: False, 0.5)
+    decider.ask(ObservationCodec(36).encode(StepKey(41, 3, 0, 0), ZEROS))
+    assert decider.status()["reasons"]["spec mismatch"] == before + 2
     decider.client.node.destroy_publisher(spec)
 
 

@@ -51,7 +51,10 @@ def test_the_old_parameter_names_warn_and_work_and_both_at_once_are_refused():
         procs.start("sim_bridge_node", {"scenario_config": typo}, label="old_env")
         procs.start("sim_bridge_node", {"env": typo}, label="new_env")
         procs.start("sim_bridge_node", {"env": "{}", "scenario_config": "{}"}, label="both")
-        codes = {label: procs.wait(label, 120.0) for label in ("old_settings", "old_env", "new_env", "both")}
+        # a nested key's typo: highway-env takes it, but the spec every reader checks would not be readable
+        procs.start("sim_bridge_node", {"env": json.dumps({"observation": {"x_rang": 50}})}, label="range_typo")
+        labels = ("old_settings", "old_env", "new_env", "both", "range_typo")
+        codes = {label: procs.wait(label, 120.0) for label in labels}
         logs = {label: procs.log(label) for label in codes}
     assert codes == dict.fromkeys(codes, 2), (codes, logs)
     # the old names' values were used: their typos are what the nodes refused
@@ -60,6 +63,7 @@ def test_the_old_parameter_names_warn_and_work_and_both_at_once_are_refused():
     assert "parameter scenario_config is deprecated: use env" in logs["old_env"]
     assert "durationn are not lane-change config keys" in logs["old_env"]
     assert "deprecated" not in logs["new_env"] and "parameter env: durationn" in logs["new_env"]
+    assert "parameter env: spec observation has unknown ranges ['x_rang']" in logs["range_typo"], logs["range_typo"]
     both = [line for line in logs["both"].splitlines() if "ERROR" in line]
     assert both == [
         "[ERROR] sim_bridge_node: parameters scenario_config and env are both given: scenario_config is the old name "

@@ -175,6 +175,10 @@ def test_only_and_batch_seeds_select_and_pack_part_of_a_grid(
     prior.parent.mkdir(parents=True)
     prior.write_bytes(b"")  # once the prior is made, its source run is no longer needed
     assert dry_run("--only", "lane-change/agrl")[0] == agrl_runs
+    left_out = load_grid(grid_file).runs[1]  # kan-idrl-s1, started with the grid's own settings
+    left_out.out.mkdir(parents=True)
+    (left_out.out / "run.json").write_text(json.dumps({"env_config": left_out.env, "overrides": left_out.train}))
+    assert dry_run("--only", "lane-change/agrl", "--set", "lr=0.001")[0] == agrl_runs  # only chosen runs are checked
     runs, batches = dry_run("--only", "lane-change/kan-idrl-s[12]", "--batch-seeds", "1")
     assert runs == ["lane-change/kan-idrl-s1", "lane-change/kan-idrl-s2"] and batches == []
     assert agrl(["sweep", str(grid_file), "--dry-run", "--only", "merging/*"]) == 2
