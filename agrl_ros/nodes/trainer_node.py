@@ -255,9 +255,8 @@ class TrainerNode(Node):
     def on_spec(self, actor: ActorStream, msg: Any) -> None:
         try:
             actor.spec_problem = self.intake.check_spec(decode_spec(msg))
-        except SpecError as err:
-            self.get_logger().error(f"unreadable spec message: {err}")
-            return
+        except SpecError as err:  # the actor's contract is unknown: as a spec of another task, until a readable one
+            actor.spec_problem = f"unreadable spec ({err})"
         if actor.spec_problem:
             self.get_logger().error(f"the spec of {actor.topic}: {actor.spec_problem}; they are rejected")
 

@@ -366,14 +366,19 @@ def test_online_trainer_rejects_another_task_and_announces_no_untrained_policy(t
         for step in range(3):
             replay.publish(ROWS.encode_transition(StepKey(0, step, step, 0), ZEROS, 1, 0.1, ZEROS, False, False))
         assert client.spin_until(lambda: "rejected transition 3" in procs.log("trainer_node"), 10.0)
+        unreadable = json.dumps(_spec("lane-change"))[:-1] + ', "lanes_count": 0}'
+        publisher(client.node, "spec").publish(String(data=unreadable))  # rejected as well: its task is unknown
+        assert client.spin_until(lambda: "unreadable spec" in procs.log("trainer_node"), 10.0)
+        replay.publish(ROWS.encode_transition(StepKey(0, 3, 3, 0), ZEROS, 1, 0.1, ZEROS, False, False))
+        assert client.spin_until(lambda: "rejected transition 4" in procs.log("trainer_node"), 10.0)
         publisher(client.node, "spec").publish(encode_json(_spec("lane-change")))  # now it fits
         client.spin_until(lambda: False, 0.5)
-        for step in range(3, 6):  # accepted, but fewer than learning_starts (8): no update
+        for step in range(4, 7):  # accepted, but fewer than learning_starts (8): no update
             replay.publish(ROWS.encode_transition(StepKey(0, step, step, 0), ZEROS, 1, 0.1, ZEROS, False, False))
         client.spin_until(lambda: False, 0.5)
         assert procs.stop("trainer_node") == 0 and trainer.returncode == 0
     log = procs.log("trainer_node")
-    assert "scenario 'merging' vs 'lane-change', 5 vs 3 actions" in log and "rejected transition 4" not in log
+    assert "scenario 'merging' vs 'lane-change', 5 vs 3 actions" in log and "rejected transition 5" not in log
     assert "3 transitions made no update: no final checkpoint" in log  # an untrained policy is not announced
     assert not _checkpoints(tmp_path)
 
