@@ -105,9 +105,13 @@ def test_a_trained_run_without_its_replay_buffer_is_only_evaluated(tmp_path):
     rows = (stale / "episodes.csv").read_text().splitlines(keepends=True)
     (stale / "episodes.csv").write_text("".join([*rows, rows[-1]]))  # one episode more than the checkpoint holds
 
-    states = dict(line.split()[:2][::-1] for line in sweep("--dry-run").stdout.splitlines())
+    lines = [line.split() for line in sweep("--dry-run").stdout.splitlines()]
+    states = {words[1]: words[0] for words in lines if words[0] != "batch"}
     assert states["lane-change/dueling-s0"] == "eval" and states["lane-change/dueling-s1"] == "new"
     assert states["lane-change/dueling-s2"] == "done"
+    assert [words[1:] for words in lines if words[0] == "batch"] == [
+        ["lane-change/dueling-s0", "lane-change/dueling-s1"]
+    ]
 
     sweep()
     assert {name: (trained / name).read_bytes() for name in before} == before
