@@ -232,7 +232,7 @@ class Agent:
         spec = method_spec(ckpt.method)
         model = ckpt.model.train()
         seed = int(info.get("seed", 0))
-        intrinsic = build_intrinsic(spec.intrinsic, model.n_features, model.n_actions, seed)
+        intrinsic = build_intrinsic(spec.intrinsic, model.n_features, model.n_actions, seed, config.bonus_weight)
         agent = cls(
             ckpt.method,
             model,
@@ -314,5 +314,7 @@ def build_agent(
         model.gate.init_from_importance(importance)
     elif prior is not None:
         raise ValueError(f"method {method!r} does not use a prior (only the gated AGRL variants do)")
-    intrinsic = build_intrinsic(spec.intrinsic, len(feature_names), len(action_names), seed)
+    if config.bonus_weight is not None and spec.intrinsic is None:
+        raise ValueError(f"method {method!r} has no intrinsic bonus to weight (bonus_weight: rnd, icm, simhash)")
+    intrinsic = build_intrinsic(spec.intrinsic, len(feature_names), len(action_names), seed, config.bonus_weight)
     return Agent(method, model, feature_names, action_names, scenario, seed, config, intrinsic, prior_info)

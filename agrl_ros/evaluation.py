@@ -17,9 +17,8 @@ import numpy as np
 import torch
 from torch import nn
 
-from agrl_ros.seeds import held_out_seed, validation_seed
+from agrl_ros.seeds import SPLITS
 
-SPLITS = {"test": held_out_seed, "validation": validation_seed}
 METRIC_KEYS = ("return", "success", "collision", "avg_speed", "safety_cost", "comfort_cost", "merge_cost", "steps")
 
 
@@ -180,6 +179,7 @@ def evaluate_checkpoint(
     env_config: dict[str, Any] | None = None,
     progress: bool = False,
     supervisor: str = "off",
+    split: str = "test",
 ) -> dict[str, Any]:
     from agrl_ros.checkpoint import CheckpointError, load_checkpoint
     from agrl_ros.training import env_names, make_env
@@ -193,11 +193,12 @@ def evaluate_checkpoint(
             f"{path}: its {len(ckpt.feature_names)} features and {len(ckpt.action_names)} actions "
             f"are not those of {ckpt.scenario} ({len(features)}, {len(actions)})"
         )
-    rows = run_episodes(ckpt.model, ckpt.scenario, episodes, seed, env_config, progress, supervisor)
+    rows = run_episodes(ckpt.model, ckpt.scenario, episodes, seed, env_config, progress, supervisor, split)
     result = {
         "checkpoint": str(path),
         "scenario": ckpt.scenario,
         "method": ckpt.method,
+        "split": split,
         "episodes": episodes,
         "env_config": env_config or {},
         "metrics": summarise(rows),

@@ -29,6 +29,8 @@ class TrainConfig:
     # sensitivity settings (issue 20 item 4); the defaults are what every method of the paper's comparison runs
     perturbation: str = "additive"  # s̃ for D_a: eq. 19 ("additive") or Algorithm 1's N(0, σ²s²) ("multiplicative")
     gate_scale: float = 2.0  # λ of the prior-attention gate g = λ·σ(z) (eq. 6); 2 makes z = 0 the uniform g = 1
+    # RND/ICM/SimHash bonus coefficient (RND's β, ICM's η, SimHash's β); None: the reference's (agrl_ros.intrinsic)
+    bonus_weight: float | None = None
 
 
 @dataclass(frozen=True)
@@ -103,6 +105,8 @@ def scenario_config(scenario: str, **overrides: Any) -> TrainConfig:
         raise ValueError(f"unknown perturbation {config.perturbation!r}; choose from {list(PERTURBATIONS)}")
     if not config.gate_scale > 0:
         raise ValueError(f"gate_scale must be positive, got {config.gate_scale!r}")
+    if config.bonus_weight is not None and not config.bonus_weight > 0:
+        raise ValueError(f"bonus_weight must be positive, got {config.bonus_weight!r}")
     return config
 
 

@@ -210,13 +210,18 @@ class SimHash(IntrinsicModule):
         self.counts = dict(zip(state["keys"].tolist(), state["counts"].tolist(), strict=True))
 
 
-def build_intrinsic(name: str | None, n_features: int, n_actions: int, seed: int = 0) -> IntrinsicModule | None:
+def build_intrinsic(
+    name: str | None, n_features: int, n_actions: int, seed: int = 0, weight: float | None = None
+) -> IntrinsicModule | None:
+    """The module ``name`` with its bonus coefficient ``weight`` (RND's β, ICM's η, SimHash's β); None keeps
+    the reference's (0.5, 0.01, 0.01). ``TrainConfig.bonus_weight`` carries it, so a run's checkpoint rebuilds it."""
     if name is None:
         return None
+    coefficient = {} if weight is None else {"eta" if name == "icm" else "beta": float(weight)}
     if name == "rnd":
-        return RND(n_features, seed=seed)
+        return RND(n_features, seed=seed, **coefficient)
     if name == "icm":
-        return ICM(n_features, n_actions)
+        return ICM(n_features, n_actions, **coefficient)
     if name == "simhash":
-        return SimHash(n_features, seed=seed)
+        return SimHash(n_features, seed=seed, **coefficient)
     raise ValueError(f"unknown intrinsic module {name!r} (rnd, icm, simhash)")

@@ -26,3 +26,6 @@ def validation_seed(seed: int, episode: int) -> int:
 def held_out_seed(seed: int, episode: int) -> int:
     """Reset seed of test episode ``episode`` of evaluation seed ``seed``: never a training episode's seed."""
     return TEST_SEED_BASE + seed * EVAL_STRIDE + episode
+
+
+SPLITS = {"test": held_out_seed, "validation": validation_seed}  # evaluation split name -> its reset seed

@@ -7,10 +7,11 @@ scenario is computed from one finished run of ``[prior].method``/``seed``, and t
 prior start once it exists.
 
 A run directory ``OUT/<scenario>/<method>-s<seed>`` holds what ``agrl train`` writes plus ``eval.json`` (the
-held-out test episodes) and ``done.json`` (written last: the run is finished). A run with a complete checkpoint
-(policy, learner state and replay buffer) is resumed exactly; one without (e.g. a fresh clone, where replay
-buffers are not committed) is started again from scratch, unless its training had finished (its checkpoint holds
-its last episode): then only its evaluation is run. Re-running a finished grid does nothing.
+held-out test episodes, or the validation episodes of a grid with ``eval_split = "validation"``, which chooses a
+setting that a test grid then reports) and ``done.json`` (written last: the run is finished). A run with a
+complete checkpoint (policy, learner state and replay buffer) is resumed exactly; one without (e.g. a fresh
+clone, where replay buffers are not committed) is started again from scratch, unless its training had finished
+(its checkpoint holds its last episode): then only its evaluation is run. Re-running a finished grid does nothing.
 
 ``batch_seeds = N`` (N > 1) packs the runs that share scenario, method and settings into jobs of up to N seeds,
 each trained by the seed-batched learner (``agrl_ros.batched``; ``update`` picks its update path); every run keeps
@@ -39,6 +40,7 @@ from pathlib import Path
 from typing import Any
 
 from agrl_ros.hyperparams import METHODS, SCENARIOS, method_spec, scenario_config
+from agrl_ros.seeds import SPLITS
 
 DONE = "done.json"
 
@@ -62,6 +64,7 @@ class RunSpec:
     eval_seed: int
     prior: Path | None = None  # the prior file this run waits for (methods with a gated, prior-initialised net)
     variant: str = ""  # the grid's [variants] name for this run of ``method`` with its own settings, if any
+    eval_split: str = "test"  # seeds.SPLITS: "validation" for a grid that chooses a setting
 
     @property
     def reported(self) -> str:
@@ -113,6 +116,7 @@ def load_grid(path: str | Path) -> Grid:
         "seeds",
         "eval_episodes",
         "eval_seed",
+        "eval_split",
         "checkpoint_every",
         "budget",
         "prior",
@@ -149,6 +153,9 @@ def load_grid(path: str | Path) -> Grid:
     eval_episodes, checkpoint_every = int(raw.get("eval_episodes", 20)), int(raw.get("checkpoint_every", 10))
     if eval_episodes < 1 or checkpoint_every < 1:
         raise GridError(f"{path}: eval_episodes and checkpoint_every must be at least 1")
+    eval_split = raw.get("eval_split", "test")
+    if eval_split not in SPLITS:
+        raise GridError(f"{path}: eval_split must be one of {list(SPLITS)}, got {eval_split!r}")
     report = _table(raw, "report", path)
     unknown = sorted(set(report) - {"out", "reference", "heatmap", "with"})
     if unknown:
@@ -218,6 +225,7 @@ def load_grid(path: str | Path) -> Grid:
                     int(raw.get("eval_seed", 0)),
                     prior_files.get(name),
                     name if name in variants else "",
+                    eval_split,
                 )
             )
     return grid
@@ -323,10 +331,10 @@ def _prepare(run: RunSpec) -> bool:
 
 
 def _finish(run: RunSpec, summary: dict[str, Any], resume: bool, start: float) -> dict[str, Any]:
-    """Evaluate ``run``'s policy on held-out seeds, then write ``eval.json`` and (last) ``done.json``."""
+    """Evaluate ``run``'s policy on its split's episodes, then write ``eval.json`` and (last) ``done.json``."""
     from agrl_ros.evaluation import evaluate_checkpoint
 
-    result = evaluate_checkpoint(run.out / "last.pt", run.eval_episodes, run.eval_seed, run.env)
+    result = evaluate_checkpoint(run.out / "last.pt", run.eval_episodes, run.eval_seed, run.env, split=run.eval_split)
     (run.out / "eval.json").write_text(json.dumps(result, indent=1) + "\n")
     # training's own clock (episodes.csv wall_s) adds up every resumed segment; this call's clock includes eval
     train_wall = _last_wall(run.out / "episodes.csv")

@@ -102,6 +102,7 @@ def test_grid_files_are_checked_against_the_real_names(tmp_path: Path) -> None:
         "lrr": TINY.replace("buffer_size = 500", "lrr = 1e-3"),
         "durationn": TINY.replace("duration = 12", "durationn = 12"),
         "heatmapp": TINY.replace('out = "report"', 'out = "report"\nheatmapp = "x.pt"'),
+        "eval_split": 'eval_split = "tset"\n' + TINY,
     }
     for message, text in cases.items():
         grid.write_text(text)
@@ -109,6 +110,35 @@ def test_grid_files_are_checked_against_the_real_names(tmp_path: Path) -> None:
             load_grid(grid)
     bad_cli = _sweep(grid)
     assert bad_cli.returncode == 2 and bad_cli.stderr.startswith("agrl sweep: ") and "Traceback" not in bad_cli.stderr
+
+
+def test_a_validation_grid_evaluates_on_the_validation_episodes(tmp_path: Path) -> None:
+    """``eval_split = "validation"`` (a grid that chooses a setting) scores each run on the validation episodes,
+    never the test episodes a test grid reports, and eval.json says which."""
+    import time
+
+    from agrl_ros.agents import build_agent
+    from agrl_ros.evaluation import run_episodes
+    from agrl_ros.sweep import _finish
+    from agrl_ros.training import env_names, make_env
+
+    grid = tmp_path / "g.toml"
+    grid.write_text('eval_split = "validation"\n' + TINY.replace('"kan-idrl", "agrl"', '"dueling"'))
+    (run,) = load_grid(grid).runs
+    assert run.eval_split == "validation"
+    env = make_env("lane-change", run.env)
+    agent = build_agent("dueling", *env_names(env), "lane-change", 0)
+    env.close()
+    run.out.mkdir(parents=True)
+    agent.save(run.out / "last.pt", replay=False)
+    (run.out / "episodes.csv").write_text("wall_s\n1.0\n")
+    _finish(run, {"steps": 1}, False, time.perf_counter())
+    result = json.loads((run.out / "eval.json").read_text())
+    assert result["split"] == "validation"
+    splits = {
+        split: run_episodes(agent.model, "lane-change", 1, 0, run.env, split=split) for split in ("validation", "test")
+    }
+    assert result["per_episode"] == splits["validation"] != splits["test"]
 
 
 def test_ray_backend_lands_in_the_same_layout(tmp_path: Path) -> None:

@@ -269,6 +269,27 @@ def test_sensitivity_settings_and_the_sample_pick_reach_the_agent_and_survive_a_
             build_agent("agrl", FEATURES, ACTIONS, "lane-change", 0, prior=prior, **bad)
 
 
+def test_bonus_weight_scales_each_intrinsic_bonus_and_survives_a_reload(tmp_path):
+    """TrainConfig.bonus_weight is RND's β, ICM's η and SimHash's β; unset, each keeps its reference value, and
+    a method without a bonus refuses it rather than ignoring it."""
+    states = torch.from_numpy(np.random.default_rng(0).uniform(-1, 1, (9, 36)).astype(np.float32))
+    batch = Batch(states[:8], torch.arange(8) % 3, torch.zeros(8), states[1:], torch.zeros(8), np.arange(8))
+    for method, reference in (("rnd", 0.5), ("icm", 0.01), ("simhash", 0.01)):
+        default = build_agent(method, FEATURES, ACTIONS, "lane-change", 3, **SMALL)
+        weighted = build_agent(method, FEATURES, ACTIONS, "lane-change", 3, bonus_weight=reference / 10, **SMALL)
+        coefficient = "eta" if method == "icm" else "beta"
+        assert getattr(default.intrinsic, coefficient) == reference
+        assert getattr(weighted.intrinsic, coefficient) == reference / 10
+        # same seed, same networks (SimHash: same projection, no counts yet): the bonus is linear in its weight
+        torch.testing.assert_close(weighted.intrinsic.bonus(batch), default.intrinsic.bonus(batch) / 10)
+        back = Agent.load(weighted.save(tmp_path / f"{method}.pt"))
+        assert getattr(back.intrinsic, coefficient) == reference / 10
+    with pytest.raises(ValueError, match="no intrinsic bonus"):
+        build_agent("dueling", FEATURES, ACTIONS, "lane-change", 0, bonus_weight=0.1)
+    with pytest.raises(ValueError, match="bonus_weight must be positive"):
+        build_agent("icm", FEATURES, ACTIONS, "lane-change", 0, bonus_weight=0.0)
+
+
 def test_shielded_exploration_takes_argmax_d_among_the_maneuvers_the_supervisor_allows():
     from agrl_ros.supervisor import Supervisor
 
