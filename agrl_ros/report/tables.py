@@ -145,7 +145,8 @@ def comparison_table(runs: Sequence[Run], focus: str = "agrl") -> str:
 
 
 def test_table(runs: Sequence[Run], references: dict[str, dict[str, dict[str, Any]]] | None = None) -> str:
-    """Markdown like Tables 8–10 from each run's eval.json: the mean over seeds of each seed's test mean ± std.
+    """Markdown like Tables 8–10 from each run's eval.json: the mean over seeds of each seed's test mean ± std
+    (a run evaluated on another split, e.g. a validation grid's, says so in its Seeds cell).
 
     Reference policies (``references``) follow each scenario's methods as rows of their own: mean ± std over
     their test episodes.
@@ -164,8 +165,11 @@ def test_table(runs: Sequence[Run], references: dict[str, dict[str, dict[str, An
             _fmt([e["metrics"][key]["mean"] for e in evals], scale, 3 if scale == 1.0 else 1)
             for key, _, scale in TEST_COLUMNS
         ]
-        episodes = evals[0]["episodes"]
-        lines.append(f"| {key.scenario} | {key.title} | {len(evals)} × {episodes} ep | " + " | ".join(cells) + " |")
+        episodes, splits = evals[0]["episodes"], {e.get("split", "test") for e in evals}
+        kind = "" if splits == {"test"} else f" {'/'.join(sorted(splits))}"  # a grid that chooses: validation
+        lines.append(
+            f"| {key.scenario} | {key.title} | {len(evals)} × {episodes}{kind} ep | " + " | ".join(cells) + " |"
+        )
     for scenario, by_policy in sorted((references or {}).items()):
         for policy, ref in sorted(by_policy.items()):
             any_eval = True

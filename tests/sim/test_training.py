@@ -136,7 +136,10 @@ def test_eval_and_report(tmp_path, smoke):
     assert "KAN-IDRL" in table and f"| 2.0 ± 0.0 | {steps_at_2} ± 0 | 1/1 |" in table
     collisions = runs[0].column("collision").sum()
     assert f"| {1000 * collisions / runs[0].column('total_steps')[-1]:.1f} ± 0.0 |" in table  # per 1,000 decisions
-    assert "KAN-IDRL" in report.test_table(runs)
+    assert f"| lane-change | KAN-IDRL | 1 × 2 ep | {m['return']['mean']:.3f} ± 0.000 |" in report.test_table(runs)
+    (out / "eval.json").write_text(json.dumps({"episodes": 2, "split": "validation", "metrics": m}))
+    assert "| 1 × 2 validation ep |" in report.test_table(report.find_runs([out]))  # a choosing grid's, not test
+    (out / "eval.json").write_text(json.dumps({"episodes": 2, "metrics": m}))
     reference = {"policy": "expert", "scenario": "lane-change", "episodes": 2, "metrics": m}
     (tmp_path / "expert-lane-change.json").write_text(json.dumps(reference))
     references = report.load_references([tmp_path])
