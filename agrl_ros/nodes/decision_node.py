@@ -78,16 +78,18 @@ class SupervisedDecisions:
     def __init__(self, mode: str, scenario: str) -> None:
         self.mode, self.scenario = mode, scenario
         self.rules = None if mode == "off" else Supervisor(scenario, mode)
-        self.ranges = "default"  # whose observation ranges and lane count the rules decode with: default or spec
+        self.ranges = "default"  # whose observation ranges and lane count the node decodes with: default or spec
         self.checked = self.vetoes = self.replaced = self.no_lane = self.failures = 0
         self.by_rule: dict[str, int] = {}
 
     def follow(self, spec: dict[str, Any]) -> bool:
         """Decode with the observation ranges and lane count of the bridge's ``spec`` (a fitting one: its scenario
-        is the rules'); a spec without them means the defaults. True when the rules or ``ranges`` changed."""
-        if self.rules is None:
-            return False
+        is the rules'); a spec without them means the defaults. True when the rules or ``ranges`` changed. With the
+        supervisor off there are no rules, but ``ranges`` still says what the scene markers decode with."""
         ranges = "spec" if "observation" in spec or "lanes_count" in spec else "default"
+        if self.rules is None:
+            changed, self.ranges = ranges != self.ranges, ranges
+            return changed
         rules = Supervisor.from_config(self.scenario, spec, self.mode)
         if ranges == self.ranges and (rules.ranges, rules.lanes) == (self.rules.ranges, self.rules.lanes):
             return False
@@ -474,11 +476,11 @@ class DecisionNode(Node):
         if problem is None and self.viewers is not None:
             self.viewers.ranges = ranges_of(spec)
         if problem is None and self.supervisor.follow(spec):
-            rules = self.supervisor.rules
-            self.get_logger().info(
-                f"supervisor: decoding observations with the {self.supervisor.ranges} ranges {rules.ranges} and "
-                f"{rules.lanes} lanes"
-            )
+            if (rules := self.supervisor.rules) is not None:
+                self.get_logger().info(
+                    f"supervisor: decoding observations with the {self.supervisor.ranges} ranges {rules.ranges} and "
+                    f"{rules.lanes} lanes"
+                )
             self.status_out.changed()
 
     def close(self) -> None:

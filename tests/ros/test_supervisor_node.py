@@ -249,16 +249,18 @@ def test_the_arrays_describe_the_policys_choice_and_status_counts_vetoes(nodes, 
     assert json.loads(got["policy"][-1].data)["supervisor"] == mode
 
 
-def test_the_rules_decode_with_the_observation_ranges_of_the_bridges_spec():
+@pytest.mark.parametrize("mode", ["monitor", "off"])
+def test_the_rules_decode_with_the_observation_ranges_of_the_bridges_spec(mode):
     """A bridge whose env scales x by 50 m, not 100, latches that in its spec: the monitor's veto has the margins the
     rules give with the spec's ranges (the right follower 2.2 m behind the ego, not 4.4), decision/status says
-    whose ranges they are, and the scene markers draw the follower there and label the veto."""
+    whose ranges they are, and the scene markers draw the follower there and label the veto. With the supervisor
+    off the markers and the status follow the spec all the same."""
     ranges = {**OBSERVATION, "x_range": 50.0}
     spec = spec_payload(SCENARIO, feature_names(SCENARIO), action_names(SCENARIO), ranges, 4)
-    ns = "/t_sup_spec"
-    with AgrlClient("/", name="t_sup_spec_client") as client, NodeProcesses() as procs:
+    ns = f"/t_sup_spec_{mode}"
+    with AgrlClient("/", name=f"t_sup_spec_{mode}_client") as client, NodeProcesses() as procs:
         got = {key: [] for key in ("supervisor", "status", "markers")}
-        procs.start("decision_node", {"supervisor": "monitor"}, namespace=ns, label="spec")
+        procs.start("decision_node", {"supervisor": mode}, namespace=ns, label="spec")
         for key, received in got.items():
             subscription(client.node, key, received.append, under=ns)
         publisher(client.node, "spec", under=ns).publish(encode_json(spec))  # latched, as the bridge's
@@ -271,10 +273,13 @@ def test_the_rules_decode_with_the_observation_ranges_of_the_bridges_spec():
         log = lambda: procs.log("spec")[-2000:]  # noqa: E731
         assert client.spin_until(lambda: following() and observations.get_subscription_count() > 0, 120.0), log()
         observations.publish(ObservationCodec(len(UNSAFE_STATE)).encode(UNSAFE, UNSAFE_STATE, fresh=True))
-        assert client.spin_until(lambda: bool(got["supervisor"] and got["markers"]), 20.0), log()
-    key, veto = decode_supervisor(got["supervisor"][0], 3)
+        assert client.spin_until(lambda: bool(got["markers"] and (got["supervisor"] or mode == "off")), 20.0), log()
     markers = {m.ns: m for m in got["markers"][0].markers}
     assert markers["right_follower"].pose.position.x == pytest.approx(-4.4 / OBSERVATION["x_range"] * 50.0)
+    if mode == "off":
+        assert got["supervisor"] == [] and "vetoed" not in markers["maneuver"].text
+        return
+    key, veto = decode_supervisor(got["supervisor"][0], 3)
     assert markers["maneuver"].text == f"{veto['proposed_name']}  vetoed: {veto['rule']}, sent {veto['sent_name']}"
     spec_rules = Supervisor.from_config(SCENARIO, spec, "monitor").check(UNSAFE_STATE, proposed=veto["proposed"])
     default_rules = Supervisor(SCENARIO, "monitor").check(UNSAFE_STATE, proposed=veto["proposed"])
